@@ -11,6 +11,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor, nn
 
+from lerobot_kanweflow.model.linear import Linear
 from lerobot_kanweflow.model.time_embedding import sinusoidal_embedding
 
 
@@ -26,7 +27,7 @@ class AttentionMixer(nn.Module):
         self.attention_norm = nn.LayerNorm(dim)
         self.attention = nn.MultiheadAttention(dim, num_heads, batch_first=True)
         self.mlp_norm = nn.LayerNorm(dim)
-        self.mlp = nn.Sequential(nn.Linear(dim, hidden), nn.GELU(), nn.Linear(hidden, dim))
+        self.mlp = nn.Sequential(Linear(dim, hidden), nn.GELU(), Linear(hidden, dim))
 
     def forward(self, x: Tensor) -> Tensor:
         """x: (B, T, C) -> (B, T, C)."""

@@ -25,8 +25,8 @@ import torch
 from torch import Tensor, nn
 
 from lerobot_kanweflow.model.film import FiLM
-from lerobot_kanweflow.model.unet_inputs import check_unet_inputs
 from lerobot_kanweflow.model.time_embedding import TimestepEncoder
+from lerobot_kanweflow.model.unet_inputs import check_unet_inputs
 
 
 class Conv1dBlock(nn.Sequential):

@@ -11,6 +11,8 @@ from __future__ import annotations
 
 from torch import Tensor, nn
 
+from lerobot_kanweflow.model.linear import Linear
+
 
 class FiLM(nn.Module):
     """(B, T, C) features, (B, cond_dim) condition -> (B, T, C), channels on the last axis."""
@@ -19,7 +21,7 @@ class FiLM(nn.Module):
         super().__init__()
         self.channels = channels
         self.scale_offset = scale_offset
-        self.to_scale_shift = nn.Sequential(nn.Mish(), nn.Linear(cond_dim, 2 * channels))
+        self.to_scale_shift = nn.Sequential(nn.Mish(), Linear(cond_dim, 2 * channels))
 
     def forward(self, x: Tensor, cond: Tensor) -> Tensor:
         """x: (B, T, C), cond: (B, cond_dim) -> (B, T, C)."""

@@ -23,6 +23,7 @@ import torch
 from torch import Tensor, nn
 
 from lerobot_kanweflow.model.kan import KAN
+from lerobot_kanweflow.model.linear import Linear
 
 CalibrationKind = Literal["group_kan", "kan", "mlp", "none"]
 CALIBRATION_KINDS: tuple[str, ...] = ("group_kan", "kan", "mlp", "none")
@@ -57,9 +58,9 @@ class ChannelAffinityModulation(nn.Module):
         super().__init__()
         if reduction < 1 or dim // reduction < 1:
             raise ValueError(f"cam_reduction: expected 1 <= reduction <= dim={dim}, got {reduction}")
-        self.squeeze = nn.Linear(dim, dim // reduction)
+        self.squeeze = Linear(dim, dim // reduction)
         self.activation = nn.SiLU()
-        self.expand = nn.Linear(dim // reduction, dim)
+        self.expand = Linear(dim // reduction, dim)
 
     def forward(self, x: Tensor) -> Tensor:
         """x: (B, T, C) -> (B, 1, C)."""
@@ -130,7 +131,7 @@ class MLPCalibration(ResidualCalibration):
 
     def __init__(self, dim: int, hidden_ratio: float = 1.0, drop_path: float = 0.0):
         hidden = max(1, int(round(hidden_ratio * dim)))
-        mlp = nn.Sequential(nn.Linear(dim, hidden), nn.SiLU(), nn.Linear(hidden, dim))
+        mlp = nn.Sequential(Linear(dim, hidden), nn.SiLU(), Linear(hidden, dim))
         super().__init__(dim, mlp, cam_reduction=None, drop_path=drop_path)
 
 

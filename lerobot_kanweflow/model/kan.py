@@ -39,33 +39,48 @@ def uniform_extended_grid(grid_size: int, spline_order: int, grid_range: tuple[f
     return torch.arange(-spline_order, grid_size + spline_order + 1, dtype=torch.float32) * step + low
 
 
-def b_spline_basis(x: Tensor, grid: Tensor, spline_order: int, axis: int = -1) -> Tensor:
-    """All B-splines of order `spline_order` on the knot vector `grid`, by the Cox-de Boor recursion.
+def uniform_b_spline_basis(
+    x: Tensor, grid_low: float, grid_step: float, num_bases: int, spline_order: int, axis: int = -1
+) -> Tensor:
+    """All B-splines of order k = `spline_order` on the uniform knots `grid_low + grid_step * j`.
+
+    B_j(x) = beta_k(u - j) with u = (x - grid_low) / grid_step and beta_k the cardinal B-spline,
+    supported on [0, k + 1] and symmetric about c = (k + 1) / 2. Instead of the Cox-de Boor
+    recursion (about 15 tensor ops per order, which dominated a batch-1 forward pass through
+    per-op overhead), it is evaluated in closed form by the truncated-power formula taken on the
+    left half of the support:
+
+        beta_k(c + e) = 1/k! * sum_{i < c - |e|} (-1)^i C(k + 1, i) (c - i - |e|)^k,
+
+    at most ceil(c) terms whose magnitudes stay below c^k C(k+1, i), so float32 keeps ~1e-7
+    accuracy (the full one-sided sum would cancel terms up to (k + 1)^k). Order 0 is the
+    indicator of [0, 1).
 
     Args:
         x: any shape (...).
-        grid: (M,) strictly increasing knots.
-        spline_order: 0 gives the indicator functions of [g_j, g_{j+1}).
-        axis: where the basis axis goes in the output (as in `x.unsqueeze(axis)`). The default puts
-            it last; `KANLinear` uses -2 so that the channels stay the innermost, contiguous axis
-            and every step of the recursion is a plain vectorised elementwise op (with the basis
-            axis innermost each op broadcasts over a length-M axis, about 1.5x slower here).
+        grid_low, grid_step: first knot and knot spacing.
+        num_bases: number of B-splines (the knot vector has num_bases + spline_order + 1 knots).
+        spline_order: k >= 0.
+        axis: where the basis axis goes in the output (as in `x.unsqueeze(axis)`). `KANLinear` uses
+            -2 so that the channels stay the innermost, contiguous axis.
 
     Returns:
-        x's shape with an axis of size M - 1 - spline_order inserted at `axis`. Inside
-        [grid[spline_order], grid[-1 - spline_order]) the values sum to 1 along that axis.
+        x's shape with an axis of size `num_bases` inserted at `axis`. Inside
+        [knot k, knot num_bases) the values sum to 1 along that axis; outside the knots they are 0.
     """
-    expanded = x.unsqueeze(axis)
+    expanded = ((x - grid_low) / grid_step).unsqueeze(axis)
     dim = axis % expanded.ndim
-    knots = grid.to(x.dtype).view(-1, *([1] * (expanded.ndim - 1 - dim)))  # (M, 1, ..., 1)
-    bases = ((expanded >= knots[:-1]) & (expanded < knots[1:])).to(x.dtype)
-    for order in range(1, spline_order + 1):
-        count = bases.shape[dim] - 1
-        low, high = knots[:count], knots[order + 1 : order + 1 + count]
-        left = (expanded - low) / (knots[order : order + count] - low)
-        right = (high - expanded) / (high - knots[1 : 1 + count])
-        bases = left * bases.narrow(dim, 0, count) + right * bases.narrow(dim, 1, count)
-    return bases
+    index = torch.arange(num_bases, dtype=x.dtype, device=x.device).view(-1, *([1] * (expanded.ndim - 1 - dim)))
+    if spline_order == 0:
+        offset = expanded - index
+        return ((offset >= 0) & (offset < 1)).to(x.dtype)
+    center = (spline_order + 1) / 2
+    distance = (expanded - (index + center)).abs()  # |e| of every basis
+    bases = (center - distance).clamp_min(0).pow(spline_order)
+    for i in range(1, math.ceil(center)):
+        term = (center - i - distance).clamp_min(0).pow(spline_order)
+        bases = torch.add(bases, term, alpha=(-1) ** i * math.comb(spline_order + 1, i))
+    return bases * (1.0 / math.factorial(spline_order))
 
 
 class KANLinear(nn.Module):
@@ -94,8 +109,12 @@ class KANLinear(nn.Module):
         self.out_features = out_features
         self.groups = groups
         self.spline_order = spline_order
+        # The knots, kept in the state dict as a record of the spline's domain; the forward pass
+        # uses the equivalent (first knot, spacing) of the uniform grid.
         self.register_buffer("grid", uniform_extended_grid(grid_size, spline_order, grid_range))
-        num_bases = grid_size + spline_order
+        self.grid_low = float(self.grid[0])
+        self.grid_step = (float(grid_range[1]) - float(grid_range[0])) / grid_size
+        self.num_bases = num_bases = grid_size + spline_order
         self.base_activation = base_activation()
         self.base_weight = nn.Parameter(torch.empty(groups, out_features, in_features))
         self.spline_weight = nn.Parameter(torch.empty(groups, out_features, in_features, num_bases))
@@ -139,14 +158,16 @@ class KANLinear(nn.Module):
         if x.shape[-1] != expected:
             raise ValueError(f"x: expected last dimension {expected}, got {tuple(x.shape)}")
         leading = x.shape[:-1]
-        # Contiguous (G, N, in) so that the bases below come out contiguous too.
+        # Contiguous (G, N, in), so that the bases below come out contiguous too. Both products
+        # are weight-first, (G, out, K) @ (G, K, N) with the activations as a transposed view,
+        # which CPU BLAS runs 1.4-2.5x faster than activations-first at a few tokens (see `linear`).
         grouped = x.reshape(-1, self.groups, self.in_features).transpose(0, 1).contiguous()
-        base = torch.bmm(self.base_activation(grouped), self.base_weight.transpose(1, 2))  # (G, N, out)
-        bases = b_spline_basis(grouped, self.grid, self.spline_order, axis=-2)  # (G, N, nb, in)
-        coefficients = self.spline_coefficients()  # (G, out, nb * in)
-        spline = torch.bmm(bases.flatten(2), coefficients.transpose(1, 2))  # (G, N, out)
-        out = (base + spline).transpose(0, 1)  # (N, G, out)
-        return out.reshape(*leading, self.groups * self.out_features)
+        bases = uniform_b_spline_basis(
+            grouped, self.grid_low, self.grid_step, self.num_bases, self.spline_order, axis=-2
+        )  # (G, N, nb, in)
+        base = torch.bmm(self.base_weight, self.base_activation(grouped).transpose(1, 2))  # (G, out, N)
+        out = torch.baddbmm(base, self.spline_coefficients(), bases.flatten(2).transpose(1, 2))
+        return out.permute(2, 0, 1).reshape(*leading, self.groups * self.out_features)
 
 
 class KAN(nn.Module):

@@ -13,6 +13,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from lerobot_kanweflow.model.linear import Linear
 from lerobot_kanweflow.model.wkv import bidirectional_wkv
 
 
@@ -46,10 +47,10 @@ class TimeMixing(nn.Module):
         self.decay_log = nn.Parameter(-5.0 + 8.0 * position**0.7)
         zigzag = torch.tensor([(i + 1) % 3 - 1 for i in range(dim)], dtype=torch.float32) * 0.5
         self.bonus = nn.Parameter(torch.full((dim,), math.log(0.3)) + zigzag)
-        self.key = nn.Linear(dim, dim, bias=False)
-        self.value = nn.Linear(dim, dim, bias=False)
-        self.receptance = nn.Linear(dim, dim, bias=False)
-        self.output = nn.Linear(dim, dim, bias=False)
+        self.key = Linear(dim, dim, bias=False)
+        self.value = Linear(dim, dim, bias=False)
+        self.receptance = Linear(dim, dim, bias=False)
+        self.output = Linear(dim, dim, bias=False)
 
     def forward(self, x: Tensor) -> Tensor:
         """x: (B, T, C) -> (B, T, C)."""
@@ -74,9 +75,9 @@ class ChannelMixing(nn.Module):
         hidden = int(round(dim * hidden_ratio))
         if hidden < 1:
             raise ValueError(f"hidden_ratio: expected a value giving >= 1 hidden unit, got {hidden_ratio}")
-        self.key = nn.Linear(dim, hidden, bias=False)
-        self.value = nn.Linear(hidden, dim, bias=False)
-        self.receptance = nn.Linear(dim, dim, bias=False)
+        self.key = Linear(dim, hidden, bias=False)
+        self.value = Linear(hidden, dim, bias=False)
+        self.receptance = Linear(dim, dim, bias=False)
 
     def forward(self, x: Tensor) -> Tensor:
         """x: (B, T, C) -> (B, T, C)."""

@@ -17,6 +17,7 @@ from torch import Tensor, nn
 from lerobot_kanweflow.model.attention_mixer import AttentionMixer
 from lerobot_kanweflow.model.conv_mixer import ConvMixer
 from lerobot_kanweflow.model.film import FiLM
+from lerobot_kanweflow.model.linear import Linear
 from lerobot_kanweflow.model.rwkv import RWKVMixer
 
 MixerKind = Literal["rwkv", "conv", "attention"]
@@ -46,7 +47,7 @@ class RWKVKANBlock(nn.Module):
 
     def __init__(self, in_dim: int, dim: int, cond_dim: int, mixer: nn.Module, calibration: nn.Module):
         super().__init__()
-        self.projection = nn.Linear(in_dim, dim) if in_dim != dim else nn.Identity()
+        self.projection = Linear(in_dim, dim) if in_dim != dim else nn.Identity()
         self.film = FiLM(cond_dim, dim)
         self.mixer = mixer
         self.calibration = calibration

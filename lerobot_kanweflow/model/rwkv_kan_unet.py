@@ -31,9 +31,10 @@ import torch
 from torch import Tensor, nn
 
 from lerobot_kanweflow.model.group_kan import CalibrationKind, build_calibration
-from lerobot_kanweflow.model.unet_inputs import check_unet_inputs
+from lerobot_kanweflow.model.linear import Linear
 from lerobot_kanweflow.model.rwkv_kan_block import MixerKind, RWKVKANBlock, build_mixer
 from lerobot_kanweflow.model.time_embedding import TimestepEncoder
+from lerobot_kanweflow.model.unet_inputs import check_unet_inputs
 
 
 class _TemporalResample(nn.Module):
@@ -49,7 +50,7 @@ class _TemporalResample(nn.Module):
         super().__init__()
         self.upsample = upsample
         self.out_dim = out_dim
-        self.linear = nn.Linear(in_dim, 2 * out_dim) if upsample else nn.Linear(2 * in_dim, out_dim)
+        self.linear = Linear(in_dim, 2 * out_dim) if upsample else Linear(2 * in_dim, out_dim)
 
     def forward(self, x: Tensor) -> Tensor:
         """x: (B, T, C_in) -> (B, T', C_out)."""
@@ -151,7 +152,7 @@ class RWKVKANUNet(nn.Module):
             _TemporalResample(down_dims[s + 1], down_dims[s], upsample=True) for s in decoder_levels
         )
         self.decoder = nn.ModuleList(stage(2 * down_dims[s], down_dims[s]) for s in decoder_levels)
-        self.head = nn.Sequential(nn.LayerNorm(down_dims[0]), nn.Linear(down_dims[0], action_dim))
+        self.head = nn.Sequential(nn.LayerNorm(down_dims[0]), Linear(down_dims[0], action_dim))
 
     def forward(self, sample: Tensor, timestep: Tensor, global_cond: Tensor) -> Tensor:
         """sample: (B, T, action_dim), timestep: (B,), global_cond: (B, global_cond_dim) -> (B, T, action_dim)."""

@@ -12,6 +12,8 @@ import math
 import torch
 from torch import Tensor, nn
 
+from lerobot_kanweflow.model.linear import Linear
+
 
 def sinusoidal_embedding(t: Tensor, dim: int) -> Tensor:
     """Transformer-style features: t (B,) -> (B, dim) = [sin(t f_j), cos(t f_j)], f_j = 10000^(-j/(dim/2-1))."""
@@ -32,7 +34,7 @@ class TimestepEncoder(nn.Module):
             raise ValueError(f"time_embed_dim: expected an even number >= 4, got {dim}")
         self.dim = dim
         self.time_scale = time_scale
-        self.mlp = nn.Sequential(nn.Linear(dim, 4 * dim), nn.Mish(), nn.Linear(4 * dim, dim))
+        self.mlp = nn.Sequential(Linear(dim, 4 * dim), nn.Mish(), Linear(4 * dim, dim))
 
     def forward(self, t: Tensor) -> Tensor:
         """t: (B,) -> (B, dim)."""

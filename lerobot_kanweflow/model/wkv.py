@@ -37,6 +37,30 @@ def _check_inputs(k: Tensor, v: Tensor, decay: Tensor, bonus: Tensor) -> None:
         raise ValueError(f"bonus must have shape ({channels},), got {tuple(bonus.shape)}")
 
 
+def _scan_constants(horizon: int, device: torch.device, dtype: torch.dtype) -> tuple[Tensor, Tensor, Tensor]:
+    """Per-horizon constants of the closed form, built once per (horizon, device, dtype).
+
+    Returns distance (T, T, 1) = max(|t - i| - 1, 0), is_self (T, T, 1) = [t == i] and
+    scan_bias (2, T, T, 1): 0 where scan s (0 forward, 1 backward) sees key i from query t, else -inf.
+    They are made outside inference mode and autograd so that one cached copy serves inference
+    (`lerobot-eval` runs under `torch.inference_mode`) and training in the same process.
+    """
+    key = (horizon, device, dtype)
+    if key not in _SCAN_CONSTANTS:
+        with torch.inference_mode(False), torch.no_grad():
+            position = torch.arange(horizon, device=device)
+            offset = position[:, None] - position[None, :]  # (T query, T key): t - i
+            distance = (offset.abs() - 1).clamp_min(0).to(dtype)[..., None]
+            is_self = (offset == 0).to(dtype)[..., None]
+            visible = torch.stack([offset >= 0, offset <= 0])[..., None]
+            scan_bias = torch.zeros(visible.shape, dtype=dtype, device=device).masked_fill(~visible, float("-inf"))
+        _SCAN_CONSTANTS[key] = (distance, is_self, scan_bias)
+    return _SCAN_CONSTANTS[key]
+
+
+_SCAN_CONSTANTS: dict[tuple[int, torch.device, torch.dtype], tuple[Tensor, Tensor, Tensor]] = {}
+
+
 def bidirectional_wkv(k: Tensor, v: Tensor, decay: Tensor, bonus: Tensor) -> Tensor:
     """Sum of the forward and the time-reversed RWKV-4 WKV scans (paper Eq. 2-3).
 
@@ -58,22 +82,14 @@ def bidirectional_wkv(k: Tensor, v: Tensor, decay: Tensor, bonus: Tensor) -> Ten
         k, v = k.to(compute_dtype), v.to(compute_dtype)
         decay, bonus = decay.to(compute_dtype), bonus.to(compute_dtype)
         horizon = k.shape[1]
+        distance, is_self, scan_bias = _scan_constants(horizon, k.device, compute_dtype)
         # w = inf (exp(log w) overflowed) would make the neighbour logit -(|t-i|-1) w = 0 * inf = NaN;
         # capped, every distance * w stays finite and the softmax limit is the same.
         decay = decay.clamp_max(torch.finfo(compute_dtype).max / max(horizon, 1))
-        position = torch.arange(horizon, device=k.device)
-        offset = position[:, None] - position[None, :]  # (T query, T key): t - i
-        is_self = offset == 0
-        # (T, T, C): -(|t-i|-1) w off the diagonal, u on it.
-        distance = (offset.abs() - 1).to(compute_dtype)
-        relative = torch.where(is_self[..., None], bonus, -distance[..., None] * decay)
-        logits = relative.unsqueeze(0) + k.unsqueeze(1)  # (B, T query, T key, C)
-        # Forward scan sees keys i <= t, backward scan keys i >= t.
-        forward_mask = (offset >= 0)[None, :, :, None]
-        backward_mask = (offset <= 0)[None, :, :, None]
-        neg_inf = torch.tensor(float("-inf"), dtype=compute_dtype, device=k.device)
-        weights = torch.softmax(torch.where(forward_mask, logits, neg_inf), dim=2) + torch.softmax(
-            torch.where(backward_mask, logits, neg_inf), dim=2
-        )
-        out = torch.einsum("btic,bic->btc", weights, v)
+        # (T, T, C): -(|t-i|-1) w off the diagonal (where distance = 0 * w = 0 on it), u on it.
+        relative = torch.addcmul(is_self * bonus, distance, decay, value=-1)
+        logits = relative + k.unsqueeze(1)  # (B, T query, T key, C)
+        # Both scans in one softmax over keys: (B, 2 scans, T query, T key, C).
+        weights = torch.softmax(logits.unsqueeze(1) + scan_bias, dim=3)
+        out = (weights * v[:, None, None]).sum(dim=(1, 3))
     return out.to(out_dtype)

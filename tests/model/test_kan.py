@@ -5,7 +5,7 @@ import math
 import pytest
 import torch
 
-from lerobot_kanweflow.model.kan import KAN, KANLinear, b_spline_basis, uniform_extended_grid
+from lerobot_kanweflow.model.kan import KAN, KANLinear, uniform_b_spline_basis, uniform_extended_grid
 
 
 def cox_de_boor(i, order, x, knots):
@@ -23,21 +23,33 @@ def test_extended_grid_values():
     torch.testing.assert_close(grid, expected)
 
 
-@pytest.mark.parametrize("order", [0, 1, 2, 3])
+def basis(x, grid_size, order, grid_range=(-1.0, 1.0), axis=-1):
+    """The closed-form basis on the same extended uniform grid as `uniform_extended_grid`."""
+    step = (grid_range[1] - grid_range[0]) / grid_size
+    return uniform_b_spline_basis(x, grid_range[0] - order * step, step, grid_size + order, order, axis=axis)
+
+
+@pytest.mark.parametrize("order", [0, 1, 2, 3, 4, 5])
 def test_basis_matches_scalar_recursion(order):
-    grid = uniform_extended_grid(5, order, (-1.0, 1.0)).double()
-    knots = grid.tolist()
-    x = torch.linspace(-3.0, 3.0, 97, dtype=torch.float64)
-    bases = b_spline_basis(x, grid, order)
-    assert bases.shape == (97, 5 + order)
+    knots = [-1.0 + 0.4 * j for j in range(-order, 5 + order + 1)]  # exact in float64
+    # Off the knots, where rounding would decide which half-open order-0 piece a point is in.
+    x = torch.linspace(-3.0, 3.0, 76, dtype=torch.float64) + 1e-3
+    bases = basis(x, 5, order)
+    assert bases.shape == (76, 5 + order)
     expected = torch.tensor([[cox_de_boor(i, order, xi, knots) for i in range(5 + order)] for xi in x.tolist()], dtype=torch.float64)
     torch.testing.assert_close(bases, expected)
 
 
+def test_float32_basis_is_accurate_far_outside_and_inside_the_grid():
+    knots = [-1.0 + 0.4 * j for j in range(-3, 9)]
+    x = torch.cat([torch.linspace(-2.5, 2.5, 301), torch.tensor([-1e4, -30.0, 30.0, 1e4])])
+    expected = torch.tensor([[cox_de_boor(i, 3, xi, knots) for i in range(8)] for xi in x.double().tolist()], dtype=torch.float64)
+    torch.testing.assert_close(basis(x, 5, 3).double(), expected, rtol=0, atol=1e-6)
+
+
 def test_basis_is_a_partition_of_unity_inside_the_grid():
-    grid = uniform_extended_grid(7, 3, (-2.0, 1.5))
     x = torch.rand(1000) * 3.5 - 2.0
-    torch.testing.assert_close(b_spline_basis(x, grid, 3).sum(-1), torch.ones(1000))
+    torch.testing.assert_close(basis(x, 7, 3, (-2.0, 1.5)).sum(-1), torch.ones(1000))
 
 
 def test_kan_linear_matches_edge_function_loop():
@@ -101,7 +113,6 @@ def test_cached_inference_coefficients_follow_parameter_updates():
 
 @pytest.mark.parametrize("axis", [0, -2, 1])
 def test_basis_axis_only_moves_the_basis_dimension(axis):
-    grid = uniform_extended_grid(5, 3, (-1.0, 1.0)).double()
     x = torch.randn(4, 3, 6, dtype=torch.float64) * 1.5
-    expected = b_spline_basis(x, grid, 3).movedim(-1, axis)
-    torch.testing.assert_close(b_spline_basis(x, grid, 3, axis=axis), expected)
+    expected = basis(x, 5, 3).movedim(-1, axis)
+    torch.testing.assert_close(basis(x, 5, 3, axis=axis), expected)
