@@ -10,7 +10,7 @@ BIN = Path(sys.executable).parent
 
 
 def record_command(
-    env_type: str, task: str, root: Path, num_demos: int, images: bool
+    env_type: str, task: str, root: Path, num_demos: int, images: bool, num_points: int | None = None
 ) -> tuple[str, ...]:
     """Expert demos of `task` with clouds; with `images`, the camera image of the same frames as well.
 
@@ -26,6 +26,8 @@ def record_command(
         f"--dataset.num_episodes={num_demos}",
         "--dataset.seed=0",
     ]
+    if num_points is not None:
+        command.append(f"--env.num_points={num_points}")
     if images:
         # PNG frames: torchcodec cannot load here and pyav video decoding is slower.
         command += ["--env.include_pixels=true", "--dataset.video=false"]
@@ -81,6 +83,7 @@ def eval_command(
     images: bool,
     seed: int,
     device: str,
+    num_points: int | None = None,
 ) -> tuple[str, ...]:
     command = [
         str(BIN / "lerobot-eval"),
@@ -96,6 +99,8 @@ def eval_command(
     ]
     if episode_length is not None:
         command.append(f"--env.episode_length={episode_length}")
+    if num_points is not None:
+        command.append(f"--env.num_points={num_points}")
     if images:
         command.append("--env.include_pixels=true")
     return tuple(command)

@@ -150,7 +150,7 @@ class SuccessBenchmark:
         run = Run(
             key=f"record/{task.env_type}/{task.name}/{'image' if images else 'cloud'}",
             command=record_command(
-                task.env_type, task.name, root, self.scale.num_demos, images
+                task.env_type, task.name, root, self.scale.num_demos, images, self.scale.num_points
             ),
             log=self.out / "logs" / "record" / f"{root.name}.log",
             proof=root / "meta" / "info.json",
@@ -231,6 +231,7 @@ class SuccessBenchmark:
                 arm.uses_images,
                 EVAL_SEED_OFFSET + seed,
                 self.device,
+                self.scale.num_points,
             ),
             log=self.out
             / "logs"

@@ -2,10 +2,14 @@
 
 - `smoke`: minutes; one easy task, one seed, two arms with tiny widths, a handful of steps and episodes.
   It proves the chain record -> lerobot-train -> lerobot-eval per checkpoint -> report works.
-- `cpu`: about two hours on an otherwise idle 2-core CPU: one task per Meta-World tier (the hard and
+- `cpu`: under two hours on an otherwise idle 2-core CPU: one task per Meta-World tier (the hard and
   very hard ones from Table III), the two point-cloud arms at reduced widths (both backbones scaled down
-  alike), 1000 steps at batch 32 (about 30 epochs of 10 demos, 1% of the paper's 3000), 4 checkpoints of
-  10 episodes of at most 200 steps. The efficiency tables still cover every arm at the paper's widths.
+  alike), 512-point clouds, 600 steps at batch 32 (about 15 epochs of 10 demos, 0.5% of the paper's
+  3000), 3 checkpoints of 10 episodes of at most 200 steps. The budget was set by measurement: LeRobot's
+  per-frame decoding of the clouds, not the network, bounds a training step here (two loader workers
+  overlap it with the step); an earlier 1000-step, 1024-point, 4-checkpoint plan was stopped far
+  past its two hours.
+  The efficiency tables still cover every arm at the paper's widths.
 - `paper`: the paper's protocol for a GPU: every Meta-World task of the four tiers, seeds 0/42/100,
   every arm at the paper's widths, 10 demos, batch 128, 3000 epochs, a checkpoint every 200 epochs
   evaluated on 20 episodes (DP3's schedule).
@@ -59,14 +63,15 @@ class Scale:
     epochs: int | None = None
     save_every_epochs: int | None = None
     eval_episodes: int = 20
-    # None: the env type's default episode length.
+    # None: the env type's default episode length / cloud size (Meta-World 1024, Adroit 512).
     episode_length: int | None = None
+    num_points: int | None = None
     width_overrides: dict = field(default_factory=dict)
     # Widths of the efficiency tables (None: the paper's widths, i.e. the config defaults).
     efficiency_widths: dict | None = None
-    num_workers: int = (
-        0  # data loader workers; 0 on a 2-core CPU, where workers only compete
-    )
+    # Data loader workers. LeRobot decodes every cloud frame from Python lists, which bounds a step
+    # on a CPU; even on 2 cores two workers hide most of it behind the network's step.
+    num_workers: int = 0
     latency_calls: int = 50
     latency_warmup: int = 5
     # The slowest arms (100-step diffusion on a CPU) stop after this many seconds of timed calls.
@@ -130,10 +135,12 @@ def get_scale(name: str) -> Scale:
             efficiency_arms=tuple(ARMS),
             num_demos=10,
             batch_size=32,
-            steps=1000,
-            save_every=250,
+            steps=600,
+            save_every=200,
             eval_episodes=10,
             episode_length=200,
+            num_points=512,
+            num_workers=2,
             width_overrides=CPU_WIDTHS,
             latency_calls=50,
             latency_budget_s=60.0,
