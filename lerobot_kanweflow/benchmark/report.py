@@ -79,6 +79,16 @@ def success_summary(success: dict) -> dict:
     return {"per_task": per_task, "per_column": per_column}
 
 
+def _ours_sr1_rows(arms: list[str], by_group: dict, groups: list[str]) -> list[str]:
+    """One Markdown row per arm: its SR1 in each group (a task or a Table I column), '-' if not run."""
+    return [
+        f"| ours: {ARMS[arm].label} | "
+        + " | ".join(fmt(by_group[g][arm]["SR1"]) if arm in by_group[g] else "-" for g in groups)
+        + " |"
+        for arm in arms
+    ]
+
+
 def success_tables(success: dict, summary: dict) -> list[str]:
     lines = ["## Success (Table I protocol)", ""]
     if not success:
@@ -109,14 +119,7 @@ def success_tables(success: dict, summary: dict) -> list[str]:
         "| method | " + " | ".join(columns) + " |",
         "|---|" + "---|" * len(columns),
     ]
-    for arm in arms:
-        cells = [
-            fmt(summary["per_column"][c][arm]["SR1"])
-            if arm in summary["per_column"][c]
-            else "-"
-            for c in columns
-        ]
-        lines.append(f"| ours: {ARMS[arm].label} | " + " | ".join(cells) + " |")
+    lines += _ours_sr1_rows(arms, summary["per_column"], columns)
     for method in list(
         dict.fromkeys(
             [
@@ -141,14 +144,7 @@ def success_tables(success: dict, summary: dict) -> list[str]:
             "| method | " + " | ".join(hard) + " |",
             "|---|" + "---|" * len(hard),
         ]
-        for arm in arms:
-            cells = [
-                fmt(summary["per_task"][t][arm]["SR1"])
-                if arm in summary["per_task"][t]
-                else "-"
-                for t in hard
-            ]
-            lines.append(f"| ours: {ARMS[arm].label} | " + " | ".join(cells) + " |")
+        lines += _ours_sr1_rows(arms, summary["per_task"], hard)
         for method, row in paper.TABLE3.items():
             cells = [f"{row['sr'][paper.TABLE3_TASKS.index(t)]:.1f}" for t in hard]
             lines.append(f"| paper: {method} | " + " | ".join(cells) + " |")
