@@ -10,10 +10,11 @@ from dataclasses import dataclass, field
 
 from lerobot.configs import NormalizationMode, PreTrainedConfig
 from lerobot.configs.types import FeatureType
-from lerobot.optim import AdamWConfig, CosineDecayWithWarmupSchedulerConfig
+from lerobot.optim import CosineDecayWithWarmupSchedulerConfig
 from lerobot.utils.constants import ACTION, OBS_STATE
 
 from .model.unet_inputs import check_horizon
+from .optim import FusedAdamWConfig
 
 OBS_POINTCLOUD = "observation.pointcloud"
 """Dataset / env key of the point cloud, (N, 3) xyz or (N, 6) xyz + rgb (the key DP3's LeRobot port uses)."""
@@ -210,8 +211,8 @@ class KANWeFlowConfig(PreTrainedConfig):
                 raise ValueError(f"`{key}` must be an image of shape (C, H, W) with C in (1, 3), got {shape}.")
 
     # --- LeRobot training hooks.
-    def get_optimizer_preset(self) -> AdamWConfig:
-        return AdamWConfig(
+    def get_optimizer_preset(self) -> FusedAdamWConfig:
+        return FusedAdamWConfig(
             lr=self.optimizer_lr,
             betas=self.optimizer_betas,
             eps=self.optimizer_eps,

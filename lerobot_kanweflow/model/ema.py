@@ -18,11 +18,12 @@ def update_ema_(target: nn.Module, online: nn.Module, decay: float) -> None:
     online_params = dict(online.named_parameters())
     if target_params.keys() != online_params.keys():
         raise ValueError("target: parameter names differ from the online module's")
-    for name, param in online_params.items():
-        target_params[name].lerp_(param.detach(), 1.0 - decay)
     target_buffers = dict(target.named_buffers())
     online_buffers = dict(online.named_buffers())
     if target_buffers.keys() != online_buffers.keys():
         raise ValueError("target: buffer names differ from the online module's")
-    for name, buffer in online_buffers.items():
-        target_buffers[name].copy_(buffer)
+    # One multi-tensor call instead of ~300 small ones (the same lerp, applied per tensor).
+    names = list(online_params)
+    torch._foreach_lerp_([target_params[n] for n in names], [online_params[n].detach() for n in names], 1.0 - decay)
+    if online_buffers:
+        torch._foreach_copy_([target_buffers[n] for n in online_buffers], list(online_buffers.values()))
