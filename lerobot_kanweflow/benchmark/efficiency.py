@@ -20,10 +20,9 @@ import time
 
 import torch
 from lerobot.configs.types import FeatureType, PolicyFeature
-from torch.utils.flop_counter import FlopCounterMode
 
 from .arms import Arm, arm_overrides
-from .speed import measure_latency
+from .speed import count_flops, measure_latency
 
 METAWORLD_FEATURES = {
     "observation.state": PolicyFeature(type=FeatureType.STATE, shape=(9,)),
@@ -72,20 +71,6 @@ def chunk_fn(policy, device: str):
         return out
 
     return act
-
-
-def count_flops(fn, by_module: bool = False):
-    """FLOPs of one call of `fn`; with `by_module`, also {top-level module class: FLOPs}."""
-    with FlopCounterMode(display=False) as counter:
-        fn()
-    if not by_module:
-        return counter.get_total_flops()
-    modules = {
-        name: sum(ops.values())
-        for name, ops in counter.get_flop_counts().items()
-        if "." not in name and name != "Global"
-    }
-    return counter.get_total_flops(), modules
 
 
 def backbone_flops(flops_by_module: dict[str, int]) -> int:

@@ -5,8 +5,11 @@ Prints, for a Meta-World input (1024-point xyz cloud, 9-d state, 4-d action, hor
 - one-step chunk latency at batch 1 (encoders + one network evaluation, warm, median and spread);
 - the memory-bandwidth floor: a float32 matrix-vector product over as many bytes as the weights,
   measured in the same run, since a batch-1 forward pass has to read every weight once;
-- a full training step (encoders, CFM + ACR loss with the EMA target's forward, backward, AdamW,
-  EMA update) at batch 128 and 32: seconds per step and samples per second.
+- a full training step (encoders, CFM + ACR loss with the EMA target's forward, backward, the
+  policy's fused AdamW, EMA update) at batch 128 and 32: seconds per step and samples per second;
+- what bounds those figures: the number of tensor ops of a batch-1 forward pass times the measured
+  cost of one tiny op (per-op overhead), and the FLOPs of a training step over the measured float32
+  matrix-product rate of this CPU;
 and the project's targets next to the numbers. The functions are importable for other benchmarks.
 """
 
@@ -22,7 +25,10 @@ from dataclasses import dataclass
 
 import torch
 from torch import Tensor, nn
+from torch.utils._python_dispatch import TorchDispatchMode
+from torch.utils.flop_counter import FlopCounterMode
 
+from lerobot_kanweflow.configuration_kanweflow import KANWeFlowConfig
 from lerobot_kanweflow.model.conditional_unet1d import ConditionalUnet1D
 from lerobot_kanweflow.model.ema import update_ema_
 from lerobot_kanweflow.model.flow_matching import ConsistencyFlowMatching
@@ -134,7 +140,7 @@ def training_step(encoder: nn.Module, network: nn.Module, objective: Consistency
     """A closure running one full optimisation step (loss with the EMA target, backward, AdamW, EMA)."""
     online = nn.ModuleDict({"encoder": encoder, "network": network}).train()
     target = copy.deepcopy(online).requires_grad_(False).eval()
-    optimizer = torch.optim.AdamW(online.parameters(), lr=1e-4, betas=(0.95, 0.999), weight_decay=1e-6)
+    optimizer = KANWeFlowConfig().get_optimizer_preset().build(online.parameters())
     observations, actions = random_batch(batch_size)
 
     def step() -> float:
@@ -154,6 +160,55 @@ def training_step(encoder: nn.Module, network: nn.Module, objective: Consistency
         return loss.item()
 
     return step
+
+
+class _OpCounter(TorchDispatchMode):
+    """Counts the ATen ops dispatched inside the `with` block (views and in-place ops included)."""
+
+    def __init__(self):
+        super().__init__()
+        self.count = 0
+
+    def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+        self.count += 1
+        return func(*args, **(kwargs or {}))
+
+
+def count_ops(fn: Callable[[], object]) -> int:
+    """ATen ops of one call of `fn`."""
+    with _OpCounter() as counter:
+        fn()
+    return counter.count
+
+
+def tiny_op_cost(repeats: int = 2000) -> Timing:
+    """Latency of one elementwise op on 1024 floats: the per-op overhead of eager PyTorch here."""
+    x = torch.randn(1024)
+    return measure_latency(lambda: x + x, repeats, warmup=100)
+
+
+def matmul_gflops(size: int = 1024, repeats: int = 20) -> float:
+    """float32 rate of a large square matrix product, in GFLOP/s: what the compute-bound parts can reach."""
+    a, b = torch.randn(size, size), torch.randn(size, size)
+    timing = measure_latency(lambda: a @ b, repeats)
+    return 2 * size**3 / (timing.min_ms / 1e3) / 1e9
+
+
+def count_flops(fn: Callable[[], object], by_module: bool = False):
+    """FLOPs (2 per multiply-add, `torch.utils.flop_counter`) of one call of `fn`.
+
+    With `by_module`, also {top-level module class: FLOPs}.
+    """
+    with FlopCounterMode(display=False) as counter:
+        fn()
+    if not by_module:
+        return counter.get_total_flops()
+    modules = {
+        name: sum(ops.values())
+        for name, ops in counter.get_flop_counts().items()
+        if "." not in name and name != "Global"
+    }
+    return counter.get_total_flops(), modules
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -188,12 +243,28 @@ def main(argv: list[str] | None = None) -> None:
     print(f"DP3 UNet one-step latency, batch 1:     {unet_latency}")
     del unet
 
-    throughput = {}
+    throughput, step_flops = {}, {}
     for batch_size in (128, 32):
         step = training_step(metaworld_encoder(), build_network("rwkv_kan", global_cond_dim), objective, batch_size)
         timing = measure_latency(step, args.train_steps, warmup=2)
         throughput[batch_size] = batch_size / (timing.median_ms / 1e3)
+        step_flops[batch_size] = count_flops(step)
         print(f"training step, batch {batch_size:3d}: {timing}  -> {throughput[batch_size]:.1f} samples/s")
+
+    # What bounds the figures above on this machine.
+    ops = count_ops(one_step_inference(encoder, ours, objective))
+    op_cost = tiny_op_cost()
+    gflops = matmul_gflops()
+    print("bounds:")
+    print(
+        f"  batch-1 chunk: {ops} tensor ops x {op_cost.median_ms * 1e3:.1f} us per tiny op = "
+        f"{ops * op_cost.median_ms:.1f} ms of per-op overhead, plus the {floor.median_ms:.1f} ms weight read"
+    )
+    for batch_size, flops in step_flops.items():
+        print(
+            f"  training step, batch {batch_size:3d}: {flops / 1e9:.1f} GFLOP / {gflops:.0f} GFLOP/s (1024^3 float32 "
+            f"matmul) = {flops / gflops / 1e6:.0f} ms if every op ran at matmul speed"
+        )
 
     if min(latency.core_share, floor.core_share) < 0.7:
         print(
