@@ -140,7 +140,7 @@ def training_step(encoder: nn.Module, network: nn.Module, objective: Consistency
     """A closure running one full optimisation step (loss with the EMA target, backward, AdamW, EMA)."""
     online = nn.ModuleDict({"encoder": encoder, "network": network}).train()
     target = copy.deepcopy(online).requires_grad_(False).eval()
-    optimizer = KANWeFlowConfig().get_optimizer_preset().build(online.parameters())
+    optimizer = KANWeFlowConfig().get_optimizer_preset().build(online.parameters())  # the policy's fused AdamW
     observations, actions = random_batch(batch_size)
 
     def step() -> float:

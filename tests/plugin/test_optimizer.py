@@ -35,3 +35,8 @@ def test_fused_steps_match_the_per_tensor_loop():
             opt.step()
     for a, b in zip(fused, loop, strict=True):
         torch.testing.assert_close(a, b, rtol=1e-6, atol=1e-7)
+
+
+def test_the_loop_is_one_policy_flag_away():
+    preset = KANWeFlowConfig(**TINY_POLICY_KWARGS, optimizer_fused=False).get_optimizer_preset()
+    assert not preset.build([torch.nn.Parameter(torch.zeros(3))]).defaults["fused"]
