@@ -404,6 +404,7 @@ def gap_notes(scale: dict, success: dict) -> list[str]:
         ),
         f"- Seeds: {list(scale['seeds'])} (paper: 0, 42, 100). With one seed the ± is 0 by construction.",
         f"- Widths: {scale['width_overrides'] or 'paper widths'}.",
+        f"- Clouds: {scale.get('num_points') or 'the env default'} points per frame (paper: 1024 for Meta-World, 512 for Adroit).",
         (
             "- Demos come from Meta-World's scripted experts and our depth-camera clouds, not the paper's data;"
             " LeRobot's difficulty groups differ from the paper's tiers (28/11/6/5 vs 21/4/4/5 tasks)."
@@ -430,6 +431,12 @@ def gap_notes(scale: dict, success: dict) -> list[str]:
             "below the paper's."
         )
     return notes + [""]
+
+
+def _run_time_line(ledger: dict) -> str:
+    """Total wall time of the completed runs (recording, training, evaluation), from the ledger."""
+    seconds = sum(entry.get("wall_s", 0.0) for entry in ledger.values())
+    return f"Completed runs: {len(ledger)}, {seconds / 60:.1f} min of wall time in all."
 
 
 def command_lines(ledger: dict) -> list[str]:
