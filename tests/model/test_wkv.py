@@ -3,6 +3,7 @@
 import pytest
 import torch
 
+from lerobot_kanweflow.model import wkv
 from lerobot_kanweflow.model.wkv import bidirectional_wkv
 
 
@@ -98,3 +99,18 @@ def test_single_step_is_twice_the_value():
 def test_bad_shapes_name_the_field(field, shapes):
     with pytest.raises(ValueError, match=field):
         bidirectional_wkv(*(torch.zeros(s) for s in shapes))
+
+
+def test_constants_cached_under_inference_mode_serve_training():
+    # lerobot-eval runs under inference_mode; the per-horizon constants it caches must not be
+    # inference tensors, or a later training step in the same process could not backpropagate.
+    wkv._SCAN_CONSTANTS.clear()  # so that inference mode below builds them
+    k, v, w, u = random_inputs(1.0, horizon=7, dtype=torch.float32, seed=3)
+    with torch.inference_mode():
+        inference = bidirectional_wkv(k, v, w, u)
+    k.requires_grad_(True)
+    out = bidirectional_wkv(k, v, w, u)
+    out.sum().backward()
+    torch.testing.assert_close(out.detach(), inference)
+    torch.testing.assert_close(out.detach(), bidirectional_wkv_loop(k.detach().double(), v.double(), w.double(), u.double()).float())
+    assert k.grad is not None and torch.isfinite(k.grad).all()
