@@ -108,9 +108,10 @@ def test_constants_cached_under_inference_mode_serve_training():
     k, v, w, u = random_inputs(1.0, horizon=7, dtype=torch.float32, seed=3)
     with torch.inference_mode():
         inference = bidirectional_wkv(k, v, w, u)
-    k.requires_grad_(True)
+    for tensor in (k, w, u):  # decay and bonus are parameters in TimeMixing
+        tensor.requires_grad_(True)
     out = bidirectional_wkv(k, v, w, u)
     out.sum().backward()
     torch.testing.assert_close(out.detach(), inference)
-    torch.testing.assert_close(out.detach(), bidirectional_wkv_loop(k.detach().double(), v.double(), w.double(), u.double()).float())
-    assert k.grad is not None and torch.isfinite(k.grad).all()
+    torch.testing.assert_close(out.detach(), bidirectional_wkv_loop(*(t.detach().double() for t in (k, v, w, u))).float())
+    assert all(t.grad is not None and torch.isfinite(t.grad).all() for t in (k, w, u))
