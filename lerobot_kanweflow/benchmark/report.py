@@ -491,6 +491,7 @@ def write_report(
         + (f", GPU {hw['gpu']}" if "gpu" in hw else ", no GPU")
         + f"; torch {hw['torch']}, lerobot {hw['lerobot']}.",
         f"Tasks: {', '.join(scale['tasks'])}; arms: {', '.join(scale['arms'])}; seeds: {list(scale['seeds'])}.",
+        _run_time_line(ledger),
         (
             "Rows marked 'ours' were measured by this run; rows marked 'paper' are quoted from the paper "
             f"({paper.PAPER}) for comparison only."

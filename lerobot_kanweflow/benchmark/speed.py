@@ -266,7 +266,8 @@ def main(argv: list[str] | None = None) -> None:
             f"matmul) = {flops / gflops / 1e6:.0f} ms if every op ran at matmul speed"
         )
 
-    if min(latency.core_share, floor.core_share) < 0.7:
+    # The floor's matrix-vector product runs on one thread, so only the latency's share says anything.
+    if latency.core_share < 0.7:
         print(
             "note: core share < 0.7, other processes used the cores; wall-clock figures are inflated. "
             "With OpenMP's default busy-waiting a contended 2-thread run can be 4-5x slower than one thread; "

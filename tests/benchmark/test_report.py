@@ -124,6 +124,7 @@ def test_report_files_label_ours_and_paper(tmp_path):
         if line.startswith("| ours: KAN-We-Flow |") and "metaworld/easy" not in line:
             assert "92.0" not in line
     assert "| ours: KAN-We-Flow | 60.0 ± 0.0 |" in md
+    assert "Completed runs: 1, 0.2 min of wall time in all." in md  # the ledger's 12 s
     assert "| paper: FlowPolicy | 85.0 ± 3.3 | 53.0 ± 6.0 |" in md
     # Table III's stick-pull column: ours SR1 15 and 5 -> 10 +- 5, beside the paper's 90.2.
     assert "| ours: KAN-We-Flow | 10.0 ± 5.0 |" in md
