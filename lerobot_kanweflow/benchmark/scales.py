@@ -69,8 +69,8 @@ class Scale:
     width_overrides: dict = field(default_factory=dict)
     # Widths of the efficiency tables (None: the paper's widths, i.e. the config defaults).
     efficiency_widths: dict | None = None
-    # Data loader workers. LeRobot decodes every cloud frame from Python lists, which bounds a step
-    # on a CPU; even on 2 cores two workers hide most of it behind the network's step.
+    # Data loader workers (lerobot-train's default 0 here). LeRobot decodes every cloud frame from
+    # Python lists, which bounds a CPU step; the cpu scale uses 2, which hid most of it on 2 cores.
     num_workers: int = 0
     latency_calls: int = 50
     latency_warmup: int = 5

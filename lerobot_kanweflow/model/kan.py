@@ -110,10 +110,10 @@ class KANLinear(nn.Module):
         self.groups = groups
         self.spline_order = spline_order
         # The knots, kept in the state dict as a record of the spline's domain; the forward pass
-        # uses the equivalent (first knot, spacing) of the uniform grid.
+        # uses the equivalent (first knot, spacing) of the uniform grid, as plain floats.
         self.register_buffer("grid", uniform_extended_grid(grid_size, spline_order, grid_range))
-        self.grid_low = float(self.grid[0])
         self.grid_step = (float(grid_range[1]) - float(grid_range[0])) / grid_size
+        self.grid_low = float(grid_range[0]) - spline_order * self.grid_step
         self.num_bases = num_bases = grid_size + spline_order
         self.base_activation = base_activation()
         self.base_weight = nn.Parameter(torch.empty(groups, out_features, in_features))

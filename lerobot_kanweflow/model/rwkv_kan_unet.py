@@ -60,7 +60,6 @@ class _TemporalResample(nn.Module):
         return self.linear(x.reshape(batch, horizon // 2, -1))
 
 
-
 class RWKVKANUNet(nn.Module):
     """Velocity field v(a_t, t | condition) over an action chunk.
 

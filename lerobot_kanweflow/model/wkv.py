@@ -37,6 +37,10 @@ def _check_inputs(k: Tensor, v: Tensor, decay: Tensor, bonus: Tensor) -> None:
         raise ValueError(f"bonus must have shape ({channels},), got {tuple(bonus.shape)}")
 
 
+# (horizon, device, dtype) -> the constants below; a handful of tiny tensors per process.
+_SCAN_CONSTANTS: dict[tuple[int, torch.device, torch.dtype], tuple[Tensor, Tensor, Tensor]] = {}
+
+
 def _scan_constants(horizon: int, device: torch.device, dtype: torch.dtype) -> tuple[Tensor, Tensor, Tensor]:
     """Per-horizon constants of the closed form, built once per (horizon, device, dtype).
 
@@ -56,9 +60,6 @@ def _scan_constants(horizon: int, device: torch.device, dtype: torch.dtype) -> t
             scan_bias = torch.zeros(visible.shape, dtype=dtype, device=device).masked_fill(~visible, float("-inf"))
         _SCAN_CONSTANTS[key] = (distance, is_self, scan_bias)
     return _SCAN_CONSTANTS[key]
-
-
-_SCAN_CONSTANTS: dict[tuple[int, torch.device, torch.dtype], tuple[Tensor, Tensor, Tensor]] = {}
 
 
 def bidirectional_wkv(k: Tensor, v: Tensor, decay: Tensor, bonus: Tensor) -> Tensor:
