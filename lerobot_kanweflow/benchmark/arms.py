@@ -19,7 +19,8 @@ the same overrides build the policy for the efficiency tables (`efficiency.py`) 
   FlowPolicy's time rule (`kanweflow_fp_rule`, `no_acr_fp_rule`; the paper-rule pair is `kanweflow`,
   `no_acr`), FlowPolicy's whole objective on the RWKV-KAN network (`no_acr_fp_objective`: separates
   the backbone from the objective in the FlowPolicy comparison, and the EMA target from the online
-  one), and the literal loss reduction (`literal_reduction`).
+  one), KAN-We-Flow with the online target (`kanweflow_online_target`: whether that target would be
+  a better default with ACR on), and the literal loss reduction (`literal_reduction`).
 """
 
 import json
@@ -56,7 +57,13 @@ _FLOWPOLICY_OBJECTIVE = {**_FLOWPOLICY_RULE, "consistency_target": "online", **_
 
 # Arms that differ from `kanweflow` only in how they are trained: the same network acts, so an
 # efficiency table would repeat its row.
-TRAINING_ONLY_ARMS = ("kanweflow_fp_rule", "no_acr_fp_rule", "no_acr_fp_objective", "literal_reduction")
+TRAINING_ONLY_ARMS = (
+    "kanweflow_fp_rule",
+    "no_acr_fp_rule",
+    "no_acr_fp_objective",
+    "kanweflow_online_target",
+    "literal_reduction",
+)
 
 ARMS = {
     arm.name: arm
@@ -151,6 +158,12 @@ ARMS = {
             "RWKV-KAN net, FlowPolicy's objective (t rule, online target, no ACR)",
             "kanweflow",
             dict(_FLOWPOLICY_OBJECTIVE),
+        ),
+        Arm(
+            "kanweflow_online_target",
+            "KAN-We-Flow, online network as consistency target",
+            "kanweflow",
+            {"consistency_target": "online"},
         ),
         Arm(
             "literal_reduction",

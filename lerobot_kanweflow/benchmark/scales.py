@@ -61,7 +61,15 @@ DEMO_WIDTHS = {
 }
 # The arms of the paper's tables (the objective study's extra arms train the same networks).
 PAPER_ARMS = tuple(name for name in ARMS if name not in TRAINING_ONLY_ARMS)
-OBJECTIVE_ARMS = ("kanweflow", "no_acr", "kanweflow_fp_rule", "no_acr_fp_rule", "no_acr_fp_objective", "flowpolicy")
+OBJECTIVE_ARMS = (
+    "kanweflow",
+    "no_acr",
+    "kanweflow_fp_rule",
+    "no_acr_fp_rule",
+    "no_acr_fp_objective",
+    "flowpolicy",
+    "kanweflow_online_target",
+)
 
 
 @dataclass(frozen=True)

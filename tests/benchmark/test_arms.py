@@ -108,7 +108,8 @@ def test_objective_scale_trains_every_arm_with_the_demos_budget():
     assert scale.tasks == ("button-press-v3", "sweep-into-v3") and scale.seeds == (0,)
     assert (scale.num_demos, scale.batch_size, scale.steps, scale.save_every) == (10, 32, 1000, 500)
     assert (scale.eval_episodes, scale.episode_length, scale.num_points, scale.num_workers) == (20, 200, 512, 2)
-    # Both rules, with and without ACR, and FlowPolicy's whole objective on both networks.
+    # Both rules, with and without ACR, FlowPolicy's whole objective on both networks, and the
+    # online target with ACR.
     objectives = {
         (o.get("time_sampling", "paper"), o.get("consistency_target", "ema"), o.get("acr_weight", 1.0) > 0,
          o.get("backbone", "rwkv_kan"))
@@ -118,6 +119,7 @@ def test_objective_scale_trains_every_arm_with_the_demos_budget():
         ("paper", "ema", True, "rwkv_kan"), ("paper", "ema", False, "rwkv_kan"),
         ("flowpolicy", "ema", True, "rwkv_kan"), ("flowpolicy", "ema", False, "rwkv_kan"),
         ("flowpolicy", "online", False, "rwkv_kan"), ("flowpolicy", "online", False, "unet"),
+        ("paper", "online", True, "rwkv_kan"),
     }
     # examples/demo.py's small model.
     spec = importlib.util.spec_from_file_location("demo", Path(__file__).parents[2] / "examples" / "demo.py")
