@@ -34,7 +34,7 @@ check-docs: setup
 	$(PY) -m pytest -q -m slow tests/docs
 
 benchmark: setup
-	$(VENV)/bin/kanweflow-benchmark --scale=cpu --output_dir=outputs/benchmark
+	$(PY) -m benchmarks --scale=cpu --output_dir=outputs/benchmark
 
 clean:
 	rm -rf $(VENV) outputs

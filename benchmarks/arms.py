@@ -15,7 +15,7 @@ the same overrides build the policy for the efficiency tables (`efficiency.py`) 
   the shortest LeRobot's 3-stage UNet accepts (a multiple of 2**3).
 - Table IV rows (component ablation; every row but the full model has ACR off, as in the paper) and
   Table V rows (RWKV replaced with a CNN / MHSA block, GroupKAN with plain KAN / MLP), plus `no_acr`.
-- The objective study (issue 14, `docs/objective.md`): KAN-We-Flow with and without ACR under
+- The objective study (`docs/objective.md`): KAN-We-Flow with and without ACR under
   FlowPolicy's time rule (`kanweflow_fp_rule`, `no_acr_fp_rule`; the paper-rule pair is `kanweflow`,
   `no_acr`), FlowPolicy's whole objective on the RWKV-KAN network (`no_acr_fp_objective`: separates
   the backbone from the objective in the FlowPolicy comparison, and the EMA target from the online
@@ -97,7 +97,7 @@ ARMS = {
             {
                 "use_time_mixing": False,
                 "use_channel_mixing": False,
-                "calibration": "none",
+                "channel_calibration": "none",
                 **_NO_ACR,
             },
         ),
@@ -105,13 +105,13 @@ ARMS = {
             "tm",
             "T4 + time mixing",
             "kanweflow",
-            {"use_channel_mixing": False, "calibration": "none", **_NO_ACR},
+            {"use_channel_mixing": False, "channel_calibration": "none", **_NO_ACR},
         ),
         Arm(
             "tm_cm",
             "T4 + time & channel mixing",
             "kanweflow",
-            {"calibration": "none", **_NO_ACR},
+            {"channel_calibration": "none", **_NO_ACR},
         ),
         Arm(
             "tm_gkan",
@@ -135,10 +135,10 @@ ARMS = {
             {"mixer": "attention"},
         ),
         Arm(
-            "kan_calibration", "T5 GroupKAN -> KAN", "kanweflow", {"calibration": "kan"}
+            "kan_calibration", "T5 GroupKAN -> KAN", "kanweflow", {"channel_calibration": "kan"}
         ),
         Arm(
-            "mlp_calibration", "T5 GroupKAN -> MLP", "kanweflow", {"calibration": "mlp"}
+            "mlp_calibration", "T5 GroupKAN -> MLP", "kanweflow", {"channel_calibration": "mlp"}
         ),
         # The objective study.
         Arm(

@@ -1,9 +1,11 @@
-"""`kanweflow-benchmark`: reproduce the paper's tables at a chosen scale with LeRobot's own tools.
+"""`python -m benchmarks`: reproduce the paper's tables at a chosen scale with LeRobot's own tools.
 
-    kanweflow-benchmark --scale=smoke --output_dir=outputs/benchmark_smoke      # minutes
-    nohup kanweflow-benchmark --scale=cpu --output_dir=outputs/benchmark_cpu &  # ~2 h on 2 cores
-    nohup kanweflow-benchmark --scale=objective --output_dir=outputs/benchmark_objective &  # docs/objective.md
-    kanweflow-benchmark --scale=paper --output_dir=outputs/benchmark_paper --device=cuda
+Run from the repository root:
+
+    python -m benchmarks --scale=smoke --output_dir=outputs/benchmark_smoke      # a plumbing check
+    nohup python -m benchmarks --scale=cpu --output_dir=outputs/benchmark_cpu &  # hours on a CPU
+    nohup python -m benchmarks --scale=objective --output_dir=outputs/benchmark_objective &  # docs/objective.md
+    python -m benchmarks --scale=paper --output_dir=outputs/benchmark_paper --device=cuda
 
 1. Efficiency (Tables II, III): every arm built in this process, parameters, FLOPs, memory and
    batch-1 latency per chunk (CPU, and CUDA when present). Cached in `efficiency.json`.
@@ -27,7 +29,7 @@ from .scales import SCALES, get_scale
 
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
     parser = argparse.ArgumentParser(
-        prog="kanweflow-benchmark",
+        prog="python -m benchmarks",
         description=__doc__,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
@@ -135,7 +137,7 @@ def main(argv: list[str] | None = None) -> None:
             f"use another --output_dir for --scale={scale.name} (runs of two scales must not mix)"
         )
     scale_file.write_text(json.dumps(scale_dict, indent=1, default=str))
-    command = ["kanweflow-benchmark", *(argv if argv is not None else sys.argv[1:])]
+    command = ["python", "-m", "benchmarks", *(argv if argv is not None else sys.argv[1:])]
     ledger = Ledger(out / "ledger.json")
     state = {"efficiency": {}, "status": "running"}
 

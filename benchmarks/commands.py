@@ -29,7 +29,7 @@ def record_command(
     if num_points is not None:
         command.append(f"--env.num_points={num_points}")
     if images:
-        # PNG frames: torchcodec cannot load here and pyav video decoding is slower.
+        # PNG frames: no video decoder in the training loop (torchcodec may not load; pyav decodes slower).
         command += ["--env.include_pixels=true", "--dataset.video=false"]
     return tuple(command)
 

@@ -1,4 +1,4 @@
-"""Per-control-tick latency of the three deployment paths: `python -m lerobot_kanweflow.benchmark.deploy_latency`.
+"""Per-control-tick latency of the three deployment paths: `python -m benchmarks.deploy_latency`.
 
 On the sim robot (`kanweflow_sim_metaworld`, RGB camera + state) with a KAN-We-Flow policy (the
 paper's widths, random weights, state + one RGB camera; or `--policy_path`), through LeRobot's own
@@ -28,15 +28,18 @@ import os
 import pickle  # nosec: the client side of LeRobot's protocol, talking to our own server
 import platform
 import statistics
-import subprocess
 import tempfile
 import time
 from pathlib import Path
 
 import torch
 
+from .report import source_revision
+
 # LeRobot's async-inference modules create ./logs when imported; keep it out of the caller's directory.
 LOG_DIR = Path(tempfile.gettempdir()) / "kanweflow_deploy_latency_logs"
+# Actions per chunk the async client asks the server for (the docs' `--actions_per_chunk=3`).
+ASYNC_ACTIONS_PER_CHUNK = 3
 
 
 def quantiles(samples_ms: list[float]) -> tuple[float, float]:
@@ -56,13 +59,10 @@ def machine() -> str:
 
 
 def commit() -> str:
-    root = Path(__file__).resolve().parents[2]
-    try:
-        sha = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=root, capture_output=True, text=True, check=True)
-        dirty = subprocess.run(["git", "status", "--porcelain"], cwd=root, capture_output=True, text=True, check=True)
-    except (OSError, subprocess.CalledProcessError):
+    revision = source_revision()
+    if revision["commit"] is None:
         return "unknown (not a git checkout)"
-    return sha.stdout.strip() + (" (uncommitted changes)" if dirty.stdout.strip() else "")
+    return revision["commit"][:7] + (" (uncommitted changes)" if revision["dirty"] else "")
 
 
 def make_checkpoint(robot, directory: Path, size: str) -> Path:
@@ -209,9 +209,11 @@ def time_async(robot, checkpoint: Path, ticks: int) -> dict[str, list[float]]:
     times = {"chunk": []}
     try:
         stub.Ready(services_pb2.Empty())
-        specs = RemotePolicyConfig("kanweflow", str(checkpoint), map_robot_keys_to_lerobot_features(robot), 3, "cpu")
+        specs = RemotePolicyConfig(
+            "kanweflow", str(checkpoint), map_robot_keys_to_lerobot_features(robot), ASYNC_ACTIONS_PER_CHUNK, "cpu"
+        )
         stub.SendPolicyInstructions(services_pb2.PolicySetup(data=pickle.dumps(specs)))
-        for step in range(max(ticks // 3, 3)):
+        for step in range(max(ticks // ASYNC_ACTIONS_PER_CHUNK, 3)):
             obs = robot.get_observation()
             start = time.perf_counter()
             message = TimedObservation(timestamp=time.time(), timestep=step, observation=obs, must_go=True)
@@ -230,6 +232,24 @@ def row(name: str, samples: list[float]) -> str:
         return f"  {name:<48} -"
     median, p90 = quantiles(samples)
     return f"  {name:<48} median {median:9.3f} ms   p90 {p90:9.3f} ms   ({len(samples)} samples)"
+
+
+def report_lines(sync: dict, rtc: dict, remote: dict, fps: float) -> list[str]:
+    """The table of the three paths from their samples (ms; rtc["starved"]: 1.0 per tick with no action)."""
+    return [
+        row("robot observation (simulator render, not policy)", sync["observation"]),
+        "sync   (lerobot-rollout --inference.type=sync)",
+        row("per control tick: get_action", sync["tick"]),
+        row("ticks that ran the network", sync["chunk"]),
+        f"rtc    (lerobot-rollout --inference.type=rtc, {fps:g} fps)",
+        row("per control tick: get_action (queue pop)", rtc["tick"]),
+        row("one chunk in the RTC thread", rtc["chunk"]),
+        f"  {'ticks with no action queued':<48} {sum(rtc['starved']):.0f} of {len(rtc['starved'])}",
+        "async  (kanweflow-policy-server + LeRobot robot_client, loopback)",
+        row("chunk round trip: observation -> actions", remote["chunk"]),
+        f"  per control tick the client pops a queued action; a chunk of {ASYNC_ACTIONS_PER_CHUNK} lasts "
+        f"{ASYNC_ACTIONS_PER_CHUNK / fps * 1e3:.0f} ms at {fps:g} fps",
+    ]
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -268,18 +288,7 @@ def main(argv: list[str] | None = None) -> None:
     print(f"commit: {commit()}")
     print(f"1-min load average: {load_before:.2f} before, {load_after:.2f} after (other processes share the cores)")
     print(f"policy: {args.policy_path or f'generated, {args.size} widths'}; robot frames {args.image_size}x{args.image_size}")
-    print(row("robot observation (simulator render, not policy)", sync["observation"]))
-    print("sync   (lerobot-rollout --inference.type=sync)")
-    print(row("per control tick: get_action", sync["tick"]))
-    print(row("ticks that ran the network", sync["chunk"]))
-    print(f"rtc    (lerobot-rollout --inference.type=rtc, {args.fps:g} fps)")
-    print(row("per control tick: get_action (queue pop)", rtc["tick"]))
-    print(row("one chunk in the RTC thread", rtc["chunk"]))
-    starved = sum(rtc["starved"])
-    print(f"  ticks with no action queued                      {starved:.0f} of {len(rtc['starved'])}")
-    print("async  (kanweflow-policy-server + LeRobot robot_client, loopback)")
-    print(row("chunk round trip: observation -> actions", remote["chunk"]))
-    print(f"  per control tick the client pops a queued action; a chunk of 3 lasts {3 / args.fps * 1e3:.0f} ms at {args.fps:g} fps")
+    print("\n".join(report_lines(sync, rtc, remote, args.fps)))
     if math.isfinite(load_after) and load_after > (os.cpu_count() or 1):
         print("note: the load average exceeds the CPU count; these figures are inflated by other processes")
 

@@ -1,7 +1,7 @@
-"""Per-frame cost of depth -> point cloud: `python -m lerobot_kanweflow.benchmark.depth_speed`.
+"""Per-frame cost of depth -> point cloud: `python -m benchmarks.depth_speed`.
 
-Times `depth_pointcloud.depth_to_pointcloud` (what the preprocessor's `DepthToPointCloudStep` runs:
-unit conversion, back-projection, validity and crop masks, packing, sampling) for each sampling
+Times `lerobot_kanweflow.depth.pointcloud.depth_to_pointcloud` (what the preprocessor's
+`DepthToPointCloudStep` runs: unit conversion, back-projection, validity and crop masks, packing, sampling) for each sampling
 option, on a synthetic tabletop seen from above by one camera: 128x128 (the Meta-World camera) and
 480x640 (a RealSense at its default resolution), with the crop box keeping about half of the pixels
 and 2% of pixels invalid (holes). Prints milliseconds per frame at batch 1 (a live frame) and at the
@@ -17,12 +17,13 @@ import os
 
 import torch
 
-from lerobot_kanweflow.benchmark.cli import check_device
-from lerobot_kanweflow.benchmark.report import hardware
-from lerobot_kanweflow.benchmark.speed import measure_latency
-from lerobot_kanweflow.depth_calibration import parse_calibration
-from lerobot_kanweflow.depth_pointcloud import depth_to_pointcloud
-from lerobot_kanweflow.depth_sampling import SAMPLING_METHODS
+from lerobot_kanweflow.depth.calibration import parse_calibration
+from lerobot_kanweflow.depth.pointcloud import depth_to_pointcloud
+from lerobot_kanweflow.depth.sampling import SAMPLING_METHODS
+
+from .cli import check_device
+from .report import hardware
+from .speed import measure_latency
 
 DEPTH_KEY = "observation.images.top_depth"
 # Focal lengths: Meta-World's 45-degree camera at 128 px; a RealSense D435 colour stream at 640x480.
@@ -71,7 +72,7 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--sampling", nargs="+", default=list(SAMPLING_METHODS), choices=SAMPLING_METHODS)
     parser.add_argument("--sizes", nargs="+", default=["128x128", "480x640"], help="HxW depth map sizes")
     parser.add_argument("--repeats", type=int, default=3, help="timed calls per figure (after one warm-up)")
-    parser.add_argument("--threads", type=int, default=2, help="torch CPU threads (the project machine has 2 cores)")
+    parser.add_argument("--threads", type=int, default=2, help="torch CPU threads")
     args = parser.parse_args(argv)
     check_device(args.device)
     torch.set_num_threads(args.threads)

@@ -58,8 +58,8 @@ def hardware() -> dict:
 def source_revision(directory: Path | None = None) -> dict:
     """The git commit of the code that produced the report and whether its checkout had uncommitted changes.
 
-    directory: inside the checkout to read; default the one holding this package (an editable install or a
-    clone). A package installed from an archive has no git metadata: {"commit": None, "dirty": None}.
+    directory: inside the checkout to read; default the one holding these benchmarks. Outside a git
+    checkout (e.g. an exported copy of the repository): {"commit": None, "dirty": None}.
     `changes` lists `git status --porcelain` lines (ignored files, such as outputs/, are not among them).
     """
     cwd = Path(directory) if directory is not None else Path(__file__).resolve().parent

@@ -2,26 +2,22 @@
 
 - `smoke`: minutes; one easy task, one seed, two arms with tiny widths, a handful of steps and episodes.
   It proves the chain record -> lerobot-train -> lerobot-eval per checkpoint -> report works.
-- `cpu`: under two hours on an otherwise idle 2-core CPU: one task per Meta-World tier (the hard and
-  very hard ones from Table III), the two point-cloud arms at reduced widths (both backbones scaled down
-  alike), 512-point clouds, 600 steps at batch 32 (about 15 epochs of 10 demos, 0.5% of the paper's
-  3000), 3 checkpoints of 10 episodes of at most 200 steps. The budget was set by measurement: LeRobot's
-  per-frame decoding of the clouds, not the network, bounds a training step here (two loader workers
-  overlap it with the step); an earlier 1000-step, 1024-point, 4-checkpoint plan was stopped far
-  past its two hours.
-  The efficiency tables still cover every arm at the paper's widths.
+- `cpu`: a CPU-sized run: one task per Meta-World tier (the hard and very hard ones from Table III),
+  the two point-cloud arms at reduced widths (both backbones scaled down alike), 512-point clouds, 600
+  steps at batch 32 (about 15 epochs of 10 demos, 0.5% of the paper's 3000), 3 checkpoints of 10
+  episodes of at most 200 steps. On a CPU, LeRobot's per-frame decoding of the clouds, not the network,
+  bounds a training step, so two loader workers overlap it with the step. The efficiency tables still
+  cover every arm at the paper's widths.
 - `paper`: the paper's protocol for a GPU: every Meta-World task of the four tiers, seeds 0/42/100,
   every arm of the paper's tables at the paper's widths, 10 demos, batch 128, 3000 epochs, a
   checkpoint every 200 epochs evaluated on 20 episodes (DP3's schedule).
-- `objective`: the objective study of `docs/objective.md` (issue 14): KAN-We-Flow with and without
-  ACR under the paper's and FlowPolicy's time rules, FlowPolicy's whole objective on both networks,
-  at `examples/demo.py`'s budget and widths (10 demos, 512-point clouds, 1000 steps at batch 32, two
+- `objective`: the objective study of `docs/objective.md`: KAN-We-Flow with and without ACR under the
+  paper's and FlowPolicy's time rules, FlowPolicy's whole objective on both networks, at
+  `examples/demo.py`'s budget and widths (10 demos, 512-point clouds, 1000 steps at batch 32, two
   loader workers), checkpoints at 500 and 1000 steps, 20 episodes of at most 200 steps each, on an
-  easy and a medium Meta-World task. sweep-into-v3 is the medium task, chosen by measurement
-  (docs/objective.md): its scripted expert solves 19 of 20 reset seeds within 61 steps, its goal is
-  fixed and only the puck moves, and the default model reached 7/20 and 4/20 at the two checkpoints
-  in a pilot, away from both ends of the scale (coffee-push-v3: 1/20 and 1/20; hammer-v3, the cpu
-  scale's medium task: 0-10%).
+  easy and a medium Meta-World task. The medium task, sweep-into-v3, has a scripted expert that solves
+  almost every reset seed, a fixed goal with only the puck moving, and success rates away from both
+  ends of the scale at this budget (docs/objective.md).
 
 Step budgets given in epochs are converted with the recorded dataset's frame count (`steps_for`).
 """
@@ -94,8 +90,8 @@ class Scale:
     width_overrides: dict = field(default_factory=dict)
     # Widths of the efficiency tables (None: the paper's widths, i.e. the config defaults).
     efficiency_widths: dict | None = None
-    # Data loader workers (lerobot-train's default 0 here). LeRobot decodes every cloud frame from
-    # Python lists, which bounds a CPU step; the cpu scale uses 2, which hid most of it on 2 cores.
+    # Data loader workers (default: lerobot-train's 0). LeRobot decodes every cloud frame from Python
+    # lists, which bounds a CPU step; workers overlap that decoding with the step.
     num_workers: int = 0
     latency_calls: int = 50
     latency_warmup: int = 5

@@ -1,8 +1,8 @@
 """Speed of the KAN-We-Flow policy, every figure from one run (docs/speed.md):
 
-    python -m lerobot_kanweflow.benchmark.speed                  # this CPU, paper-size model
-    python -m lerobot_kanweflow.benchmark.speed --device=cuda    # a GPU, in a few minutes
-    python -m lerobot_kanweflow.benchmark.speed --quick          # tiny sizes: checks the plumbing
+    python -m benchmarks.speed                  # this CPU, paper-size model
+    python -m benchmarks.speed --device=cuda    # a GPU
+    python -m benchmarks.speed --quick          # tiny sizes: checks the plumbing
 
 Input: Meta-World's (1024-point xyz cloud, 9-d state, 4-d action, horizon 4, 2 observation steps).
 
@@ -33,7 +33,6 @@ import os
 import platform
 import resource
 import statistics
-import subprocess
 import tempfile
 import time
 from collections.abc import Callable
@@ -45,7 +44,8 @@ from torch import Tensor, nn
 from torch.utils._python_dispatch import TorchDispatchMode
 from torch.utils.flop_counter import FlopCounterMode
 
-from lerobot_kanweflow.benchmark.arms import ARMS, arm_overrides
+from .arms import ARMS, arm_overrides
+from .report import source_revision
 
 NUM_POINTS = 1024
 SECTIONS = ("act", "unet", "train", "diffusion", "data", "bounds")
@@ -68,7 +68,7 @@ class Timing:
 
     `cpu_median_ms` counts every thread of this process. On an idle machine it is about
     `threads * median_ms`; much less means other processes took the cores and the wall-clock
-    figures are inflated (on a shared 2-core machine, compare `cpu_median_ms` between runs).
+    figures are inflated (on shared cores, compare `cpu_median_ms` between runs).
     """
 
     median_ms: float
@@ -438,7 +438,7 @@ def train_figures(arm_name: str, batch_sizes: tuple[int, ...], device: str, args
 # --- 3. Data.
 def data_figures(device: str, args) -> dict:
     """Loader samples/s per process (map-style and streaming) and a short lerobot-train run."""
-    from lerobot_kanweflow.benchmark import data_path
+    from . import data_path
 
     config = build_policy("kanweflow", "cpu", quick=True).config  # only its delta indices matter here
     episodes, length = (2, 20) if args.quick else (10, 100)
@@ -490,14 +490,9 @@ def machine_description(device: str) -> dict:
         pass
     if device.startswith("cuda"):
         info["gpu"] = torch.cuda.get_device_name(device)
-    try:
-        root = Path(__file__).resolve().parents[2]
-        commit = subprocess.run(["git", "-C", str(root), "rev-parse", "HEAD"], capture_output=True, text=True)
-        dirty = subprocess.run(["git", "-C", str(root), "status", "--porcelain"], capture_output=True, text=True)
-        if commit.returncode == 0:
-            info["git_commit"] = commit.stdout.strip() + (" (dirty)" if dirty.stdout.strip() else "")
-    except OSError:
-        pass
+    revision = source_revision()
+    if revision["commit"] is not None:
+        info["git_commit"] = revision["commit"] + (" (dirty)" if revision["dirty"] else "")
     return info
 
 

@@ -4,14 +4,14 @@ import json
 
 import pytest
 
-from lerobot_kanweflow.benchmark.arms import (
+from benchmarks.arms import (
     ARMS,
     arm_overrides,
     policy_flags,
     resolve_arms,
 )
-from lerobot_kanweflow.benchmark.efficiency import ACTION_FEATURE, METAWORLD_FEATURES
-from lerobot_kanweflow.benchmark.scales import CPU_WIDTHS, get_scale
+from benchmarks.efficiency import ACTION_FEATURE, METAWORLD_FEATURES
+from benchmarks.scales import CPU_WIDTHS, get_scale
 
 SHAPES = {key: tuple(ft.shape) for key, ft in METAWORLD_FEATURES.items()}
 
@@ -102,7 +102,7 @@ def test_objective_scale_trains_every_arm_with_the_demos_budget():
     import importlib.util
     from pathlib import Path
 
-    from lerobot_kanweflow.benchmark.scales import DEMO_WIDTHS
+    from benchmarks.scales import DEMO_WIDTHS
 
     scale = get_scale("objective")
     assert scale.tasks == ("button-press-v3", "sweep-into-v3") and scale.seeds == (0,)

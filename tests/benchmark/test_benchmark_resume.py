@@ -10,14 +10,14 @@ from pathlib import Path
 
 import pytest
 
-from lerobot_kanweflow.benchmark.arms import resolve_arms
-from lerobot_kanweflow.benchmark.ledger import Ledger, RunFailed
-from lerobot_kanweflow.benchmark.pipeline import (
+from benchmarks.arms import resolve_arms
+from benchmarks.ledger import Ledger, RunFailed
+from benchmarks.pipeline import (
     SuccessBenchmark,
     checkpoint_steps,
     parse_task,
 )
-from lerobot_kanweflow.benchmark.scales import get_scale
+from benchmarks.scales import get_scale
 
 SUCCESS_BY_STEP = {10: 20.0, 20: 60.0, 25: 40.0}
 

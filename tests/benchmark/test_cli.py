@@ -8,7 +8,9 @@ from pathlib import Path
 
 import pytest
 
-from lerobot_kanweflow.benchmark.cli import main
+from benchmarks.cli import main
+
+REPO = Path(__file__).resolve().parents[2]
 
 
 @pytest.mark.parametrize(
@@ -48,13 +50,9 @@ def test_smoke_scale_end_to_end(tmp_path):
         "MUJOCO_GL": "egl",
         "WANDB_MODE": "disabled",
     }
-    command = [
-        str(Path(sys.executable).parent / "kanweflow-benchmark"),
-        "--scale=smoke",
-        f"--output_dir={out}",
-    ]
+    command = [sys.executable, "-m", "benchmarks", "--scale=smoke", f"--output_dir={out}"]
     proc = subprocess.run(
-        command, check=False, capture_output=True, text=True, env=env, timeout=3600
+        command, check=False, capture_output=True, text=True, env=env, cwd=REPO, timeout=3600
     )
     assert proc.returncode == 0, proc.stderr[-5000:]
     report = json.loads((out / "report.json").read_text())
@@ -73,14 +71,14 @@ def test_smoke_scale_end_to_end(tmp_path):
     ).stat().st_size > 0
     # A second invocation finds every run done and only rewrites the report.
     again = subprocess.run(
-        command, check=False, capture_output=True, text=True, env=env, timeout=600
+        command, check=False, capture_output=True, text=True, env=env, cwd=REPO, timeout=600
     )
     assert again.returncode == 0, again.stderr[-3000:]
     assert json.loads((out / "ledger.json").read_text()) == report["runs"]
 
 
 def test_efficiency_only_run_and_its_cache(tmp_path, monkeypatch):
-    from lerobot_kanweflow.benchmark import efficiency
+    from benchmarks import efficiency
 
     calls = []
 

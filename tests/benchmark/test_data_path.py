@@ -6,8 +6,8 @@ import pytest
 import torch
 from conftest import TINY_POLICY_KWARGS, make_tiny_pointcloud_dataset
 
+from benchmarks import data_path
 from lerobot_kanweflow import KANWeFlowConfig
-from lerobot_kanweflow.benchmark import data_path
 
 
 BOOKKEEPING = ("timestamp", "frame_index", "episode_index", "index", "task_index")

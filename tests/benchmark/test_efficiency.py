@@ -6,8 +6,8 @@ import pytest
 import torch
 from torch import nn
 
-from lerobot_kanweflow.benchmark.arms import ARMS
-from lerobot_kanweflow.benchmark.efficiency import (
+from benchmarks.arms import ARMS
+from benchmarks.efficiency import (
     MIN_CALLS,
     build_policy,
     chunk_fn,
@@ -15,7 +15,7 @@ from lerobot_kanweflow.benchmark.efficiency import (
     efficiency_table,
     timed_latency,
 )
-from lerobot_kanweflow.benchmark.scales import TINY_WIDTHS
+from benchmarks.scales import TINY_WIDTHS
 
 
 def test_flops_of_a_linear_layer_by_hand():

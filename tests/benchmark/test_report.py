@@ -2,12 +2,12 @@
 
 import json
 
-from lerobot_kanweflow.benchmark.report import success_summary, write_report
-from lerobot_kanweflow.benchmark.scales import get_scale
+from benchmarks.report import success_summary, write_report
+from benchmarks.scales import get_scale
 
 
 def _run(rates, episodes=10):
-    from lerobot_kanweflow.benchmark.metrics import sr_metrics
+    from benchmarks.metrics import sr_metrics
 
     return {
         "train_dir": "t",
@@ -111,7 +111,7 @@ def test_report_files_label_ours_and_paper(tmp_path):
     paths = write_report(
         tmp_path,
         asdict(scale),
-        ["kanweflow-benchmark", "--scale=cpu"],
+        ["python", "-m", "benchmarks", "--scale=cpu"],
         SUCCESS,
         EFFICIENCY,
         ledger,
@@ -159,7 +159,7 @@ def test_report_files_label_ours_and_paper(tmp_path):
 def test_the_report_records_the_commit_and_dirty_state_of_the_code(tmp_path):
     import subprocess
 
-    from lerobot_kanweflow.benchmark.report import source_revision
+    from benchmarks.report import source_revision
 
     def git(*args):
         return subprocess.run(["git", *args], cwd=repo, check=True, capture_output=True, text=True).stdout.strip()
@@ -182,7 +182,7 @@ def test_the_report_records_the_commit_and_dirty_state_of_the_code(tmp_path):
     from dataclasses import asdict
 
     (tmp_path / "report").mkdir()
-    paths = write_report(tmp_path / "report", asdict(get_scale("smoke")), ["kanweflow-benchmark"], {}, {}, {}, "complete")
+    paths = write_report(tmp_path / "report", asdict(get_scale("smoke")), ["python", "-m", "benchmarks"], {}, {}, {}, "complete")
     ours = source_revision()
     report = json.loads(paths["json"].read_text())
     assert report["source"] == ours and len(ours["commit"]) == 40

@@ -106,14 +106,14 @@ OVERRIDES: dict[str, dict[str, str]] = {
     # The speed commands' own small sizes (tiny widths, few calls), and torch.compile with its eager backend
     # (inductor compiles for minutes; tests/deploy/test_compile.py compiles the act path). The paper-size
     # export is run by the README's `kanweflow-export`.
-    "python -m lerobot_kanweflow.benchmark.speed": {"--quick": "", "--repeats": "2", "--train-steps": "1",
-                                                   "--unet-repeats": "1", "--e2e-steps": "2",
-                                                   "--compile-backend": "eager"},
-    "python -m lerobot_kanweflow.benchmark.deploy_latency": {"--ticks": "6"},
-    "python -m lerobot_kanweflow.benchmark.depth_speed": {"--repeats": "1", "--batches": "1"},
+    "python -m benchmarks.speed": {"--quick": "", "--repeats": "2", "--train-steps": "1",
+                                   "--unet-repeats": "1", "--e2e-steps": "2",
+                                   "--compile-backend": "eager"},
+    "python -m benchmarks.deploy_latency": {"--ticks": "6"},
+    "python -m benchmarks.depth_speed": {"--repeats": "1", "--batches": "1"},
     # Beyond smoke, the benchmark's success stage runs for hours: these run its scale selection and the
     # efficiency stage (paper widths) for one arm; the success stage is the smoke test's.
-    "kanweflow-benchmark": {"--skip_success": "", "--efficiency_arms": "kanweflow", "--device": "cpu"},
+    "python -m benchmarks": {"--skip_success": "", "--efficiency_arms": "kanweflow", "--device": "cpu"},
 }
 
 # `make demo` runs `$(PY) examples/demo.py` (checked by test_make_demo_runs_the_demo_script): the same script
@@ -171,11 +171,11 @@ COMMANDS: dict[str, Run | Covered] = {
     "--policy.inference_backend=onnxruntime --robot.type=kanweflow_sim_metaworld --robot.task=reach-v3 --fps=10 "
     "--duration=30 --inference.type=rtc --inference.queue_threshold=1": Run(),
     # docs/benchmarks.md
-    'kanweflow-benchmark --scale=smoke --output_dir=outputs/benchmark_smoke': Covered(
+    'python -m benchmarks --scale=smoke --output_dir=outputs/benchmark_smoke': Covered(
         "tests/benchmark/test_cli.py::test_smoke_scale_end_to_end",
         "the same command, into a tmp dir"),
-    'nohup kanweflow-benchmark --scale=cpu --output_dir=outputs/benchmark_cpu &': Run(),
-    'kanweflow-benchmark --scale=paper --output_dir=outputs/benchmark_paper --device=cuda': Run(),
+    'nohup python -m benchmarks --scale=cpu --output_dir=outputs/benchmark_cpu &': Run(),
+    'python -m benchmarks --scale=paper --output_dir=outputs/benchmark_paper --device=cuda': Run(),
     # docs/deploy.md
     'pip install -e ".[sim,async]"': Covered(
         ".ci/run",
@@ -254,7 +254,7 @@ COMMANDS: dict[str, Run | Covered] = {
         "tests/deploy/test_policy_server.py::test_lerobot_robot_client_drives_the_sim_robot",
         "needs a Koch arm, a RealSense and a GPU; the test drives the sim robot with LeRobot's RobotClient "
         "through our server"),
-    'python -m lerobot_kanweflow.benchmark.deploy_latency --ticks=60': Run(),
+    'python -m benchmarks.deploy_latency --ticks=60': Run(),
     # docs/depth.md
     'kanweflow-record --env.type=metaworld_pointcloud --env.task=reach-v3 --env.include_depth=true '
     '--env.include_pointcloud=false --dataset.repo_id=local/reach_rgbd --dataset.root=data/reach_rgbd '
@@ -277,7 +277,7 @@ COMMANDS: dict[str, Run | Covered] = {
     'kanweflow-set-calibration --policy.path=outputs/train/kanweflow_depth/checkpoints/last/pretrained_model '
     '--calibration=calibration.json --output=outputs/train/kanweflow_depth_recalibrated': Run(
         creates=("outputs/train/kanweflow_depth_recalibrated/config.json",)),
-    'python -m lerobot_kanweflow.benchmark.depth_speed --device=cpu': Run(),
+    'python -m benchmarks.depth_speed --device=cpu': Run(),
     'python -m lerobot_kanweflow.depth_conversion --repo_id=local/reach_rgbd --root=data/reach_rgbd '
     '--calibration=calibration.json --output_repo_id=local/reach_clouds --output_root=data/reach_clouds '
     '--depth_num_points=1024 --depth_sampling=fps': Run(),
@@ -314,9 +314,9 @@ COMMANDS: dict[str, Run | Covered] = {
     '--new_repo_id=local/button_press_clouds --new_root=data/button_press_clouds '
     '--operation.type=remove_feature --operation.feature_names=\'["observation.images.corner2_depth"]\'': Run(),
     # docs/objective.md
-    'nohup kanweflow-benchmark --scale=objective --output_dir=outputs/benchmark_objective &': Run(),
-    'nohup kanweflow-benchmark --scale=objective --seeds=0,42,100 --output_dir=outputs/benchmark_objective &': Run(),
-    'kanweflow-benchmark --scale=objective --arms=kanweflow,literal_reduction '
+    'nohup python -m benchmarks --scale=objective --output_dir=outputs/benchmark_objective &': Run(),
+    'nohup python -m benchmarks --scale=objective --seeds=0,42,100 --output_dir=outputs/benchmark_objective &': Run(),
+    'python -m benchmarks --scale=objective --arms=kanweflow,literal_reduction '
     '--output_dir=outputs/benchmark_objective_reduction': Run(),
     # docs/recording.md
     'kanweflow-record --env.type=metaworld_pointcloud --env.task=reach-v3 --dataset.repo_id=local/reach_pc '
@@ -340,8 +340,8 @@ COMMANDS: dict[str, Run | Covered] = {
     '--dataset.root=outputs/datasets/reach_depth --dataset.num_episodes=12 --resume=true': Run(
         overrides={"--dataset.num_episodes": "2"}),
     # docs/speed.md
-    'python -m lerobot_kanweflow.benchmark.speed --json outputs/speed/cpu.json': Run(),
-    'python -m lerobot_kanweflow.benchmark.speed --sections=act --no-compile --onnx-profile': Run(),
+    'python -m benchmarks.speed --json outputs/speed/cpu.json': Run(),
+    'python -m benchmarks.speed --sections=act --no-compile --onnx-profile': Run(),
     "pip install -e '.[export]'": Covered(
         ".ci/run",
         "`make setup` installs every extra; the extras' names are checked by "
@@ -363,10 +363,10 @@ COMMANDS: dict[str, Run | Covered] = {
     '--dataset.root=outputs/demo/dataset --dataset.streaming=true --num_workers=1 --batch_size=32 --steps=20 '
     '--log_freq=10 --save_checkpoint=false --env_eval_freq=0 --policy.push_to_hub=false --wandb.enable=false '
     '--output_dir=outputs/streaming_check': Run(overrides={"--num_workers": "1", "--log_freq": "1"}, expect=r"step:2 "),
-    'python -m lerobot_kanweflow.benchmark.speed --device=cuda --json outputs/speed/cuda.json': Covered(
-        "tests/model/test_speed.py::test_quick_run_reports_every_figure_and_the_backends_agree",
+    'python -m benchmarks.speed --device=cuda --json outputs/speed/cuda.json': Covered(
+        "tests/benchmark/test_speed.py::test_quick_run_reports_every_figure_and_the_backends_agree",
         "needs a GPU; the test runs every section of the same command at --quick sizes on the CPU"),
-    'python -m lerobot_kanweflow.benchmark.speed --quick --compile-backend=eager --json '
+    'python -m benchmarks.speed --quick --compile-backend=eager --json '
     'outputs/speed/quick.json': Run(),
 }
 
