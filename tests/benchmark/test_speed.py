@@ -1,21 +1,84 @@
-"""benchmark.speed: the statistics helper, and the whole command's plumbing at --quick sizes (no timing thresholds)."""
+"""benchmarks.speed: its timing, op-count and loader-rate helpers on functions of known cost, and the
+whole command at --quick sizes (the backends agree, the rates follow from the timings)."""
 
 import json
+import time
 
+import numpy as np
 import pytest
 import torch
 
-from lerobot_kanweflow.benchmark import speed
-from lerobot_kanweflow.benchmark.speed import measure_latency
+from benchmarks import data_path, speed
+from benchmarks.speed import count_ops, measure_latency
+
+# What a sleep may overrun by on a busy machine; far below the gaps between the statistics checked.
+SLACK_MS = 5.0
 
 
-def test_measure_latency_calls_and_statistics():
-    calls = []
-    timing = measure_latency(lambda: calls.append(sum(range(2000))), repeats=12, warmup=3)
-    assert len(calls) == 15 and timing.repeats == 12
-    assert 0 <= timing.min_ms <= timing.p10_ms <= timing.median_ms <= timing.p90_ms
-    assert timing.cpu_median_ms >= 0 and timing.core_share >= 0
-    assert "core share" in str(timing)
+def sleeper(durations_ms: list[float]):
+    """A function that sleeps the next of `durations_ms` on each call."""
+    queue = list(durations_ms)
+    return lambda: time.sleep(queue.pop(0) / 1e3)
+
+
+def test_latency_statistics_of_calls_that_sleep_known_times():
+    warmup = [30.0, 30.0]
+    timed = [100.0, 5.0, 1.0, 9.0, 3.0, 7.0, 2.0, 8.0, 4.0, 6.0]
+    timing = measure_latency(sleeper(warmup + timed), repeats=len(timed), warmup=len(warmup))
+    assert timing.repeats == len(timed)
+    # A sleep lasts at least its duration: each statistic lies in [reference, reference + slack], the
+    # reference being numpy's on the durations (its default percentile is the inclusive quantile).
+    expected = {
+        "min_ms": min(timed),
+        "p10_ms": np.percentile(timed, 10),
+        "median_ms": np.median(timed),  # 5.5; the mean (14.5) or a timed warm-up call would be far off
+        "p90_ms": np.percentile(timed, 90),
+    }
+    for name, reference in expected.items():
+        assert reference <= getattr(timing, name) <= reference + SLACK_MS, (name, timing)
+    # Sleeping costs no CPU time: the CPU column is process time, not wall time.
+    assert timing.cpu_median_ms < 0.5 * timing.median_ms, timing
+
+
+def test_op_count_of_known_expressions():
+    x = torch.randn(4)
+    assert count_ops(lambda: (x + x) * 2) == 2
+    assert count_ops(lambda: x.view(2, 2).add_(1)) == 2  # views and in-place ops are dispatched ops too
+    assert count_ops(lambda: torch.mv(torch.ones(3, 4), x)) == 2
+
+
+class TimedLoader:
+    """Batches of `batch_size` indices; the first takes `first_ms` to produce (a shuffle buffer filling),
+    every later one `each_ms`. `dataset` is what `loader_throughput` inspects, as on a DataLoader."""
+
+    def __init__(self, dataset, batch_size: int, first_ms: float, each_ms: float):
+        self.dataset, self.batch_size, self.first_ms, self.each_ms = dataset, batch_size, first_ms, each_ms
+
+    def __iter__(self):
+        for number in range(100):
+            time.sleep((self.first_ms if number == 0 else self.each_ms) / 1e3)
+            yield {"index": torch.arange(self.batch_size)}
+
+
+class Streaming(torch.utils.data.IterableDataset):
+    def __iter__(self):
+        return iter(())
+
+
+def test_loader_rate_of_a_loader_with_known_batch_times():
+    batch, batches, first_ms, each_ms = 8, 5, 100.0, 10.0
+
+    def rate_bounds(elapsed_ms: float) -> tuple[float, float]:
+        return batch * batches / ((elapsed_ms + batches * SLACK_MS) / 1e3), batch * batches / (elapsed_ms / 1e3)
+
+    # Map-style: the slow first batch is the untimed warm-up; five batches of 10 ms are timed.
+    rate = data_path.loader_throughput(TimedLoader([], batch, first_ms, each_ms), batches, warmup_batches=1)
+    low, high = rate_bounds(batches * each_ms)
+    assert low <= rate <= high, rate
+    # Streaming: a training run waits for the buffer to fill, so the first batch is timed too.
+    rate = data_path.loader_throughput(TimedLoader(Streaming(), batch, first_ms, each_ms), batches, warmup_batches=1)
+    low, high = rate_bounds(first_ms + (batches - 1) * each_ms)
+    assert low <= rate <= high, rate
 
 
 def test_quick_run_reports_every_figure_and_the_backends_agree(tmp_path):
@@ -42,9 +105,11 @@ def test_quick_run_reports_every_figure_and_the_backends_agree(tmp_path):
     floor = figures["act"]["weight_read_floor"]["median_ms"]
     fastest = figures["act"]["fastest"]
     assert fastest["ratio_to_floor"] == pytest.approx(backends[fastest["backend"]]["median_ms"] / floor)
-    assert figures["train"]["8"]["samples_per_s"] > 0 and figures["diffusion_train"]["8"]["samples_per_s"] > 0
-    assert figures["data"]["loader_map_style_samples_per_s"] > 0
-    assert figures["data"]["loader_streaming_samples_per_s"] > 0
+    # The training rates are the batch over the median update step the same figures report.
+    for key in ("train", "diffusion_train"):
+        row = figures[key]["8"]
+        assert row["samples_per_s"] == pytest.approx(8 / (row["median_ms"] / 1e3)), key
+        assert row["p10_ms"] <= row["median_ms"] <= row["p90_ms"], key
 
 
 def test_cuda_request_without_a_gpu_says_so():
