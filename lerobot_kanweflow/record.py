@@ -50,7 +50,7 @@ from lerobot.utils.constants import DEFAULT_FEATURES
 from lerobot.utils.utils import init_logging
 from tqdm import tqdm
 
-from lerobot_kanweflow.depth_calibration import save_calibration_file
+from lerobot_kanweflow.depth.calibration import save_calibration_file
 from lerobot_kanweflow.envs.configs import PointCloudEnvConfig
 from lerobot_kanweflow.envs.dataset_frames import Frame, dataset_features, observation_frame
 from lerobot_kanweflow.envs.minari_conversion import iter_minari_episodes

@@ -81,7 +81,7 @@ class AdroitPointCloudEnv(PointCloudEnv):
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": ADROIT_FPS}
     env_type = "adroit_pointcloud"
-    required_modules = ("mujoco", "gymnasium_robotics", "fpsample")
+    required_modules = ("mujoco", "gymnasium_robotics")
 
     def __init__(
         self,

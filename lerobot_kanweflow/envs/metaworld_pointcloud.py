@@ -101,7 +101,7 @@ class MetaworldPointCloudEnv(PointCloudEnv):
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": METAWORLD_FPS}
     env_type = "metaworld_pointcloud"
-    required_modules = ("mujoco", "metaworld", "fpsample")
+    required_modules = ("mujoco", "metaworld")
 
     def __init__(
         self,

@@ -13,6 +13,8 @@ under `observation.<key>`: the depth map is therefore a top-level key, and the e
 (`depth_observation.DepthCameraFrameStep`) turns the float32 (B, H, W, 1) it gets back into the
 uint16 (B, 1, H, W) millimetre tensor `lerobot-rollout` hands a policy from a real depth camera.
 The image and the depth map are pixel-aligned (both flipped when the env shows its images flipped).
+The cloud is the one the policy's depth step builds from that depth map and the env's calibration
+(`depth_camera.frame_cloud`), whether the env emits the depth map or not.
 """
 
 from __future__ import annotations
@@ -27,7 +29,6 @@ from gymnasium import spaces
 from lerobot.utils.constants import OBS_IMAGE, OBS_IMAGES, OBS_STATE, OBS_STR
 
 from lerobot_kanweflow.configuration_kanweflow import OBS_POINTCLOUD
-from lerobot_kanweflow.envs.depth_calibration import camera_calibration
 from lerobot_kanweflow.envs.depth_camera import CloudSpec, DepthCamera
 from lerobot_kanweflow.envs.depth_observation import UINT16_MAX, to_millimetres
 
@@ -190,16 +191,13 @@ class PointCloudEnv(gym.Env):
     def _ensure_env(self) -> None:
         if self._env is None:
             self._env = self._make_simulator()
-            self._camera = DepthCamera(self._env.model, self.cloud_spec)
+            self._camera = DepthCamera(self._env.model, self.cloud_spec, flipped=self.image_flipped)
 
     @property
     def camera(self) -> DepthCamera:
         """The env's camera (built with the simulator on first use; closed by `close()`)."""
         self._ensure_env()
         return self._camera
-
-    def _as_shown(self, image: np.ndarray) -> np.ndarray:
-        return np.ascontiguousarray(image[::-1, ::-1]) if self.image_flipped else image
 
     def observation(self) -> dict[str, Any]:
         """The observation of the simulator's current state (also used after restoring a state)."""
@@ -213,30 +211,20 @@ class PointCloudEnv(gym.Env):
         if self.include_pointcloud:
             obs["pointcloud"] = self._camera.point_cloud(data, rgb, depth)
         if self.include_pixels:
-            image = self._as_shown(rgb)
-            obs["pixels"] = {self.cloud_spec.camera: image} if self.include_depth else image
+            obs["pixels"] = {self.cloud_spec.camera: rgb} if self.include_depth else rgb
         if self.include_depth:
-            obs[depth_env_key(self.cloud_spec.camera)] = to_millimetres(self._as_shown(depth))
+            obs[depth_env_key(self.cloud_spec.camera)] = to_millimetres(depth)
         return obs
 
     def depth_calibration(self) -> dict:
-        """The camera's calibration in the policy's JSON format (`lerobot_kanweflow.depth_calibration`), for
+        """The camera's calibration in the policy's JSON format (`lerobot_kanweflow.depth.calibration`), for
         the depth maps this env emits (flipped like its images), under the keys it emits them; call after `reset()`."""
         if self._env is None:
             raise RuntimeError("depth_calibration() reads the simulator's camera pose: call reset() first")
         keys = {item.env_key: item.policy_key for item in self.observation_items}
         camera = self.cloud_spec.camera
-        cam_pos, cam_mat = self._camera.pose(self._env.data)
-        return camera_calibration(
-            camera=camera,
-            height=self.cloud_spec.height,
-            width=self.cloud_spec.width,
-            fovy=self._camera.fovy,
-            cam_pos=cam_pos,
-            cam_mat=cam_mat,
-            crop_min=self.cloud_spec.box_min,
-            crop_max=self.cloud_spec.box_max,
-            flipped=self.image_flipped,
+        return self._camera.calibration(
+            self._env.data,
             depth_key=keys.get(depth_env_key(camera)),
             rgb_key=keys.get(f"pixels/{camera}", keys.get("pixels")),
         )
@@ -244,7 +232,7 @@ class PointCloudEnv(gym.Env):
     def render(self) -> np.ndarray:
         """(H, W, 3) uint8 image of the cloud camera, as the env shows it (used by lerobot-eval's videos)."""
         self._ensure_env()
-        return self._as_shown(self._camera.render_rgb(self._env.data))
+        return self._camera.render_rgb(self._env.data)
 
     def close(self) -> None:
         if self._camera is not None:

@@ -52,7 +52,7 @@ class MetaworldSimRobot(Robot):
     name = SIM_ROBOT_TYPE
 
     def __init__(self, config: MetaworldSimRobotConfig):
-        missing = [m for m in ("mujoco", "metaworld", "fpsample") if importlib.util.find_spec(m) is None]
+        missing = [m for m in ("mujoco", "metaworld") if importlib.util.find_spec(m) is None]
         if missing:
             raise ImportError(
                 f"The {SIM_ROBOT_TYPE} robot needs {missing}: pip install 'lerobot_policy_kanweflow[sim]'."
@@ -66,8 +66,6 @@ class MetaworldSimRobot(Robot):
         self._actions_sent = 0
         self._succeeded = False
         self._gripper = -1.0  # last gripper command, kept by end-effector position targets
-        # Frames flipped on both axes, as the env shows them (Meta-World's `corner2` is mounted upside down).
-        self._flipped = False
 
     # --- Features.
     @cached_property
@@ -114,12 +112,12 @@ class MetaworldSimRobot(Robot):
             use_rgb=cfg.pointcloud_rgb,
         )
         self._env = env
-        self._flipped = env.image_flipped
         self._reset_scene()
-        # The env's own camera (its renderer, crop box and sampling): the robot's clouds are the env's.
+        # The env's own camera (its renderer, crop box, sampling and upright flip of corner2): the robot's
+        # frames and clouds are the env's.
         self._camera = env.camera
         if cfg.depth_calibration_path:
-            from lerobot_kanweflow.depth_calibration import save_calibration_file
+            from lerobot_kanweflow.depth.calibration import save_calibration_file
 
             path = save_calibration_file(self.depth_calibration(), cfg.depth_calibration_path)
             logger.info("Wrote the %s depth calibration to %s", cfg.camera, path)
@@ -145,9 +143,9 @@ class MetaworldSimRobot(Robot):
         rgb = self._camera.render_rgb(sawyer.data) if cfg.use_rgb or cfg.pointcloud_rgb else None
         depth = self._camera.render_depth(sawyer.data) if cfg.use_depth or cfg.pointcloud else None
         if cfg.use_rgb:
-            observation[cfg.camera] = self._upright(rgb)
+            observation[cfg.camera] = rgb
         if cfg.use_depth:
-            observation[f"{cfg.camera}_depth"] = self._upright(to_millimetres(depth))
+            observation[f"{cfg.camera}_depth"] = to_millimetres(depth)
         if cfg.pointcloud:
             observation[POINTCLOUD_KEY] = self._camera.point_cloud(sawyer.data, rgb, depth)
         return observation
@@ -193,32 +191,16 @@ class MetaworldSimRobot(Robot):
     def depth_calibration(self) -> dict:
         """The camera's calibration in the `kanweflow-depth-calibration/1` format (docs/depth.md).
 
-        The one the `metaworld_pointcloud` env writes for its depth maps (`envs/depth_calibration.py:
+        The one the `metaworld_pointcloud` env writes for its depth maps (`envs/mujoco_camera_calibration.py:
         camera_calibration`): MuJoCo's pinhole intrinsics, the camera's world pose in OpenCV axes with
         the upright flip of corner2, the env's crop box and the box's farthest depth as `max_depth_m`.
         """
-        from lerobot_kanweflow.envs.depth_calibration import camera_calibration
-
-        cfg, spec = self.config, self._camera.spec
-        cam_pos, cam_mat = self._camera.pose(self._env.sawyer_env.data)
-        return camera_calibration(
-            camera=cfg.camera,
-            height=spec.height,
-            width=spec.width,
-            fovy=self._camera.fovy,
-            cam_pos=cam_pos,
-            cam_mat=cam_mat,
-            crop_min=spec.box_min,
-            crop_max=spec.box_max,
-            flipped=self._flipped,
-            rgb_key=f"observation.images.{cfg.camera}" if cfg.use_rgb else None,
-        )
+        cfg = self.config
+        rgb_key = f"observation.images.{cfg.camera}" if cfg.use_rgb else None
+        return self._camera.calibration(self._env.sawyer_env.data, rgb_key=rgb_key)
 
     # --- Internals.
     def _reset_scene(self) -> None:
         self._env.reset(seed=self.config.seed + self._episode)
         self._steps = 0
         self._succeeded = False
-
-    def _upright(self, frame: np.ndarray) -> np.ndarray:
-        return np.ascontiguousarray(frame[::-1, ::-1]) if self._flipped else frame

@@ -1,6 +1,6 @@
-"""Precompute the clouds of an RGB-D dataset once: `python -m lerobot_kanweflow.depth_conversion`.
+"""Precompute the clouds of an RGB-D dataset once: `python -m lerobot_kanweflow.depth.conversion`.
 
-    python -m lerobot_kanweflow.depth_conversion --repo_id=<rgbd dataset> --root=DIR \
+    python -m lerobot_kanweflow.depth.conversion --repo_id=<rgbd dataset> --root=DIR \
         --calibration=calibration.json --output_repo_id=<user>/<name>_clouds --output_root=OUT \
         --depth_num_points=1024 --depth_sampling=fps
 
@@ -33,10 +33,10 @@ from lerobot.configs.video import DEFAULT_DEPTH_MIN
 from lerobot.utils.constants import ACTION, OBS_STATE
 from lerobot.utils.feature_utils import dataset_to_policy_features
 
-from .configuration_kanweflow import OBS_POINTCLOUD, KANWeFlowConfig
-from .depth_calibration import load_calibration_file
-from .depth_sampling import SAMPLING_METHODS
-from .processor_kanweflow import DepthToPointCloudStep, check_depth_units, depth_step_from_config
+from ..configuration_kanweflow import OBS_POINTCLOUD, KANWeFlowConfig
+from .calibration import load_calibration_file
+from .processor import DepthToPointCloudStep, check_depth_units, depth_step_from_config
+from .sampling import SAMPLING_METHODS
 
 CONVERSION_FILE = "meta/depth_conversion.json"
 

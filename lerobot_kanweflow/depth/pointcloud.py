@@ -2,18 +2,22 @@
 
     depth (*lead, 1, H, W) per camera --metres, back-project, camera_to_base--> (F, H*W, 3) base-frame xyz
         [+ rgb from the aligned RGB image] --drop invalid pixels, crop to the box, merge cameras-->
-        valid points (F, M_f, D) --sample (`depth_sampling`)--> (*lead, N, D)
+        valid points (F, M_f, D) --sample (`sampling.py`)--> (*lead, N, D)
 
-The same recipe as the envs' numpy `envs/pointcloud.py` (back-project, crop strictly inside the box,
-farthest point sampling starting at the first point), with OpenCV pinhole intrinsics and a 4x4
-extrinsic from `depth_calibration` instead of a MuJoCo camera, so a real RGB-D camera and a
-simulated one give clouds the same way. Points keep pixel order (row-major, cameras in calibration
-order) up to sampling, so "the first valid point" is well defined.
+The one cloud pipeline of the plugin: the policy's depth step, the simulated envs (and so the
+recorder and the sim robot) and the depth tools all build clouds with `depth_to_pointcloud`. DP3's
+recipe (back-project, crop strictly inside the box, farthest point sampling starting at the first
+point) with OpenCV pinhole intrinsics and a 4x4 extrinsic from a calibration (`calibration.py`), so
+a real RGB-D camera and a simulated one (`envs/mujoco_camera_calibration.py`) give clouds the same
+way. Points keep pixel order (row-major, cameras in calibration order) up to sampling, so "the first
+valid point" is well defined.
 
 Fewer valid points than N (a short cloud): all of them are kept, in pixel order, and the cloud is
 padded by repeating its first point. The point encoder max-pools over points, so the padded cloud
-encodes exactly like its valid points alone, at any N; DP3's zero padding would instead add a
-phantom point at the base origin that the network only ever sees in short clouds.
+encodes exactly like its valid points alone, at any N. DP3 pads with zeros instead
+(`gym_util/mjpc_wrapper.py: point_cloud_sampling`), which adds a point at the base origin that no
+camera saw: after the per-coordinate normalisation it is an ordinary location (on Adroit's table
+top, just outside Meta-World's box), and it changes the encoding of exactly the clouds that have it.
 A frame with no valid point at all comes back as zeros with a count of 0; the caller decides
 (the processor step refuses it in training and can hold the last cloud on a live stream).
 """
@@ -24,10 +28,11 @@ import functools
 from collections.abc import Mapping
 
 import torch
+from lerobot.configs.video import DEFAULT_DEPTH_MIN
 from torch import Tensor
 
-from .depth_calibration import CameraCalibration, DepthCalibration
-from .depth_sampling import pack_valid, sample_points
+from .calibration import CameraCalibration, DepthCalibration
+from .sampling import pack_valid, sample_points
 
 MM_PER_METRE = 1000.0
 # Absolute slack (metres) on the near-depth threshold: far below a millimetre, far above float32 rounding.
@@ -85,7 +90,7 @@ def valid_pixels(depth_m: Tensor, min_valid_depth_m: float, max_depth_m: float |
 
 
 def inside_box(xyz: Tensor, box_min, box_max) -> Tensor:
-    """(..., 3) -> (...) bool, strictly inside the axis-aligned box (as `envs/pointcloud.py: crop_to_box`)."""
+    """(..., 3) -> (...) bool, strictly inside the axis-aligned box."""
     low = torch.as_tensor(box_min, dtype=xyz.dtype, device=xyz.device)
     high = torch.as_tensor(box_max, dtype=xyz.dtype, device=xyz.device)
     return ((xyz > low) & (xyz < high)).all(dim=-1)
@@ -127,7 +132,7 @@ def depth_to_pointcloud(
     sampling: str = "fps",
     rgbs: Mapping[str, Tensor] | None = None,
     voxel_size_m: float = 0.01,
-    min_valid_depth_m: float = 0.01,
+    min_valid_depth_m: float = DEFAULT_DEPTH_MIN,
 ) -> tuple[Tensor, Tensor]:
     """Build one merged cloud per frame from every calibrated depth camera.
 
@@ -136,7 +141,7 @@ def depth_to_pointcloud(
             camera's `depth_unit`); the same leading dims for every camera, e.g. (B,) or (B, n_obs).
         calibration: the cameras (intrinsics, camera_to_base) and the crop box.
         num_points: N.
-        sampling: one of `SAMPLING_METHODS`: "fps", "random", "voxel", "voxel_fps" (see `depth_sampling`).
+        sampling: one of `SAMPLING_METHODS`: "fps", "random", "voxel", "voxel_fps" (see `sampling.py`).
         rgbs: rgb_key -> (*lead, 3, H, W) image aligned with the depth map (float in [0, 1] or
             uint8); given: (N, 6) clouds xyz + rgb, else (N, 3).
         voxel_size_m: voxel edge for "voxel" and "voxel_fps" sampling.

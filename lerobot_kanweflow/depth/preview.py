@@ -1,6 +1,6 @@
-"""Check a depth calibration on one recorded frame before training: `python -m lerobot_kanweflow.depth_preview`.
+"""Check a depth calibration on one recorded frame before training: `python -m lerobot_kanweflow.depth.preview`.
 
-    python -m lerobot_kanweflow.depth_preview --repo_id=<user>/<rgbd dataset> --calibration=calibration.json \
+    python -m lerobot_kanweflow.depth.preview --repo_id=<user>/<rgbd dataset> --calibration=calibration.json \
         --episode=0 --frame=0 --output=cloud.png   # --root=DIR for a local dataset
 
 Builds the cloud of that frame exactly as the policy's preprocessor will (same function, same
@@ -20,9 +20,9 @@ import torch
 
 from lerobot.configs.video import DEFAULT_DEPTH_MIN
 
-from .depth_calibration import load_calibration_file, parse_calibration
-from .depth_pointcloud import back_project, depth_to_metres, depth_to_pointcloud, inside_box, valid_pixels
-from .depth_sampling import SAMPLING_METHODS
+from .calibration import load_calibration_file, parse_calibration
+from .pointcloud import back_project, depth_to_metres, depth_to_pointcloud, inside_box, valid_pixels
+from .sampling import SAMPLING_METHODS
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -42,7 +42,7 @@ def main(argv: list[str] | None = None) -> None:
 
     from lerobot.datasets import LeRobotDataset
 
-    from .envs.view_cloud import save_cloud_png
+    from ..envs.view_cloud import save_cloud_png
 
     calibration = parse_calibration(load_calibration_file(args.calibration), args.calibration)
     dataset = LeRobotDataset(args.repo_id, root=args.root, episodes=[args.episode], depth_output_unit=args.depth_output_unit)

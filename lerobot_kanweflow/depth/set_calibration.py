@@ -20,7 +20,7 @@ them over) with the given calibration (`kanweflow-depth-calibration/1`, docs/dep
   the policy reads. A camera that moved, or intrinsics re-estimated at the same resolution, is the
   change this is for.
 
-Either way the calibration is parsed by the policy's own parser (`depth_calibration.parse_calibration`)
+Either way the calibration is parsed by the policy's own parser (`depth/calibration.py: parse_calibration`)
 and checked against the new input features (`KANWeFlowConfig.validate_features`), and the network
 must read exactly what it read before (same observation features and shapes), else nothing is written.
 The depth step's settings come from the checkpoint's config and may be changed on the way with
@@ -51,9 +51,9 @@ from lerobot.utils.constants import POLICY_PREPROCESSOR_DEFAULT_NAME
 from lerobot.utils.utils import init_logging
 
 from lerobot_kanweflow.configuration_kanweflow import OBS_POINTCLOUD, KANWeFlowConfig
-from lerobot_kanweflow.depth_calibration import CalibrationError, DepthCalibration, load_calibration_file, parse_calibration
+from lerobot_kanweflow.depth.calibration import CalibrationError, DepthCalibration, load_calibration_file, parse_calibration
+from lerobot_kanweflow.depth.processor import DepthToPointCloudStep
 from lerobot_kanweflow.processor_kanweflow import (
-    DepthToPointCloudStep,
     ObservationShapeCheckStep,
     PointCloudNormalizerStep,
     make_kanweflow_pre_post_processors,

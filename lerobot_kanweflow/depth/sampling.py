@@ -53,9 +53,8 @@ def farthest_point_indices(xyz: Tensor, counts: Tensor, num_samples: int, pruned
 
     xyz (F, K, 3) packed points (the first counts[f] columns of frame f are its points);
     returns (F, num_samples) column indices. Each step adds the point farthest (squared Euclidean,
-    float32) from those chosen so far, ties to the lowest column, as `fpsample.fps_sampling(start_idx=0)`
-    (which can break near-ties within float rounding differently). Only meaningful for frames with
-    counts > num_samples.
+    float32) from those chosen so far, ties to the lowest column, as a plain greedy loop over the
+    points in order picks them. Only meaningful for frames with counts > num_samples.
 
     pruned: None picks the form for the batch: pruned on a CPU from `PRUNED_FPS_MIN_POINTS` points,
     else dense (on a GPU the pruned form's per-step `nonzero` would wait for the device every step);
@@ -229,7 +228,7 @@ def sample_points(
     than N) uniform over the remaining points. "voxel_fps": farthest point sampling over the first
     points of the occupied voxels (in column order, from the first), or over all points in a frame
     with fewer occupied voxels than N. Short frames (counts <= N) keep all their points in order,
-    padded with their first point; empty frames are zeros.
+    padded with their first point (why: `pointcloud.py`); empty frames are zeros.
     """
     if method not in SAMPLING_METHODS:
         raise ValueError(f"sampling method must be one of {SAMPLING_METHODS}, got {method!r}.")

@@ -1,35 +1,44 @@
-"""A simulated camera's depth calibration, in the policy's JSON format (`depth_calibration.py`).
+"""The depth calibration of a MuJoCo camera, in the policy's JSON format (`depth/calibration.py`).
 
-The format (one file per camera setup; `lerobot_kanweflow.depth_calibration` defines, validates,
+The format (one file per camera setup; `lerobot_kanweflow.depth.calibration` defines, validates,
 reads and writes it) describes, per camera, OpenCV pinhole intrinsics in pixels (pixel (row v,
 col u) with depth z back-projects to x = (u - cx) z / fx, y = (v - cy) z / fy), the 4x4 rigid
 `camera_to_base` transform from the OpenCV camera frame (+x right, +y down, +z along the optical
 axis) to the world / robot-base frame, the unit of floating-point depth input and the range beyond
 which depth is invalid; plus the axis-aligned workspace crop box shared by all cameras. This module
-only computes those numbers for a MuJoCo camera.
+only computes those numbers for a MuJoCo camera, whose depth images the envs turn into clouds with
+the policy's own pipeline (`depth/pointcloud.py`).
 
-From a MuJoCo camera (`envs/pointcloud.py: back_project` conventions: it looks along its local -z
-with +y up; `cam_mat` is camera-to-world):
-    fx = fy = H / (2 tan(fovy / 2)),  cx = W / 2 - 0.5,  cy = H / 2 - 0.5   (centred principal point)
+MuJoCo's conventions: a camera looks along its local -z axis with +y up and +x to the right;
+`cam_mat` (`data.cam_xmat[cam_id].reshape(3, 3)`) is the camera-to-world rotation; the vertical field
+of view `fovy` spans the image height with the principal point at the image centre; depth is the
+metric distance along the optical axis and row 0 of the image is the top row. Hence
+    fx = fy = H / (2 tan(fovy / 2)),  cx = W / 2 - 0.5,  cy = H / 2 - 0.5   (pixel centres at integers)
     R_opencv = cam_mat @ diag(1, -1, -1)
 and an image flipped on both axes (LeRobot shows Meta-World's upside-down `corner2` camera that way)
 is the same camera turned 180 degrees about its optical axis: R_opencv @ diag(-1, -1, 1), with the
 same cx, cy because the principal point is the image centre.
 
-No simulator needed to compute or read a calibration.
+Numpy only: no simulator is needed to compute or read a calibration.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-from lerobot_kanweflow.depth_calibration import CALIBRATION_FORMAT, parse_calibration
-from lerobot_kanweflow.envs.pointcloud import focal_length_px
+from lerobot_kanweflow.depth.calibration import CALIBRATION_FORMAT, parse_calibration
 
 # Axis change from a MuJoCo camera frame (-z forward, +y up) to OpenCV's (+z forward, +y down).
 MUJOCO_TO_OPENCV = np.diag([1.0, -1.0, -1.0])
 # An image flipped on both axes: the camera rotated by 180 degrees about its optical axis.
 FLIP_BOTH_AXES = np.diag([-1.0, -1.0, 1.0])
+
+
+def focal_length_px(fovy_deg: float, height: int) -> float:
+    """Pinhole focal length in pixels, `f = H / (2 tan(fovy / 2))` (MuJoCo's fovy is vertical; DP3's formula)."""
+    if not 0.0 < fovy_deg < 180.0:
+        raise ValueError(f"fovy must be in (0, 180) degrees, got {fovy_deg}")
+    return height / (2.0 * np.tan(np.deg2rad(fovy_deg) / 2.0))
 
 
 def opencv_camera_to_base(cam_pos, cam_mat, flipped: bool = False) -> np.ndarray:

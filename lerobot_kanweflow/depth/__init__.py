@@ -1,0 +1,15 @@
+"""Depth cameras to point clouds: the one pipeline every cloud of the plugin comes from.
+
+    calibration.py     the `kanweflow-depth-calibration/1` format: per camera its pinhole intrinsics,
+                       camera_to_base extrinsic and depth unit, plus the workspace crop box
+    pointcloud.py      depth maps + calibration -> back-projection, validity, crop, merge of cameras
+                       -> a fixed-size cloud (`depth_to_pointcloud`)
+    sampling.py        N points from each frame's valid points (farthest point, random, voxel), and
+                       the padding of a short cloud
+    processor.py       `DepthToPointCloudStep`, the policy's preprocessor step around `depth_to_pointcloud`
+
+Tools: `preview.py` (one recorded frame's cloud, to check a calibration), `conversion.py` (a dataset's
+clouds precomputed once), `set_calibration.py` (`kanweflow-set-calibration`: attach or replace the
+calibration of a checkpoint). The simulated envs build their clouds with the same `depth_to_pointcloud`
+from the depth frame they emit and their camera's calibration (`envs/mujoco_camera_calibration.py`).
+"""
