@@ -29,7 +29,7 @@ def _counted(owner, name: str, key: str) -> None:
 
 def install() -> None:
     from lerobot_kanweflow.modeling_kanweflow import KANWeFlowModel, KANWeFlowPolicy
-    from lerobot_kanweflow.processor_kanweflow import DepthToPointCloudStep
+    from lerobot_kanweflow.depth.processor import DepthToPointCloudStep
 
     _counted(KANWeFlowPolicy, "predict_action_chunk", "chunks")
     _counted(KANWeFlowModel, "velocity", "network")

@@ -24,9 +24,9 @@ from deploy_helpers import (
 )
 from safetensors.torch import load_file
 
-from lerobot_kanweflow.depth_calibration import CalibrationError, parse_calibration
-from lerobot_kanweflow.processor_kanweflow import DepthToPointCloudStep
-from lerobot_kanweflow.set_calibration import set_calibration
+from lerobot_kanweflow.depth.calibration import CalibrationError, parse_calibration
+from lerobot_kanweflow.depth.processor import DepthToPointCloudStep
+from lerobot_kanweflow.depth.set_calibration import set_calibration
 
 pytest.importorskip("metaworld")
 
@@ -94,15 +94,13 @@ def test_its_preprocessor_turns_the_robots_depth_frame_into_the_envs_cloud(conve
     """For the same simulator state, the converted preprocessor's cloud (from the uint16 mm frame, as
     `lerobot-rollout` hands it over, un-normalised with the training stats) against the env's cloud.
 
-    Both are FPS samples of 64 points of (nearly) the same in-box points; they are not the same
-    sample: FPS starts at the first valid pixel, and the robot's frame is upright (flipped) while
-    the env samples MuJoCo's raw render order, and millimetre rounding moves the odd pixel across
-    the box's faces. Any point the env could have sampled lies within the env cloud's covering
-    radius r (the largest distance from an in-box point to the env's cloud), so a cloud of the same
-    scene has each point within r of the env's: the tolerance on the Chamfer distance is r (42-44 mm
-    at these 32 x 32 frames; measured Chamfer 20-25 mm). Geometry, tighter: every point of the cloud
-    lies within 1 mm of a pixel of MuJoCo's metric depth back-projected (rounding to the millimetre
-    moves a point by at most 0.5 mm along its ray, times the ray's length over its depth, < 1.1 here).
+    The env builds its cloud with the depth step's own pipeline from the same millimetre frame, so
+    the two are the same FPS sample, up to the float rounding of normalising and un-normalising.
+    Looser checks that hold for any sample of the scene: any point the env could have sampled lies
+    within the env cloud's covering radius r (the largest distance from an in-box point to the env's
+    cloud), so the tolerance on the Chamfer distance is r; and every point of the cloud lies within
+    1 mm of a pixel of MuJoCo's metric depth back-projected (rounding to the millimetre moves a point
+    by at most 0.5 mm along its ray, times the ray's length over its depth, < 1.1 here).
     """
     from lerobot.policies.factory import make_pre_post_processors
     from lerobot.policies.utils import prepare_observation_for_inference
@@ -110,7 +108,7 @@ def test_its_preprocessor_turns_the_robots_depth_frame_into_the_envs_cloud(conve
     from lerobot.utils.feature_utils import build_dataset_frame, hw_to_dataset_features
 
     from lerobot_kanweflow import KANWeFlowConfig
-    from lerobot_kanweflow.envs.pointcloud import back_project, crop_to_box
+    from lerobot_kanweflow.depth.pointcloud import back_project, inside_box
 
     _, _, output = converted
     config = KANWeFlowConfig.from_pretrained(output)
@@ -130,13 +128,14 @@ def test_its_preprocessor_turns_the_robots_depth_frame_into_the_envs_cloud(conve
             cloud = (normalised.double() + 1) / 2 * span + low
 
             env_cloud = torch.from_numpy(obs["pointcloud"]).double()
-            camera, data = robot._camera, robot._env.sawyer_env.data
-            cam_pos, cam_mat = camera.pose(data)
-            pixels = back_project(camera.render_depth(data), fovy=camera.fovy, cam_pos=cam_pos, cam_mat=cam_mat)
-            in_box = torch.from_numpy(pixels[crop_to_box(pixels, camera.spec.box_min, camera.spec.box_max)])
+            torch.testing.assert_close(cloud, env_cloud, rtol=0, atol=1e-5)
+            calibration = parse_calibration(robot.depth_calibration())
+            depth_m = torch.from_numpy(robot._camera.render_depth(robot._env.sawyer_env.data))[None]
+            pixels = back_project(depth_m, calibration.cameras[0])[0].double()
+            in_box = pixels[inside_box(pixels, calibration.crop_min, calibration.crop_max)]
             covering_radius_mm = float(torch.cdist(in_box, env_cloud).min(1).values.max()) * 1000
             assert chamfer_mm(cloud, env_cloud) <= covering_radius_mm, (chamfer_mm(cloud, env_cloud), covering_radius_mm)
-            nearest_pixel = torch.cdist(cloud, torch.from_numpy(pixels)).min(1).values
+            nearest_pixel = torch.cdist(cloud, pixels).min(1).values
             assert float(nearest_pixel.max()) < 1e-3, float(nearest_pixel.max())
             for _ in range(15):  # move the arm: another scene
                 robot.send_action({"x.vel": 0.6, "y.vel": 0.4, "z.vel": -0.3, "gripper.pos": 1.0})

@@ -131,7 +131,7 @@ def test_its_calibration_is_the_envs_and_fits_the_policy_side_parser(robot):
     robot's depth feature as LeRobot names and shapes it."""
     from lerobot.utils.feature_utils import dataset_to_policy_features, hw_to_dataset_features
 
-    from lerobot_kanweflow.depth_calibration import check_calibration_features, parse_calibration
+    from lerobot_kanweflow.depth.calibration import check_calibration_features, parse_calibration
     from lerobot_kanweflow.envs.configs import MetaworldPointCloudEnvConfig
 
     calibration = robot.depth_calibration()
@@ -210,7 +210,7 @@ BLOCK_SIMULATORS = """
 import importlib.abc, logging, sys
 class Block(importlib.abc.MetaPathFinder):
     def find_spec(self, name, path=None, target=None):
-        if name.split(".")[0] in ("mujoco", "metaworld", "fpsample"):
+        if name.split(".")[0] in ("mujoco", "metaworld"):
             raise ModuleNotFoundError(f"No module named {name!r}", name=name)
 sys.meta_path.insert(0, Block())
 records = []

@@ -83,3 +83,29 @@ def depth_features(height=8, width=10, with_rgb=True, state_dim=9) -> dict[str, 
 
 def as_uint16(depth_mm: np.ndarray) -> torch.Tensor:
     return torch.from_numpy(depth_mm.astype(np.uint16))
+
+
+# Looking straight down from 1 m: camera +z is base -z, camera +y (image down) is base -y.
+LOOKING_DOWN = [[1.0, 0.0, 0.0, 0.0], [0.0, -1.0, 0.0, 0.0], [0.0, 0.0, -1.0, 1.0], [0.0, 0.0, 0.0, 1.0]]
+
+
+def boxes_on_a_table(frames: int, size: int, seed: int = 0) -> tuple[torch.Tensor, dict]:
+    """Depth maps of a table 1 m below a square camera with six boxes on it, and their calibration.
+
+    Returns uint16 millimetres (F, 1, size, size): flat faces at whole millimetres, so that many points
+    are exactly as far from a chosen point as others (FPS ties), and 2% holes (0); the crop box keeps
+    about half of the pixels.
+    """
+    generator = torch.Generator().manual_seed(seed)
+    side = size // 6
+    depth = torch.full((frames, 1, size, size), 1000.0)
+    for f in range(frames):
+        for _ in range(6):
+            v, u = torch.randint(0, size - side, (2,), generator=generator).tolist()
+            depth[f, 0, v : v + side, u : u + side] -= float(torch.rand((), generator=generator)) * 200
+    depth[torch.rand(depth.shape, generator=generator) < 0.02] = 0
+    focal = size * 1.2
+    half = 0.72 * size / 2 / focal  # of the view's half-extent at 1 m
+    cam = camera(height=size, width=size, fx=focal, fy=focal, cx=(size - 1) / 2, cy=(size - 1) / 2,
+                 camera_to_base=LOOKING_DOWN, rgb_key=None)
+    return depth.to(torch.uint16), calibration({"top": cam}, crop_min=(-half, -half, -0.01), crop_max=(half, half, 0.5))

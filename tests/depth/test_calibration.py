@@ -16,7 +16,7 @@ from lerobot.configs.types import FeatureType, PolicyFeature
 from lerobot.utils.feature_utils import dataset_to_policy_features, hw_to_dataset_features
 
 from lerobot_kanweflow import KANWeFlowConfig, KANWeFlowPolicy, make_kanweflow_pre_post_processors
-from lerobot_kanweflow.depth_calibration import CalibrationError, parse_calibration, save_calibration_file
+from lerobot_kanweflow.depth.calibration import CalibrationError, parse_calibration, save_calibration_file
 
 ACTION = {"action": PolicyFeature(FeatureType.ACTION, (4,))}
 

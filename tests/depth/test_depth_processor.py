@@ -16,9 +16,9 @@ from lerobot.policies.utils import prepare_observation_for_inference
 from lerobot.processor import ProcessorStepRegistry
 
 from lerobot_kanweflow import KANWeFlowConfig, KANWeFlowPolicy, make_kanweflow_pre_post_processors
-from lerobot_kanweflow.depth_calibration import parse_calibration
-from lerobot_kanweflow.depth_pointcloud import depth_to_pointcloud
-from lerobot_kanweflow.processor_kanweflow import DepthToPointCloudStep
+from lerobot_kanweflow.depth.calibration import parse_calibration
+from lerobot_kanweflow.depth.pointcloud import depth_to_pointcloud
+from lerobot_kanweflow.depth.processor import DepthToPointCloudStep
 
 POINTS, STATE, ACTION_DIM = 32, 9, 4
 

@@ -5,10 +5,8 @@ import pytest
 import torch
 from scenes import DEPTH_KEY, RGB_KEY, calibration, camera, pinhole_point, rotation_x, tabletop_depth_mm, transform
 
-from lerobot_kanweflow.depth_calibration import parse_calibration
-from lerobot_kanweflow.depth_pointcloud import back_project, depth_to_pointcloud
-from lerobot_kanweflow.envs.pointcloud import back_project as mujoco_back_project
-from lerobot_kanweflow.envs.pointcloud import crop_to_box
+from lerobot_kanweflow.depth.calibration import parse_calibration
+from lerobot_kanweflow.depth.pointcloud import depth_to_pointcloud
 
 
 def nearest(points, reference, tolerance=1e-5) -> np.ndarray:
@@ -45,22 +43,6 @@ def test_a_pixel_back_projects_to_the_hand_computed_base_point():
     np.testing.assert_allclose(cloud[0].numpy(), np.tile(expected, (4, 1)), atol=1e-6)
 
 
-def test_back_projection_matches_the_envs_mujoco_camera_under_the_documented_conversion():
-    """COMMON.md: a MuJoCo camera (looks along -z, +y up) is the OpenCV camera with rotation
-    cam_xmat @ diag(1, -1, -1), cx = W/2 - 0.5, cy = H/2 - 0.5, fx = fy = H / (2 tan(fovy / 2))."""
-    rng = np.random.default_rng(1)
-    height, width, fovy = 12, 16, 45.0
-    cam_mat, _ = np.linalg.qr(rng.normal(size=(3, 3)))
-    cam_mat *= np.sign(np.linalg.det(cam_mat))
-    cam_pos = rng.normal(size=3)
-    depth = rng.uniform(0.5, 2.0, size=(height, width))
-    f = height / (2 * np.tan(np.deg2rad(fovy) / 2))
-    cam = camera(height=height, width=width, fx=f, fy=f, cx=width / 2 - 0.5, cy=height / 2 - 0.5,
-                 camera_to_base=transform(cam_mat @ np.diag([1.0, -1.0, -1.0]), cam_pos))
-    ours = back_project(torch.tensor(depth, dtype=torch.float32)[None], parse_calibration(calibration({"top": cam})).cameras[0])
-    np.testing.assert_allclose(ours[0].numpy(), mujoco_back_project(depth, fovy, cam_pos, cam_mat), atol=1e-5)
-
-
 def test_float_mm_float_m_and_uint16_mm_give_the_same_cloud():
     depth_mm = tabletop_depth_mm()
     calib_mm = calibration({"top": camera(depth_unit="mm")})
@@ -92,7 +74,7 @@ def test_invalid_pixels_never_reach_the_cloud():
     assert torch.isfinite(cloud).all()
 
 
-def test_crop_keeps_exactly_the_points_strictly_inside_the_box_like_the_envs_crop():
+def test_crop_keeps_exactly_the_points_strictly_inside_the_box():
     depth_mm = tabletop_depth_mm()
     cam = camera()
     points = np.array([pinhole_point(v, u, depth_mm[v, u] / 1000, cam) for v in range(8) for u in range(10)])
@@ -101,7 +83,7 @@ def test_crop_keeps_exactly_the_points_strictly_inside_the_box_like_the_envs_cro
     box_max = np.array([1.0, (ys[60] + ys[61]) / 2, 1.0])
     cloud, counts = cloud_of(torch.tensor(depth_mm, dtype=torch.float32)[None, None],
                              calibration({"top": cam}, crop_min=box_min, crop_max=box_max), num_points=200)
-    mask = crop_to_box(points, box_min, box_max)
+    mask = np.array([all(box_min[a] < p[a] < box_max[a] for a in range(3)) for p in points])
     assert 0 < mask.sum() < len(points)
     assert counts.tolist() == [int(mask.sum())]
     assert_same_point_set(cloud[0].numpy(), points[mask])

@@ -13,7 +13,8 @@ from lerobot.datasets.factory import resolve_delta_timestamps
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
 from lerobot.policies.factory import make_policy, make_pre_post_processors
 
-from lerobot_kanweflow import KANWeFlowConfig, depth_preview
+from lerobot_kanweflow import KANWeFlowConfig
+from lerobot_kanweflow.depth import preview
 
 H, W, STATE = 8, 10, 4
 
@@ -70,8 +71,8 @@ def test_the_preview_command_reports_the_cloud_of_a_recorded_frame(rgbd_dataset,
     path = tmp_path / "calibration.json"
     path.write_text(json.dumps(calibration()))
     output = tmp_path / "cloud.png"
-    depth_preview.main([f"--repo_id=local/tiny_rgbd", f"--root={rgbd_dataset}", f"--calibration={path}",
-                        "--frame=2", "--num_points=32", "--use_rgb", f"--output={output}"])
+    preview.main([f"--repo_id=local/tiny_rgbd", f"--root={rgbd_dataset}", f"--calibration={path}",
+                  "--frame=2", "--num_points=32", "--use_rgb", f"--output={output}"])
     printed = capsys.readouterr().out
     assert f"camera top: {H * W} of {H * W} pixels valid, {H * W} inside the crop box" in printed
     assert "cloud: 80 valid points -> 32" in printed

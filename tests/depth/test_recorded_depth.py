@@ -3,10 +3,11 @@ map (12-bit video, re-loaded through LeRobotDataset) and from the live frame `le
 policy matches the env's own cloud of the same frame within the millimetre quantisation; then
 `lerobot-train` from the recorded depth and `lerobot-eval` of that checkpoint in the depth-emitting env.
 
-The tolerance. The env builds its cloud from the renderer's float depth; the recorder stores that depth
-rounded to the millimetre (at most 0.5 mm off), and LeRobot's 12-bit video codes (every 0.49 mm with
-the recorder's linear 0-2 m quantiser) give those millimetres back exactly when loaded in mm, and within
-half a code when loaded in metres (tests/envs/test_record_depth.py). A pixel's point moves along its ray
+The tolerance. The env builds its cloud with the depth step's pipeline from the renderer's depth rounded
+to the millimetre, the depth map it emits and the recorder stores; LeRobot's 12-bit video codes (every
+0.49 mm with the recorder's linear 0-2 m quantiser) give those millimetres back exactly when loaded in
+mm (then the clouds are equal), and within half a code when loaded in metres
+(tests/envs/test_record_depth.py). The bound below allows the 0.5 mm of a rounding on top. A pixel's point moves along its ray
 by the depth error times the ray's length per unit of depth, sqrt(1 + ((u-cx)/fx)^2 + ((v-cy)/fy)^2),
 largest at the image corners (1.28 for Meta-World's 60-degree camera). So every point of one cloud has
 its pixel's twin in the other within DELTA = depth error x corner ray length (0.64 mm in mm), except
@@ -28,9 +29,9 @@ from lerobot_cli import BIN, run, train_flags
 from lerobot.configs.video import DEPTH_QMAX
 from lerobot.datasets import LeRobotDataset
 
-from lerobot_kanweflow.depth_calibration import load_calibration_file, parse_calibration
-from lerobot_kanweflow.envs.pointcloud import farthest_point_sample
-from lerobot_kanweflow.processor_kanweflow import DepthToPointCloudStep
+from lerobot_kanweflow.depth.calibration import load_calibration_file, parse_calibration
+from lerobot_kanweflow.depth.processor import DepthToPointCloudStep
+from lerobot_kanweflow.depth.sampling import sample_points
 from lerobot_kanweflow.record import DEPTH_CALIBRATION_FILE, SimDepthEncoderConfig
 
 pytest.importorskip("metaworld")
@@ -65,8 +66,7 @@ def corner_ray_length(camera) -> float:
 
 
 def distinct_points(cloud: torch.Tensor) -> torch.Tensor:
-    """The points of a cloud without its padding (the env pads with zeros, the step repeats its first point)."""
-    cloud = cloud[(cloud != 0).any(dim=1)]
+    """The points of a cloud without its padding (a short cloud repeats its first point)."""
     return torch.unique(cloud, dim=0)
 
 
@@ -115,6 +115,8 @@ def test_the_step_cloud_of_a_stored_depth_map_is_the_env_cloud_within_the_quanti
     for index in range(dataset.num_frames):
         frame = dataset[index]
         ours = step.observation({DEPTH: frame[DEPTH][None]})[CLOUD][0]
+        if unit == "mm":  # the millimetres the env built its cloud from
+            assert torch.equal(ours, frame[CLOUD])
         pairs.append((distinct_points(ours), distinct_points(frame[CLOUD])))
     assert dataset.num_frames > 60 and min(len(env) for _, env in pairs) > 100
     check_matches_the_env_cloud(pairs, calibration, delta_mm)
@@ -137,7 +139,7 @@ def test_farthest_point_samples_of_a_stored_depth_map_cover_the_env_cloud_like_i
         ours_all = distinct_points(everything.observation({DEPTH: frame[DEPTH][None]})[CLOUD][0])
         env_all = distinct_points(frame[CLOUD])
         ours = sampled.observation({DEPTH: frame[DEPTH][None]})[CLOUD][0]
-        env = torch.from_numpy(farthest_point_sample(env_all.numpy(), num_points))  # the env's own sampler
+        env = sample_points(env_all[None], torch.tensor([len(env_all)]), num_points)[0]
         cover = max(
             float(torch.cdist(cloud.double(), sample.double()).amin(dim=1).max()) * 1000
             for cloud, sample in ((ours_all, ours), (env_all, env))
@@ -168,6 +170,7 @@ def test_the_step_cloud_of_the_live_depth_frame_in_lerobot_eval_is_the_env_cloud
             observation = env_preprocessor(preprocess_observation(raw))
             assert observation[DEPTH].dtype == torch.uint16 and observation[DEPTH].shape == (2, 1, SIZE, SIZE)
             clouds = step.observation({DEPTH: observation[DEPTH]})[CLOUD]
+            assert torch.equal(clouds, observation[CLOUD])  # the env built its cloud from this frame
             pairs += [(distinct_points(clouds[i]), distinct_points(observation[CLOUD][i])) for i in range(2)]
             raw, *_ = vec.step(generator.uniform(-1, 1, (2, 4)).astype(np.float32))
     finally:
@@ -208,7 +211,7 @@ def test_the_offline_conversion_writes_the_clouds_the_step_builds_in_training(re
     from lerobot.datasets.factory import resolve_delta_timestamps
 
     from lerobot_kanweflow import KANWeFlowConfig
-    from lerobot_kanweflow.depth_conversion import CONVERSION_FILE, main
+    from lerobot_kanweflow.depth.conversion import CONVERSION_FILE, main
 
     output = tmp_path / "clouds"
     main([f"--repo_id={REPO_ID}", f"--root={recorded}", f"--calibration={recorded / DEPTH_CALIBRATION_FILE}",

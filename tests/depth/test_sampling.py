@@ -1,17 +1,16 @@
-"""Point sampling: FPS (dense and pruned forms) against a plain loop and the envs' fpsample path, the
-pruned form equal to the dense one on a depth scene full of exact ties, voxel_fps against a plain loop
-over the voxels, random and voxel pick valid points without replacement, short clouds are padded so
-that they encode like their valid points."""
+"""Point sampling: FPS (dense and pruned forms) against a plain loop, the pruned form equal to the
+dense one on a depth scene full of exact ties, voxel_fps against a plain loop over the voxels, random
+and voxel pick valid points without replacement, short clouds are padded so that they encode like
+their valid points."""
 
-import fpsample
 import numpy as np
 import pytest
 import torch
+from scenes import boxes_on_a_table
 
-from lerobot_kanweflow.benchmark.depth_speed import tabletop
-from lerobot_kanweflow.depth_pointcloud import back_project, depth_to_metres, inside_box, valid_pixels
-from lerobot_kanweflow.depth_sampling import farthest_point_indices, pack_valid, sample_points
-from lerobot_kanweflow.envs.pointcloud import farthest_point_sample
+from lerobot_kanweflow.depth.calibration import parse_calibration
+from lerobot_kanweflow.depth.pointcloud import back_project, depth_to_metres, inside_box, valid_pixels
+from lerobot_kanweflow.depth.sampling import farthest_point_indices, pack_valid, sample_points
 from lerobot_kanweflow.model.point_encoder import PointCloudEncoder
 
 
@@ -43,7 +42,7 @@ def masked_batch(counts, width=None, dim=3, seed=0):
 
 
 @pytest.mark.parametrize("pruned", [False, True])
-def test_fps_equals_a_plain_loop_fpsample_and_the_envs_sampler_for_every_frame_of_a_masked_batch(pruned):
+def test_fps_equals_a_plain_loop_for_every_frame_of_a_masked_batch(pruned):
     counts, num_samples = [150, 97, 120], 24
     points, valid = masked_batch(counts)
     packed, packed_counts = pack_valid(points, valid)
@@ -55,8 +54,6 @@ def test_fps_equals_a_plain_loop_fpsample_and_the_envs_sampler_for_every_frame_o
         frame_points = points[f][valid[f]].numpy()  # the valid points, in their order
         plain = frame_points[reference_fps(frame_points.astype(np.float64), num_samples)]
         np.testing.assert_array_equal(cloud[f].numpy(), plain)
-        np.testing.assert_array_equal(cloud[f].numpy(), frame_points[fpsample.fps_sampling(frame_points, num_samples, start_idx=0)])
-        np.testing.assert_array_equal(cloud[f].numpy(), farthest_point_sample(frame_points, num_samples))
 
 
 @pytest.mark.parametrize("pruned", [False, True])
@@ -73,7 +70,8 @@ def tabletop_points(frames: int, size: int = 64):
     """Points and validity of synthetic tabletop depth maps: flat surfaces at whole millimetres, so that
     points are often exactly as far from the chosen set as others (in a 64 x 64 frame, more than half
     of the first 400 FPS steps have several farthest points)."""
-    depth, calib = tabletop(size, size, focal=size * 1.2, frames=frames, device="cpu")
+    depth, calib = boxes_on_a_table(frames, size)
+    calib = parse_calibration(calib)
     (camera,) = calib.cameras
     depth_m = depth_to_metres(depth[:, 0], "mm")
     xyz = back_project(depth_m, camera)
@@ -172,5 +170,5 @@ def test_a_padded_short_cloud_encodes_exactly_like_its_valid_points():
     with torch.no_grad():
         torch.testing.assert_close(encoder(padded), encoder(points[0][valid[0]][None]))
         # DP3's zero padding adds the base origin as a point, which changes the encoding.
-        zero_padded = torch.from_numpy(farthest_point_sample(points[0][valid[0]].numpy(), 256))[None]
+        zero_padded = torch.cat([points[0][valid[0]], torch.zeros(256 - 40, 3)])[None]
         assert not torch.allclose(encoder(zero_padded), encoder(padded))

@@ -263,7 +263,7 @@ COMMANDS: dict[str, Run | Covered] = {
     'lerobot-train --policy.type=kanweflow --dataset.repo_id=local/reach_rgbd --dataset.root=data/reach_rgbd '
     '--policy.depth_calibration_path=calibration.json --batch_size=64 --steps=20000 '
     '--output_dir=outputs/train/kanweflow_depth --policy.push_to_hub=false': Run(),
-    'python -m lerobot_kanweflow.depth_preview --repo_id=local/reach_rgbd --root=data/reach_rgbd '
+    'python -m lerobot_kanweflow.depth.preview --repo_id=local/reach_rgbd --root=data/reach_rgbd '
     '--calibration=calibration.json --episode=0 --frame=0 --output=cloud.png': Run(creates=("cloud.png",)),
     'lerobot-eval --policy.path=outputs/train/kanweflow_depth/checkpoints/last/pretrained_model '
     '--env.type=metaworld_pointcloud --env.task=reach-v3 --env.include_depth=true '
@@ -278,7 +278,7 @@ COMMANDS: dict[str, Run | Covered] = {
     '--calibration=calibration.json --output=outputs/train/kanweflow_depth_recalibrated': Run(
         creates=("outputs/train/kanweflow_depth_recalibrated/config.json",)),
     'python -m benchmarks.depth_speed --device=cpu': Run(),
-    'python -m lerobot_kanweflow.depth_conversion --repo_id=local/reach_rgbd --root=data/reach_rgbd '
+    'python -m lerobot_kanweflow.depth.conversion --repo_id=local/reach_rgbd --root=data/reach_rgbd '
     '--calibration=calibration.json --output_repo_id=local/reach_clouds --output_root=data/reach_clouds '
     '--depth_num_points=1024 --depth_sampling=fps': Run(),
     'lerobot-train --policy.type=kanweflow --dataset.repo_id=local/reach_clouds '

@@ -1,11 +1,15 @@
 """DepthCamera on a tiny MuJoCo scene of known geometry (checks the renderer conventions:
-metric depth, image orientation, camera pose from data.cam_xpos / cam_xmat)."""
+metric depth, image orientation, camera pose from data.cam_xpos / cam_xmat), and its cloud against
+the policy's depth step on the frame it emits."""
 
 import mujoco
 import numpy as np
 import pytest
+import torch
 
+from lerobot_kanweflow.depth.processor import DepthToPointCloudStep
 from lerobot_kanweflow.envs.depth_camera import CloudSpec, DepthCamera
+from lerobot_kanweflow.envs.depth_observation import to_millimetres
 
 SCENE = """
 <mujoco>
@@ -27,12 +31,12 @@ def scene():
     return model, data
 
 
-def _camera(model, **overrides) -> DepthCamera:
+def _camera(model, flipped=False, **overrides) -> DepthCamera:
     spec = dict(
         camera="tilted", height=48, width=48, box_min=(-5, -5, -1), box_max=(5, 5, 5), num_points=48 * 48
     )
     spec.update(overrides)
-    return DepthCamera(model, CloudSpec(**spec))
+    return DepthCamera(model, CloudSpec(**spec), flipped=flipped)
 
 
 def test_cloud_points_lie_on_the_floor_or_on_the_cube(scene):
@@ -62,3 +66,34 @@ def test_unknown_camera_name_lists_the_available_ones(scene):
     model, _ = scene
     with pytest.raises(ValueError, match="tilted"):
         _camera(model, camera="top")
+
+
+@pytest.mark.parametrize("flipped", [False, True])
+@pytest.mark.parametrize("use_rgb", [False, True])
+def test_a_short_cloud_is_the_depth_steps_cloud_of_the_emitted_frame(scene, flipped, use_rgb):
+    """The one cloud pipeline: the env's cloud (what it stores and the recorder writes) is the cloud the
+    policy's depth step builds from the depth frame the env emits, with the env's calibration. A box
+    around the cube's top keeps fewer points than N, so the padding is part of the comparison."""
+    model, data = scene
+    num_points = 200
+    camera = _camera(model, flipped, box_min=(0.2, 0.1, 0.15), box_max=(0.4, 0.3, 0.3), num_points=num_points,
+                     use_rgb=use_rgb)
+    rgb_key = "observation.images.tilted"
+    try:
+        cloud = camera.point_cloud(data)
+        calibration = camera.calibration(data, rgb_key=rgb_key if use_rgb else None)
+        depth_mm = to_millimetres(camera.render_depth(data))  # (H, W, 1) uint16, as the env emits it
+        observation = {calibration["cameras"]["tilted"]["depth_key"]: torch.from_numpy(depth_mm).permute(2, 0, 1)[None]}
+        if use_rgb:
+            observation[rgb_key] = torch.from_numpy(camera.render_rgb(data)).permute(2, 0, 1)[None]
+    finally:
+        camera.close()
+    step = DepthToPointCloudStep(calibration=calibration, num_points=num_points, use_rgb=use_rgb)
+    from_step = step.observation(observation)["observation.pointcloud"][0].numpy()
+    assert cloud.dtype == np.float32 and cloud.shape == (num_points, 6 if use_rgb else 3)
+    np.testing.assert_array_equal(cloud, from_step)
+    # Short: every point inside the box once, in pixel order, then the first point again (no zeros).
+    distinct = len(np.unique(cloud, axis=0))
+    assert 5 < distinct < num_points
+    np.testing.assert_array_equal(cloud[distinct:], np.broadcast_to(cloud[0], (num_points - distinct, cloud.shape[1])))
+    assert np.all(cloud[:, 2] > 0.15)

@@ -83,6 +83,7 @@ def test_depth_map_is_the_render_in_mm_aligned_with_the_image():
     try:
         obs, _ = env.reset(seed=0)
         data = env.sawyer_env.data
+        env._camera.flipped = False  # MuJoCo's own render
         depth_m = env._camera.render_depth(data).astype(np.float64)
         rgb = env._camera.render_rgb(data)
     finally:

@@ -1,4 +1,4 @@
-"""Without the optional extras (`sim`: mujoco, metaworld, gymnasium-robotics, fpsample; `export`: onnx,
+"""Without the optional extras (`sim`: mujoco, metaworld, gymnasium-robotics; `export`: onnx,
 onnxscript, onnxruntime; `async`: grpc; matplotlib) the plugin imports and registers without an error, the
 policy builds, saves, loads and acts (with its processors), and the env types say which extra to install."""
 
@@ -9,7 +9,7 @@ import textwrap
 
 from lerobot_cli import policy_flags
 
-SIM_MODULES = ("mujoco", "metaworld", "gymnasium_robotics", "fpsample")
+SIM_MODULES = ("mujoco", "metaworld", "gymnasium_robotics")
 OPTIONAL_MODULES = (*SIM_MODULES, "onnx", "onnxscript", "onnxruntime", "grpc", "matplotlib")
 
 SCRIPT = textwrap.dedent(
@@ -104,6 +104,6 @@ def test_policy_acts_and_envs_name_the_extra_without_simulator_packages(tmp_path
     )
     for where, message in messages.items():
         assert 'pip install "lerobot_policy_kanweflow[sim]"' in message, (where, message)
-        assert "mujoco" in message and "fpsample" in message, (where, message)
+        assert "mujoco" in message, (where, message)
     assert "metaworld" in messages["metaworld_pointcloud/make_env"]
     assert "gymnasium_robotics" in messages["adroit_pointcloud/make_env"]

@@ -1,20 +1,106 @@
-"""The env's depth calibration against `back_project` (the projection its clouds are built with),
-with plain pinhole maths as written in the calibration format, for flipped and upright images."""
+"""A MuJoCo camera's calibration: back-projecting with it gives the points of MuJoCo's camera model
+(closed forms, and MuJoCo's conventions written out), for the envs' cameras too, flipped and upright;
+plain pinhole maths as written in the calibration format."""
 
 import numpy as np
 import pytest
+import torch
 
+from lerobot_kanweflow.depth.calibration import CALIBRATION_FORMAT, parse_calibration
+from lerobot_kanweflow.depth.pointcloud import back_project
 from lerobot_kanweflow.envs.adroit_pointcloud import AdroitPointCloudEnv
-from lerobot_kanweflow.depth_calibration import CALIBRATION_FORMAT
-from lerobot_kanweflow.envs.depth_calibration import (
+from lerobot_kanweflow.envs.metaworld_pointcloud import MetaworldPointCloudEnv
+from lerobot_kanweflow.envs.mujoco_camera_calibration import (
     camera_calibration,
     farthest_box_depth,
+    focal_length_px,
     opencv_camera_to_base,
 )
-from lerobot_kanweflow.envs.metaworld_pointcloud import MetaworldPointCloudEnv
-from lerobot_kanweflow.envs.pointcloud import back_project
 
 SMALL = dict(num_points=64, image_size=40, include_depth=True)
+BIG_BOX = ((-50, -50, -50), (50, 50, 50))
+
+
+def mujoco_points(depth: np.ndarray, fovy: float, cam_pos, cam_mat) -> np.ndarray:
+    """(H*W, 3) world points of a MuJoCo depth image, from MuJoCo's camera model written out: pixel (i, j)
+    seen at its centre (j + 0.5, i + 0.5), the principal point at the image centre, f = H / (2 tan(fovy / 2)),
+    the camera looking along its -z axis with +y up, `cam_mat` camera-to-world."""
+    height, width = depth.shape
+    f = height / (2 * np.tan(np.deg2rad(fovy) / 2))
+    i, j = np.divmod(np.arange(height * width), width)
+    z = depth.reshape(-1)
+    points_cam = np.stack([(j + 0.5 - width / 2) / f * z, -(i + 0.5 - height / 2) / f * z, -z], axis=-1)
+    return points_cam @ np.asarray(cam_mat).T + np.asarray(cam_pos)
+
+
+def calibrated_points(depth: np.ndarray, fovy: float, cam_pos, cam_mat, flipped: bool = False) -> np.ndarray:
+    """(H*W, 3) points of a depth image (metres) back-projected by the policy with the camera's calibration."""
+    height, width = depth.shape
+    calibration = camera_calibration("cam", height, width, fovy, cam_pos, cam_mat, *BIG_BOX, flipped=flipped)
+    (camera,) = parse_calibration(calibration).cameras
+    return back_project(torch.tensor(depth, dtype=torch.float32)[None], camera)[0].double().numpy()
+
+
+def _rotation(axis: str, angle: float) -> np.ndarray:
+    c, s = np.cos(angle), np.sin(angle)
+    return {
+        "x": np.array([[1, 0, 0], [0, c, -s], [0, s, c]]),
+        "y": np.array([[c, 0, s], [0, 1, 0], [-s, 0, c]]),
+        "z": np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]]),
+    }[axis]
+
+
+def test_focal_length_closed_form():
+    assert focal_length_px(90.0, 100) == pytest.approx(50.0)  # tan(45 deg) = 1
+    with pytest.raises(ValueError, match="fovy"):
+        focal_length_px(0.0, 100)
+
+
+def test_a_camera_looking_straight_down_at_the_floor():
+    # Identity rotation: a MuJoCo camera looks along world -z with +y up in the image.
+    height, width, fovy, h = 6, 8, 60.0, 3.0
+    points = calibrated_points(np.full((height, width), h), fovy, (1.0, 2.0, h), np.eye(3))
+    f = height / (2 * np.tan(np.deg2rad(fovy) / 2))
+    i, j = np.divmod(np.arange(height * width), width)
+    np.testing.assert_allclose(points[:, 2], 0.0, atol=1e-6)
+    np.testing.assert_allclose(points[:, 0], 1.0 + (j + 0.5 - width / 2) * h / f, atol=1e-6)
+    np.testing.assert_allclose(points[:, 1], 2.0 - (i + 0.5 - height / 2) * h / f, atol=1e-6)
+
+
+def test_a_tilted_camera_recovers_a_known_plane():
+    # Synthetic depth of the plane n.p = c seen by a rotated camera, from the ray equation
+    # p = cam_pos + t * R d_cam with d_cam = (u / f, -v / f, -1) (so the depth is t).
+    height, width, fovy = 16, 12, 45.0
+    rot = _rotation("z", 0.4) @ _rotation("x", 0.7)
+    cam_pos = np.array([0.3, -1.2, 2.0])
+    normal, offset = np.array([0.1, 0.2, 1.0]) / np.linalg.norm([0.1, 0.2, 1.0]), 0.25
+    f = height / (2 * np.tan(np.deg2rad(fovy) / 2))
+    depth = np.empty((height, width))
+    for i in range(height):
+        for j in range(width):
+            d_cam = np.array([(j + 0.5 - width / 2) / f, -(i + 0.5 - height / 2) / f, -1.0])
+            depth[i, j] = (offset - normal @ cam_pos) / (normal @ (rot @ d_cam))
+    assert np.all(depth > 0)
+    points = calibrated_points(depth, fovy, cam_pos, rot)
+    np.testing.assert_allclose(points @ normal, offset, atol=1e-5)
+    # The centre ray of the image goes along the camera's -z axis (rot[:, 2] is +z in the world).
+    centre = calibrated_points(np.ones((2, 2)), fovy, cam_pos, rot).mean(axis=0)
+    np.testing.assert_allclose(centre, cam_pos - rot[:, 2], atol=1e-6)
+
+
+@pytest.mark.parametrize("flipped", [False, True])
+def test_any_pose_back_projects_like_mujocos_camera_model(flipped):
+    rng = np.random.default_rng(1)
+    height, width, fovy = 12, 16, 45.0
+    cam_mat, _ = np.linalg.qr(rng.normal(size=(3, 3)))
+    cam_mat *= np.sign(np.linalg.det(cam_mat))
+    cam_pos = rng.normal(size=3)
+    depth = rng.uniform(0.5, 2.0, size=(height, width))
+    reference = mujoco_points(depth, fovy, cam_pos, cam_mat).reshape(height, width, 3)
+    if flipped:  # the image shown turned by 180 degrees: pixel (i, j) is MuJoCo's (H-1-i, W-1-j)
+        depth, reference = depth[::-1, ::-1].copy(), reference[::-1, ::-1]
+    ours = calibrated_points(depth, fovy, cam_pos, cam_mat, flipped=flipped)
+    np.testing.assert_allclose(ours, reference.reshape(-1, 3), atol=1e-5)
 
 
 def pinhole_points(depth_m: np.ndarray, camera: dict) -> np.ndarray:
@@ -39,7 +125,7 @@ def env(request):
     env.close()
 
 
-def test_calibration_back_projects_the_depth_map_like_back_project(env):
+def test_the_env_calibration_back_projects_its_depth_map_like_mujocos_camera_model(env):
     obs = env.observation()
     calibration = env.depth_calibration()
     assert calibration["format"] == CALIBRATION_FORMAT
@@ -47,20 +133,20 @@ def test_calibration_back_projects_the_depth_map_like_back_project(env):
     depth_m = obs[f"images.{env.cloud_spec.camera}_depth"][..., 0].astype(np.float64) / 1000.0
     ours = pinhole_points(depth_m, camera)
 
-    # back_project takes MuJoCo's unflipped render; the env shows Meta-World's corner2 flipped.
+    # MuJoCo's camera model takes its unflipped render; the env shows Meta-World's corner2 flipped.
     assert env.image_flipped == isinstance(env, MetaworldPointCloudEnv)
     rendered = depth_m[::-1, ::-1] if env.image_flipped else depth_m
     cam_pos, cam_mat = env._camera.pose(env._env.data)
-    reference = back_project(rendered, env._camera.fovy, cam_pos, cam_mat).reshape(*depth_m.shape, 3)
+    reference = mujoco_points(rendered, env._camera.fovy, cam_pos, cam_mat).reshape(*depth_m.shape, 3)
     if env.image_flipped:
         reference = reference[::-1, ::-1]
     np.testing.assert_allclose(ours, reference.reshape(-1, 3), rtol=0, atol=1e-9)
 
-    # The env's own cloud (from the unrounded depth) lies on the millimetre depth map's points.
-    cloud = obs["pointcloud"][np.any(obs["pointcloud"] != 0, axis=1)]  # without DP3's zero padding
-    assert len(cloud) > 20
+    # The env's own cloud is made of the millimetre depth map's points (float32 coordinates).
+    cloud = obs["pointcloud"]
+    assert len(np.unique(cloud, axis=0)) > 20
     distance = np.min(np.linalg.norm(cloud[:, None, :] - ours[None], axis=-1), axis=1)
-    assert distance.max() < 1e-3  # 0.5 mm rounding of depth, times the ray length per unit depth
+    assert distance.max() < 1e-5
 
 
 def camera_box(calibration):

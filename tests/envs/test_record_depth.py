@@ -12,7 +12,7 @@ from lerobot.datasets import LeRobotDataset
 from lerobot.utils.feature_utils import dataset_to_policy_features
 
 import lerobot_kanweflow.record as record_module
-from lerobot_kanweflow.depth_calibration import check_calibration_features, parse_calibration
+from lerobot_kanweflow.depth.calibration import check_calibration_features, parse_calibration
 from lerobot_kanweflow.envs.configs import MetaworldPointCloudEnvConfig
 from lerobot_kanweflow.record import DEPTH_CALIBRATION_FILE, DatasetRecordConfig, RecordConfig, record
 
