@@ -1,9 +1,10 @@
 """The act path as one traceable module, in the matrix-product forms ONNX Runtime runs fastest.
 
-`ActGraph(policy)` computes exactly `policy.model.sample_chunk(...)` (encoders, `num_inference_steps`
-Euler steps, clip) from positional tensors, the observations in `policy.observation_keys` order, then
-the flow's start point and its time, which is what `torch.export` / ONNX need. It runs on a copy of the online network (the EMA
-target is training state) in which two batch-1 CPU tricks of the eager model are undone:
+`ActGraph(policy)` computes exactly `policy.acting_model.sample_chunk(...)` (encoders,
+`num_inference_steps` Euler steps, clip) from positional tensors, the observations in
+`policy.observation_keys` order, then the flow's start point and its time, which is what
+`torch.export` / ONNX need. It runs on a copy of the network the policy acts with, in which two
+batch-1 CPU tricks of the eager model are undone:
 
 - `model.linear.Linear` computes `(W @ x^T)^T` because eager CPU BLAS streams W faster that way at a few
   rows. ONNX Runtime instead pre-packs constant right-hand matrices once at load, which only applies to
@@ -14,13 +15,11 @@ target is training state) in which two batch-1 CPU tricks of the eager model are
   parameters only, so the exporter folds them into one constant.
 
 Both are the same maps (same parameters, same values up to float rounding order).
-`weights_digest` identifies the weights an exported file was made from.
 """
 
 from __future__ import annotations
 
 import copy
-import hashlib
 
 import torch
 from torch import Tensor, nn
@@ -70,7 +69,7 @@ class ActGraph(nn.Module):
 
     def __init__(self, policy: nn.Module):
         super().__init__()
-        self.model = activations_first_copy(policy.model).eval()
+        self.model = activations_first_copy(policy.acting_model).eval()
         self.objective = policy.objective
         self.observation_keys = list(policy.observation_keys)
         self.num_steps = policy.config.num_inference_steps
@@ -80,13 +79,3 @@ class ActGraph(nn.Module):
         *observations, start, start_time = inputs
         named = dict(zip(self.observation_keys, observations, strict=True))
         return self.model.sample_chunk(named, start, self.objective, self.num_steps, self.clip, start_time=start_time)
-
-
-def weights_digest(model: nn.Module) -> str:
-    """sha256 over the names, dtypes, shapes and bytes of `model`'s state dict, in name order."""
-    digest = hashlib.sha256()
-    for name, tensor in sorted(model.state_dict().items()):
-        value = tensor.detach().cpu().contiguous()
-        digest.update(f"{name}:{value.dtype}:{tuple(value.shape)}".encode())
-        digest.update(value.reshape(-1).view(torch.uint8).numpy().tobytes())
-    return digest.hexdigest()

@@ -1,4 +1,4 @@
-"""`kanweflow-export`: write a policy's act path as an ONNX file for `--policy.inference_backend=onnxruntime`.
+"""`kanweflow-export`: write a policy's act path as an ONNX file for `--policy.inference.backend=onnxruntime`.
 
     kanweflow-export --policy.path=outputs/train/.../pretrained_model
     kanweflow-export --policy.path=DIR --output=policy.onnx --quantize=int8
@@ -7,7 +7,7 @@ The graph (`act_graph.ActGraph`) maps normalised observations (one input per obs
 named by its key, (B, n_obs, ...)), the flow's start `noise` (B, horizon, A) and its time `start_time`
 (B,) to the normalised chunk `actions` (B, horizon, A): the encoders, `num_inference_steps` Euler steps
 over [start_time, 1] and the clip. `start_time` is `time_eps` for a chunk from pure noise and
-`rtc_start_time` for a Real-Time Chunking start (the partially noised previous chunk), so both run on
+`inference.rtc_start_time` for a Real-Time Chunking start (the partially noised previous chunk), so both run on
 ONNX Runtime. The batch size and the cloud's point count are dynamic. LeRobot's pre/post-processors
 (normalisation, the depth-to-cloud step) stay outside, as for the torch backend, so the same pipelines
 serve both. The file records in its metadata the format (`FORMAT`; files of an older layout are
@@ -16,7 +16,7 @@ and a digest of the weights, which the runtime checks.
 
 `--quantize=int8` writes ONNX Runtime's dynamic int8 quantisation of the weights (activations
 quantised per call) instead: a smaller file for small computers, at an accuracy cost that
-`python -m lerobot_kanweflow.benchmark.speed` measures; it is never the default.
+`python -m benchmarks.speed` measures; it is never the default.
 """
 
 # No `from __future__ import annotations`: lerobot.configs.parser.wrap reads the real config class
@@ -33,14 +33,15 @@ from lerobot.configs.policies import PreTrainedConfig
 from lerobot.utils.utils import init_logging
 
 from lerobot_kanweflow.configuration_kanweflow import OBS_POINTCLOUD
-from lerobot_kanweflow.export.act_graph import ActGraph, weights_digest
+from lerobot_kanweflow.export.act_graph import ActGraph
+from lerobot_kanweflow.export.format import (
+    ACTIONS_OUTPUT,
+    DEFAULT_FILENAME,
+    NOISE_INPUT,
+    START_TIME_INPUT,
+    export_metadata,
+)
 
-# /2: the flow's start time is a graph input (/1 started at time_eps, so RTC chunks could not run on it).
-FORMAT = "kanweflow-act-onnx/2"
-DEFAULT_FILENAME = "model.onnx"
-NOISE_INPUT = "noise"
-START_TIME_INPUT = "start_time"
-ACTIONS_OUTPUT = "actions"
 QUANTIZATIONS = (None, "int8")
 # Example batch of the trace: 2, so that the exporter keeps the batch symbolic (size 1 would be specialised).
 _TRACE_BATCH = 2
@@ -69,23 +70,6 @@ _DECOMPOSITIONS = {
     torch.ops.aten._softmax.default: _softmax_by_reductions,
     torch.ops.aten.lerp.Tensor: _lerp_by_one_product,
 }
-
-
-def export_metadata(policy) -> dict[str, str]:
-    """What the runtime checks against the policy it serves (all values are strings, as ONNX stores them)."""
-    config = policy.config
-    return {
-        "format": FORMAT,
-        "observation_keys": json.dumps(policy.observation_keys),
-        "observation_shapes": json.dumps({k: list(config.observation_features[k].shape) for k in policy.observation_keys}),
-        "n_obs_steps": str(config.n_obs_steps),
-        "horizon": str(config.horizon),
-        "action_dim": str(config.action_feature.shape[0]),
-        "num_inference_steps": str(config.num_inference_steps),
-        "clip_actions": str(config.clip_actions),
-        "time_eps": repr(float(config.time_eps)),
-        "weights_sha256": weights_digest(policy.model),
-    }
 
 
 def example_inputs(policy, batch_size: int = _TRACE_BATCH) -> tuple[torch.Tensor, ...]:
@@ -211,7 +195,7 @@ def export_main(cfg: ExportConfig) -> Path:
     policy = KANWeFlowPolicy.from_pretrained(checkpoint, config=cfg.policy)
     output = Path(cfg.output) if cfg.output else default_output(checkpoint, cfg.quantize)
     export_onnx(policy, output, cfg.quantize)
-    logging.info("Wrote %s; act with it: --policy.inference_backend=onnxruntime --policy.onnx_path=%s", output, output)
+    logging.info("Wrote %s; act with it: --policy.inference.backend=onnxruntime --policy.inference.onnx_path=%s", output, output)
     return output
 
 

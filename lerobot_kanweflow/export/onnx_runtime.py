@@ -1,4 +1,4 @@
-"""The ONNX Runtime backend of `KANWeFlowPolicy` (`--policy.inference_backend=onnxruntime`).
+"""The ONNX Runtime backend of `KANWeFlowPolicy` (`--policy.inference.backend=onnxruntime`).
 
 `OnnxRuntimeChunk(path)(observations, noise, start_time)` returns what `KANWeFlowModel.sample_chunk`
 returns for the weights the file was exported from (`kanweflow-export`), as a torch tensor on the
@@ -21,17 +21,15 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from lerobot_kanweflow.export.onnx_export import (
+from lerobot_kanweflow.export.format import (
     ACTIONS_OUTPUT,
     DEFAULT_FILENAME,
     FORMAT,
     NOISE_INPUT,
+    OLDER_FORMATS,
     START_TIME_INPUT,
     export_metadata,
 )
-
-# Earlier layouts of `kanweflow-export` files, with what changed since.
-_OLDER_FORMATS = {"kanweflow-act-onnx/1": "its flow starts at time_eps only, so Real-Time Chunking starts cannot run on it"}
 
 
 def session_options(threads: int | None = None, spinning: bool = False):
@@ -78,12 +76,12 @@ class OnnxRuntimeChunk:
             import onnxruntime as ort
         except ImportError as error:
             raise ImportError(
-                "inference_backend='onnxruntime' needs onnxruntime: pip install 'lerobot_policy_kanweflow[export]'"
+                "inference.backend='onnxruntime' needs onnxruntime: pip install 'lerobot_policy_kanweflow[export]'"
             ) from error
         self.path = Path(path)
         if not self.path.is_file():
             raise FileNotFoundError(
-                f"onnx_path: no ONNX file at {self.path}; write one with `kanweflow-export --policy.path=<checkpoint>`."
+                f"inference.onnx_path: no ONNX file at {self.path}; write one with `kanweflow-export --policy.path=<checkpoint>`."
             )
         options = session_options(threads, spinning)
         if profile_prefix is not None:
@@ -92,36 +90,36 @@ class OnnxRuntimeChunk:
         self.session = ort.InferenceSession(str(self.path), sess_options=options, providers=providers_for(device))
         self.metadata = dict(self.session.get_modelmeta().custom_metadata_map)
         found = self.metadata.get("format")
-        if found in _OLDER_FORMATS:
+        if found in OLDER_FORMATS:
             raise ValueError(
-                f"onnx_path: {self.path} was written by an older kanweflow-export ({found}; {_OLDER_FORMATS[found]}); "
+                f"inference.onnx_path: {self.path} was written by an older kanweflow-export ({found}; {OLDER_FORMATS[found]}); "
                 "re-run `kanweflow-export --policy.path=<checkpoint>`."
             )
         if found != FORMAT:
-            raise ValueError(f"onnx_path: {self.path} is not a kanweflow-export file (format {found!r}).")
+            raise ValueError(f"inference.onnx_path: {self.path} is not a kanweflow-export file (format {found!r}).")
         self.observation_keys = json.loads(self.metadata["observation_keys"])
         self.time_eps = float(self.metadata["time_eps"])
 
     @classmethod
     def for_policy(cls, policy) -> "OnnxRuntimeChunk":
-        """Open the file `policy.config` names (`onnx_path`, else `model.onnx` in the checkpoint directory)
+        """Open the file `policy.config` names (`inference.onnx_path`, else `model.onnx` in the checkpoint directory)
         and check that it was exported from this policy's observations, windows and weights."""
         config = policy.config
-        path = config.onnx_path
+        path = config.inference.onnx_path
         if path is None:
             if config.pretrained_path is None or not Path(config.pretrained_path).is_dir():
                 raise ValueError(
-                    "inference_backend='onnxruntime' needs `onnx_path` (the file `kanweflow-export` wrote) when the "
+                    "inference.backend='onnxruntime' needs `inference.onnx_path` (the file `kanweflow-export` wrote) when the "
                     "policy was not loaded from a local checkpoint directory (`--policy.path=DIR`)."
                 )
             path = Path(config.pretrained_path) / DEFAULT_FILENAME
-        runtime = cls(path, threads=config.onnx_threads, device=config.device)
+        runtime = cls(path, threads=config.inference.onnx_threads, device=config.device)
         expected = export_metadata(policy)
         stale = sorted(k for k in expected if k != "format" and runtime.metadata.get(k) != expected[k])
         if stale:
             what = "weights" if stale == ["weights_sha256"] else ", ".join(stale)
             raise ValueError(
-                f"onnx_path: {runtime.path} was exported from a different policy ({what} differ); re-run "
+                f"inference.onnx_path: {runtime.path} was exported from a different policy ({what} differ); re-run "
                 "`kanweflow-export --policy.path=<this checkpoint>`."
             )
         return runtime
