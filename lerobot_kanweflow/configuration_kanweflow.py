@@ -17,13 +17,14 @@ from lerobot.configs.video import DEFAULT_DEPTH_MIN
 from lerobot.optim import CosineDecayWithWarmupSchedulerConfig
 from lerobot.utils.constants import ACTION, OBS_STATE
 
-from .depth_calibration import (
+from .config_compat import LegacyFlatFields, register_encoder
+from .depth.calibration import (
     DepthCalibration,
     check_calibration_features,
     load_calibration_file,
     parse_calibration,
 )
-from .depth_sampling import SAMPLING_METHODS
+from .depth.sampling import SAMPLING_METHODS
 from .model.flow_matching import LOSS_REDUCTIONS, TIME_SAMPLINGS
 from .model.unet_inputs import check_horizon
 from .optim import FusedAdamWConfig
@@ -48,9 +49,93 @@ def is_depth_key(key: str) -> bool:
     return is_image_key(key) and key.endswith("_depth")
 
 
+def _check_choice(name: str, value: str, choices: tuple[str, ...]) -> None:
+    if value not in choices:
+        raise ValueError(f"`{name}` must be one of {choices}, got {value!r}.")
+
+
+@dataclass
+class WeightEMAConfig:
+    """The weights the policy acts with and checkpoints: an EMA of the trained weights (`--policy.ema.*`).
+
+    DP3 and FlowPolicy evaluate and save `ema_model`, an EMA of the policy's weights stepped after every
+    optimizer step, never the raw weights; their success rates are those of the average. The decay
+    after k updates follows their warm-up schedule (diffusers' `EMAModel` with `use_ema_warmup`):
+    with s = k - update_after_step - 1, decay = 0 for s <= 0, else
+    clip(1 - (1 + s / inv_gamma)^-power, min_decay, max_decay); power 3/4 reaches 0.999 after about 10k
+    updates. This is not the consistency target theta^- (`target_ema_decay`, a fixed 0.95), which only
+    provides regression targets in training.
+
+    LeRobot releases after 0.6.1 add a trainer-side `--ema.enable`; with it on, turn this one off
+    (`--policy.ema.enable=false`), or the weights would be averaged twice.
+    """
+
+    enable: bool = True
+    update_after_step: int = 0
+    inv_gamma: float = 1.0
+    power: float = 0.75
+    min_decay: float = 0.0
+    max_decay: float = 0.9999
+
+    def __post_init__(self):
+        if self.update_after_step < 0:
+            raise ValueError(f"`ema.update_after_step` must be >= 0, got {self.update_after_step}.")
+        if not self.inv_gamma > 0:
+            raise ValueError(f"`ema.inv_gamma` must be > 0, got {self.inv_gamma}.")
+        if not self.power > 0:
+            raise ValueError(f"`ema.power` must be > 0, got {self.power}.")
+        if not 0.0 <= self.min_decay <= self.max_decay < 1.0:
+            raise ValueError(
+                f"`ema.min_decay` and `ema.max_decay` must satisfy 0 <= min <= max < 1, got {self.min_decay}, "
+                f"{self.max_decay}."
+            )
+
+    def decay(self, updates_done: int) -> float:
+        """The decay of the next update after `updates_done` earlier ones."""
+        step = updates_done - self.update_after_step - 1
+        if step <= 0:
+            return 0.0
+        return min(max(1.0 - (1.0 + step / self.inv_gamma) ** -self.power, self.min_decay), self.max_decay)
+
+
+@dataclass
+class InferenceConfig:
+    """How `predict_action_chunk` / `select_action` compute a chunk (`--policy.inference.*`). Training is unaffected."""
+
+    # "torch": this policy's modules; "onnxruntime": the act path (encoders + `num_inference_steps` Euler
+    # steps + clip) exported by `kanweflow-export`, run by ONNX Runtime (`pip install
+    # lerobot_policy_kanweflow[export]`). The file must come from the weights this policy acts with
+    # (checked on the first chunk).
+    backend: str = "torch"
+    # The exported file; None = `model.onnx` in the checkpoint directory (`--policy.path`), where
+    # `kanweflow-export` writes it by default.
+    onnx_path: str | None = None
+    # ONNX Runtime intra-op threads; None = one per physical core (ONNX Runtime's default).
+    onnx_threads: int | None = None
+    # Compile the torch act path (encoders + velocity network + Euler step) with
+    # torch.compile(fullgraph=True, mode=torch_compile_mode) on the first chunk. fullgraph makes a graph
+    # break an error, not a silent slowdown.
+    torch_compile: bool = False
+    torch_compile_mode: str = "default"  # "default" | "reduce-overhead" | "max-autotune" | ...
+    # Real-Time Chunking (`lerobot-rollout --inference.type=rtc`): the next chunk's flow starts at this
+    # time from (1 - t0) noise + t0 * (the previous chunk's unexecuted actions, moved to the new chunk's
+    # time steps) instead of from noise at t = time_eps, and one network evaluation decodes it to t = 1;
+    # the actions executed while it is computed are kept exactly. With the paper's two segments, 0.5 is
+    # where the last segment starts: from there its consistency loss (segment end t = 1) and ACR both
+    # train exactly this one-step jump. Larger t0: smoother chunk boundaries, slower reaction to a
+    # changed observation. Must lie in the trained range [time_eps, 1 - delta_t].
+    rtc_start_time: float = 0.5
+
+    def __post_init__(self):
+        _check_choice("inference.backend", self.backend, INFERENCE_BACKENDS)
+        _check_choice("inference.torch_compile_mode", self.torch_compile_mode, COMPILE_MODES)
+        if self.onnx_threads is not None and self.onnx_threads < 1:
+            raise ValueError(f"`inference.onnx_threads` must be >= 1 or None, got {self.onnx_threads}.")
+
+
 @PreTrainedConfig.register_subclass("kanweflow")
 @dataclass
-class KANWeFlowConfig(PreTrainedConfig):
+class KANWeFlowConfig(PreTrainedConfig, LegacyFlatFields):
     """KAN-We-Flow: DP3-style encoders + RWKV-KAN UNet velocity field + consistency flow matching + ACR.
 
     Inputs: `observation.pointcloud` (N, 3|6) and/or camera images (`observation.image`,
@@ -109,14 +194,17 @@ class KANWeFlowConfig(PreTrainedConfig):
     # Eq. 5-6 give all channel-mixing maps as C x C; RWKV usually uses 4C.
     channel_mixing_hidden_ratio: float = 1.0
     attention_heads: int = 8
-    calibration: str = "group_kan"  # "group_kan" | "kan" (plain KAN) | "mlp" | "none"
+    # What calibrates the channels after the RWKV mixer: GroupKAN with channel affinity modulation
+    # (Eq. 11-14), a plain KAN, an MLP, or nothing (Tables IV-V).
+    channel_calibration: str = "group_kan"  # "group_kan" | "kan" | "mlp" | "none"
     kan_groups: int = 4
     kan_grid_size: int = 5
     kan_spline_order: int = 3
     # Width (as a multiple of the group width) and depth of the KAN inside each group.
     kan_hidden_ratio: float = 1.0
     kan_layers: int = 1
-    cam_reduction: int = 4
+    # Bottleneck of the channel affinity modulation MLP (Eq. 13): C -> C / reduction -> C.
+    channel_affinity_reduction: int = 4
     drop_path: float = 0.0
     # The `unet` control arm (DP3 ConditionalUnet1D: ~255M parameters).
     unet_down_dims: tuple[int, ...] = (512, 1024, 2048)
@@ -140,9 +228,9 @@ class KANWeFlowConfig(PreTrainedConfig):
     # The consistency target: "ema" = theta^- of Eq. 17-18, an EMA of the weights (decay below) under
     # no_grad; "online" = FlowPolicy's: the online network itself, with gradients through both branches.
     consistency_target: str = "ema"
-    # "mean": every term is a per-element mean (FlowPolicy's reduce_op, and what lambda_ACR = 1 was
-    # always trained with here; it makes ACR `horizon` times heavier relative to L_MFM than the literal
-    # Eq. 26); "paper": the literal squared norms (Eq. 21-22 summed over the chunk, Eq. 25 per step).
+    # "mean": every term is a per-element mean (FlowPolicy's reduce_op; it makes ACR `horizon` times
+    # heavier relative to L_MFM than the literal Eq. 26); "paper": the literal squared norms (Eq. 21-22
+    # summed over the chunk, Eq. 25 per step).
     loss_reduction: str = "mean"
     acr_weight: float = 1.0  # lambda_ACR of Eq. 26 (0 turns ACR off)
     target_ema_decay: float = 0.95  # the EMA target network theta^- (paper IV-C); unused with "online"
@@ -178,19 +266,8 @@ class KANWeFlowConfig(PreTrainedConfig):
     # this many frames in a row; then, or on the first frame, the step raises. 0: always raise.
     depth_max_empty_frames: int = 3
 
-    # --- Deployment (docs/deploy.md).
-    # Compile the act path (observation encoders + velocity network + Euler step) with
-    # torch.compile(fullgraph=True, mode=compile_mode) on the first chunk; `lerobot-rollout
-    # --use_torch_compile=true` sets it. fullgraph makes a graph break an error, not a silent slowdown.
-    compile_model: bool = False
-    compile_mode: str = "default"  # torch.compile mode: "default" | "reduce-overhead" | "max-autotune"
-    # Real-Time Chunking (`lerobot-rollout --inference.type=rtc`): the next chunk's flow starts at t0 from
-    # (1 - t0) noise + t0 * (the previous chunk's unexecuted actions, moved to the new chunk's time steps)
-    # instead of from noise at t = time_eps, and one network evaluation decodes it to t = 1; the actions
-    # executed while it is computed are kept exactly. With the paper's two segments, 0.5 is where the last
-    # segment starts: from there its consistency loss (segment end t = 1) and ACR both train exactly this
-    # one-step jump. Larger t0: smoother chunk boundaries, slower reaction to a changed observation.
-    rtc_start_time: float = 0.5
+    # --- The weights the policy acts with: an EMA of the trained weights (see `WeightEMAConfig`).
+    ema: WeightEMAConfig = field(default_factory=WeightEMAConfig)
 
     # --- Training presets (paper: AdamW, lr 1e-4; betas / weight decay / warm-up from DP3).
     optimizer_lr: float = 1e-4
@@ -204,29 +281,17 @@ class KANWeFlowConfig(PreTrainedConfig):
     # Cosine decay length; LeRobot shrinks warm-up and decay to fit shorter runs.
     scheduler_decay_steps: int = 300_000
 
-    # --- Inference backend (deployment; docs/speed.md). What computes a chunk in `predict_action_chunk`
-    # and `select_action`: "torch" (this policy's modules) or "onnxruntime", which runs the act path
-    # (encoders + `num_inference_steps` Euler steps + clip) exported by `kanweflow-export` with ONNX
-    # Runtime (`pip install lerobot_policy_kanweflow[export]`). The file must have been exported from
-    # the weights this policy holds (checked when the first chunk is computed). Training is unaffected.
-    inference_backend: str = "torch"
-    # The exported file; None = `model.onnx` in the checkpoint directory (`--policy.path`), where
-    # `kanweflow-export` writes it by default.
-    onnx_path: str | None = None
-    # ONNX Runtime intra-op threads; None = one per physical core (ONNX Runtime's default).
-    onnx_threads: int | None = None
+    # --- How a chunk is computed when acting (deployment; docs/deploy.md, docs/speed.md).
+    inference: InferenceConfig = field(default_factory=InferenceConfig)
 
     def __post_init__(self):
         super().__post_init__()
-        self._check_choice("backbone", self.backbone, BACKBONES)
-        self._check_choice("mixer", self.mixer, MIXERS)
-        self._check_choice("calibration", self.calibration, CALIBRATIONS)
-        self._check_choice("time_sampling", self.time_sampling, TIME_SAMPLINGS)
-        self._check_choice("consistency_target", self.consistency_target, CONSISTENCY_TARGETS)
-        self._check_choice("loss_reduction", self.loss_reduction, LOSS_REDUCTIONS)
-        self._check_choice("inference_backend", self.inference_backend, INFERENCE_BACKENDS)
-        if self.onnx_threads is not None and self.onnx_threads < 1:
-            raise ValueError(f"`onnx_threads` must be >= 1 or None, got {self.onnx_threads}.")
+        _check_choice("backbone", self.backbone, BACKBONES)
+        _check_choice("mixer", self.mixer, MIXERS)
+        _check_choice("channel_calibration", self.channel_calibration, CALIBRATIONS)
+        _check_choice("time_sampling", self.time_sampling, TIME_SAMPLINGS)
+        _check_choice("consistency_target", self.consistency_target, CONSISTENCY_TARGETS)
+        _check_choice("loss_reduction", self.loss_reduction, LOSS_REDUCTIONS)
         for name in ("n_obs_steps", "horizon", "n_action_steps", "num_segments", "num_inference_steps"):
             if getattr(self, name) < 1:
                 raise ValueError(f"`{name}` must be >= 1, got {getattr(self, name)}.")
@@ -252,7 +317,7 @@ class KANWeFlowConfig(PreTrainedConfig):
         # Every stage's width is split into channel groups (GroupKAN) or attention heads: check them all
         # here, naming the field, rather than inside the network when the policy is built.
         if self.backbone == "rwkv_kan":
-            divisors = {"kan_groups": self.kan_groups} if self.calibration == "group_kan" else {}
+            divisors = {"kan_groups": self.kan_groups} if self.channel_calibration == "group_kan" else {}
             if self.mixer == "attention":
                 divisors["attention_heads"] = self.attention_heads
             for name, divisor in divisors.items():
@@ -260,7 +325,7 @@ class KANWeFlowConfig(PreTrainedConfig):
                     raise ValueError(
                         f"Every width in `down_dims` {tuple(self.down_dims)} must be divisible by `{name}`={divisor}."
                     )
-        self._check_choice("depth_sampling", self.depth_sampling, SAMPLING_METHODS)
+        _check_choice("depth_sampling", self.depth_sampling, SAMPLING_METHODS)
         if self.depth_num_points < 1:
             raise ValueError(f"`depth_num_points` must be >= 1, got {self.depth_num_points}.")
         if not self.depth_voxel_size_m > 0:
@@ -269,11 +334,10 @@ class KANWeFlowConfig(PreTrainedConfig):
             raise ValueError(f"`depth_min_valid_m` must be >= 0 (metres), got {self.depth_min_valid_m}.")
         if self.depth_max_empty_frames < 0:
             raise ValueError(f"`depth_max_empty_frames` must be >= 0, got {self.depth_max_empty_frames}.")
-        self._check_choice("compile_mode", self.compile_mode, COMPILE_MODES)
-        if not self.time_eps <= self.rtc_start_time <= 1.0 - self.delta_t:
+        if not self.time_eps <= self.inference.rtc_start_time <= 1.0 - self.delta_t:
             raise ValueError(
-                "`rtc_start_time` must lie in the trained time range [time_eps, 1 - delta_t] = "
-                f"[{self.time_eps}, {1.0 - self.delta_t}], got {self.rtc_start_time}."
+                "`inference.rtc_start_time` must lie in the trained time range [time_eps, 1 - delta_t] = "
+                f"[{self.time_eps}, {1.0 - self.delta_t}], got {self.inference.rtc_start_time}."
             )
         self._read_depth_calibration()
 
@@ -292,11 +356,6 @@ class KANWeFlowConfig(PreTrainedConfig):
             self.depth_calibration_path = None
         if self.depth_calibration is not None:
             self.depth_calibration = parse_calibration(self.depth_calibration, source).to_dict()
-
-    @staticmethod
-    def _check_choice(name: str, value: str, choices: tuple[str, ...]) -> None:
-        if value not in choices:
-            raise ValueError(f"`{name}` must be one of {choices}, got {value!r}.")
 
     # --- Features.
     # Set by `set_dataset_feature_metadata` (LeRobot's `make_policy` calls it with the dataset's features):
@@ -460,7 +519,16 @@ class KANWeFlowConfig(PreTrainedConfig):
         return None
 
     @property
+    def compile_model(self) -> bool:
+        """`inference.torch_compile` under the name LeRobot's tools use: `lerobot-rollout --use_torch_compile`
+        sets `config.compile_model`, which `config_compat` forwards to the group."""
+        return self.inference.torch_compile
+
+    @property
     def executed_window(self) -> tuple[int, int]:
         """[start, stop) of the executed actions in the predicted chunk (also the ACR window, Eq. 25)."""
         start = self.n_obs_steps - 1
         return start, start + self.n_action_steps
+
+
+register_encoder(KANWeFlowConfig)

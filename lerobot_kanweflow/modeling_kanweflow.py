@@ -1,11 +1,13 @@
 """KAN-We-Flow policy ("KAN We Flow? Advancing Robotic Manipulation with 3D Flow Matching via KAN & RWKV").
 
-`KANWeFlowPolicy` is the LeRobot surface (training loss, action selection with observation/action
-queues, EMA target update); `KANWeFlowModel` is the network: DP3-style observation encoders that
-condition a velocity field v_theta(a_t, t | obs) over the action chunk (the RWKV-KAN UNet, or
-DP3's ConditionalUnet1D as the FlowPolicy control arm). The objective (multi-segment consistency
-flow matching against an EMA target + Action Consistency Regularisation) is in
-`model/flow_matching.py` (its options in `docs/objective.md`); acting is one network evaluation per chunk.
+`KANWeFlowPolicy` is the LeRobot surface: the training loss, the two weight averages `update()` moves
+(the consistency target and the EMA the policy acts with), and action selection with observation and
+action queues. `KANWeFlowModel` is the network: DP3-style observation encoders that condition a
+velocity field v_theta(a_t, t | obs) over the action chunk (the RWKV-KAN UNet, or DP3's
+ConditionalUnet1D as the FlowPolicy control arm). The objective (multi-segment consistency flow matching
+against an EMA target + Action Consistency Regularisation) is in `model/flow_matching.py` (its options
+in `docs/objective.md`); acting is one network evaluation per chunk. Checkpoint layout, inference
+backends, Real-Time Chunking and the model card are in `policy/`.
 """
 
 import copy
@@ -15,14 +17,11 @@ from collections import deque
 from pathlib import Path
 
 import torch
-from huggingface_hub import save_torch_state_dict
-from huggingface_hub.constants import SAFETENSORS_SINGLE_FILE
-from safetensors.torch import load_file
 from torch import Tensor, nn
 
 from lerobot.policies.pretrained import PreTrainedPolicy
 from lerobot.policies.utils import populate_queues
-from lerobot.utils.constants import ACTION, PRETRAINED_MODEL_DIR, TRAINING_STATE_DIR
+from lerobot.utils.constants import ACTION
 
 from .configuration_kanweflow import KANWeFlowConfig
 from .model.conditional_unet1d import ConditionalUnet1D
@@ -31,58 +30,16 @@ from .model.flow_matching import ConsistencyFlowMatching
 from .model.observation_encoder import ObservationEncoder
 from .model.rwkv_kan_unet import RWKVKANUNet
 from .observation_checks import check_observations
+from .policy import real_time_chunking
+from .policy.backends import make_chunk_backend
+from .policy.checkpoint import EMA_UPDATES_KEY, load_policy_weights, save_policy_weights
+from .policy.model_card import kanweflow_model_card
 
 # Normalised observations are clamped to [-B, B]. Training data lie in [-1, 1] (min-max) or within a
 # few std (mean-std), so this changes nothing the network was trained on; it stops a raw value far
 # outside the dataset's range (a sensor glitch, zero-variance stats) from overflowing float32 in the
 # FiLM-modulated blocks (normalised states of 1e10 gave NaN actions) and keeps actions finite.
 NORMALISED_INPUT_BOUND = 10.0
-
-# The EMA target is training state, not part of the deployed policy: `model.safetensors` holds the
-# online network only (what acting needs, half the size), and the target goes into the checkpoint's
-# `training_state/` directory beside LeRobot's optimizer and RNG state, where a resumed run finds it.
-# Hub pushes of the final policy upload `pretrained_model/` only, so they carry no target.
-TARGET_PREFIX = "target_model."
-TARGET_STATE_FILE = "kanweflow_ema_target.safetensors"
-
-
-def _save_one_file(state: dict[str, Tensor], path: Path) -> None:
-    """Write `state` to the safetensors file `path` as LeRobot writes a given state dict (no sharding,
-    shared tensors written once)."""
-    total_bytes = sum(t.numel() * t.element_size() for t in state.values())
-    pattern = path.stem + "{suffix}" + path.suffix
-    save_torch_state_dict(state, str(path.parent), filename_pattern=pattern, max_shard_size=max(total_bytes, 1))
-
-
-def target_state_path(pretrained_dir: str | Path) -> Path | None:
-    """Where the EMA target of the policy saved in `pretrained_dir` lives, or None if it has no such place.
-
-    Only `lerobot-train` checkpoints have one: `<checkpoint>/pretrained_model` next to
-    `<checkpoint>/training_state`. Any other directory (a hub download, a user's `save_pretrained`
-    folder) holds a policy for acting, without a target.
-    """
-    pretrained_dir = Path(pretrained_dir)
-    if pretrained_dir.name != PRETRAINED_MODEL_DIR:
-        return None
-    return pretrained_dir.parent / TRAINING_STATE_DIR / TARGET_STATE_FILE
-
-
-PLUGIN_DISTRIBUTION = "lerobot_policy_kanweflow"
-PAPER_TITLE = "KAN We Flow? Advancing Robotic Manipulation with 3D Flow Matching via KAN & RWKV"
-MODEL_CARD_SECTION = f"""
-## KAN-We-Flow
-
-This checkpoint is a KAN-We-Flow policy from the paper *{PAPER_TITLE}*: DP3-style point-cloud and
-state encoders condition an RWKV-KAN UNet velocity field, trained with consistency flow matching and
-Action Consistency Regularisation; one network evaluation per action chunk.
-
-LeRobot has no built-in `kanweflow` policy: install the plugin `{PLUGIN_DISTRIBUTION}`, which LeRobot
-discovers on its own, before loading this checkpoint with `--policy.path` or `from_pretrained`:
-
-```bash
-pip install {PLUGIN_DISTRIBUTION}
-```
-"""
 
 
 def loss_logs_for_lerobot(logs: dict[str, float]) -> dict[str, float]:
@@ -125,13 +82,13 @@ def build_velocity_net(config: KANWeFlowConfig, action_dim: int, global_cond_dim
         use_channel_mixing=config.use_channel_mixing,
         channel_hidden_ratio=config.channel_mixing_hidden_ratio,
         attention_heads=config.attention_heads,
-        calibration=config.calibration,
+        calibration=config.channel_calibration,
         kan_groups=config.kan_groups,
         kan_grid_size=config.kan_grid_size,
         kan_spline_order=config.kan_spline_order,
         kan_hidden_ratio=config.kan_hidden_ratio,
         kan_layers=config.kan_layers,
-        cam_reduction=config.cam_reduction,
+        cam_reduction=config.channel_affinity_reduction,
         drop_path=config.drop_path,
     )
 
@@ -202,12 +159,17 @@ class KANWeFlowPolicy(PreTrainedPolicy):
         super().__init__(config)
         config.validate_features()
         self.config = config
+        # The online network, trained by the optimizer.
         self.model = KANWeFlowModel(config)
-        # theta^- of Eq. 17-18: an EMA copy of the whole model (encoders included), updated by `update()`
-        # after every optimizer step. It is in the state dict (DDP broadcasts it, `policy.to()` moves it), but
-        # saved apart from the online weights (see `_save_pretrained`).
-        # With consistency_target="online" nothing reads it (the online model is its own target).
+        # theta^- of Eq. 17-18: an EMA copy of the whole model (encoders included) with the fixed decay
+        # `target_ema_decay`; it only provides regression targets. With consistency_target="online"
+        # nothing reads it (the online model is its own target).
         self.target_model = copy.deepcopy(self.model).requires_grad_(False)
+        # The weights the policy acts with and saves (DP3/FlowPolicy's `ema_model`), or None to act
+        # with the online weights (`ema.enable=false`).
+        self.ema_model = copy.deepcopy(self.model).requires_grad_(False) if config.ema.enable else None
+        if self.ema_model is not None:
+            self.register_buffer(EMA_UPDATES_KEY, torch.zeros((), dtype=torch.long))
         self.objective = ConsistencyFlowMatching(
             num_segments=config.num_segments,
             delta_t=config.delta_t,
@@ -223,31 +185,39 @@ class KANWeFlowPolicy(PreTrainedPolicy):
         self.observation_features = config.observation_features
         self.observation_keys = sorted(self.observation_features)
         self._queues: dict[str, deque] = {}
-        # ONNX Runtime session of `inference_backend="onnxruntime"`, opened by the first chunk.
-        self._onnx_runtime = None
+        self.chunk_backend = make_chunk_backend(self)
         self.reset()
-        if config.compile_model:
-            # Compiled on the first chunk (and again for the RTC start time, a second constant).
-            self._one_step_chunk = torch.compile(self._one_step_chunk, fullgraph=True, mode=config.compile_mode)
+
+    @property
+    def acting_model(self) -> KANWeFlowModel:
+        """The network `predict_action_chunk` and `select_action` run: the EMA when on, else the online one."""
+        return self.model if self.ema_model is None else self.ema_model
 
     # --- LeRobot training hooks.
     def get_optim_params(self):
         return self.model.parameters()
 
     def train(self, mode: bool = True):
-        # The target only provides regression targets: keep it deterministic (no dropout/drop-path).
+        # The averages are never trained: keep them deterministic (no dropout/drop-path).
         super().train(mode)
         self.target_model.eval()
+        if self.ema_model is not None:
+            self.ema_model.eval()
         return self
 
     @torch.no_grad()
     def update(self) -> None:
-        """Move the EMA target towards the online weights; `lerobot-train` calls it after each optimizer step.
+        """Move the weight averages towards the online weights; `lerobot-train` calls it after each optimizer step.
 
-        With `consistency_target="online"` the loss never reads the EMA target, so it is left as it is.
+        The consistency target moves with its fixed decay (unless `consistency_target="online"`, where
+        the loss never reads it); the acting EMA with its warm-up schedule (`WeightEMAConfig.decay`).
         """
         if self.config.consistency_target == "ema":
             update_ema_(self.target_model, self.model, self.config.target_ema_decay)
+        if self.ema_model is not None:
+            updates = getattr(self, EMA_UPDATES_KEY)
+            update_ema_(self.ema_model, self.model, self.config.ema.decay(int(updates)))
+            updates += 1
 
     def forward(self, batch: dict[str, Tensor]) -> tuple[Tensor, dict[str, float]]:
         """Training loss L_MFM + lambda_ACR * L_ACR (Eq. 26) and its parts for logging.
@@ -283,37 +253,22 @@ class KANWeFlowPolicy(PreTrainedPolicy):
         )
         return loss, loss_logs_for_lerobot(logs)
 
-    # --- Saving and loading (the EMA target apart from the deployed weights).
+    # --- Saving and loading (policy/checkpoint.py: acting weights apart from the training state).
     def _save_pretrained(self, save_directory: Path, state_dict: dict[str, Tensor] | None = None) -> None:
-        """Write config.json and model.safetensors (online network only); the target goes to training_state/.
+        """Write config.json and model.safetensors (the acting weights); the rest goes to training_state/.
 
         state_dict: a pre-gathered full state dict (LeRobot passes one under FSDP); default: this policy's.
         """
-        save_directory = Path(save_directory)
-        full = self.state_dict() if state_dict is None else state_dict
-        self.config._save_pretrained(save_directory)
-        online = {k: v for k, v in full.items() if not k.startswith(TARGET_PREFIX)}
-        _save_one_file(online, save_directory / SAFETENSORS_SINGLE_FILE)
-        target_path = target_state_path(save_directory)
-        if target_path is not None:
-            target_path.parent.mkdir(parents=True, exist_ok=True)
-            _save_one_file({k: v for k, v in full.items() if k.startswith(TARGET_PREFIX)}, target_path)
+        self.config._save_pretrained(Path(save_directory))
+        save_policy_weights(self.state_dict() if state_dict is None else state_dict, save_directory)
 
     @classmethod
     def _load_as_safetensor(cls, model: "KANWeFlowPolicy", model_file: str, map_location: str, strict: bool):
-        """Load model.safetensors and the EMA target: from that file (checkpoints written before the target
-        moved out), else from the checkpoint's training_state/, else a copy of the online weights.
+        """Load model.safetensors and the training state beside it (`load_policy_weights`).
 
         Loads on the CPU (`map_location` is not used); `from_pretrained` then moves the policy to its device.
         """
-        state = load_file(model_file)
-        if not any(k.startswith(TARGET_PREFIX) for k in state):
-            target_path = target_state_path(Path(model_file).parent)
-            if target_path is not None and target_path.is_file():
-                state.update(load_file(str(target_path)))
-            else:
-                online = {k.removeprefix("model."): v for k, v in state.items() if k.startswith("model.")}
-                state.update({TARGET_PREFIX + k: v for k, v in online.items()})
+        state = load_policy_weights(model_file, with_ema=model.ema_model is not None)
         missing, unexpected = model.load_state_dict(state, strict=strict)
         if missing or unexpected:
             logging.warning(f"Loading {model_file}: missing keys {missing}, unexpected keys {unexpected}.")
@@ -329,26 +284,17 @@ class KANWeFlowPolicy(PreTrainedPolicy):
         cfg=None,
         dataset_meta=None,
     ):
-        """LeRobot's model card plus a section naming the paper and this plugin.
-
-        A card that only says `kanweflow` would leave a reader of the Hub page unable to load the
-        checkpoint: LeRobot has no such policy built in, it needs the plugin installed.
-
-        LeRobot 0.6.1 renders the card in this method (`push_model_to_hub` calls it with all six
-        arguments). LeRobot's main branch (0.6.2.dev) drops the method for a free function
-        `lerobot.common.train_utils.generate_model_card(model_cfg, cfg, dataset_meta)`, and its
-        `publish_trained_model` calls `model.generate_model_card(dataset_repo_id, model_type, license,
-        tags)` when the policy class defines one: the section is added on both.
-        """
-        lerobot_card = getattr(super(), "generate_model_card", None)
-        if lerobot_card is not None:
-            card = lerobot_card(dataset_repo_id, model_type, license, tags, cfg=cfg, dataset_meta=dataset_meta)
-        else:
-            from lerobot.common.train_utils import generate_model_card
-
-            card = generate_model_card(self.config, cfg=cfg, dataset_meta=dataset_meta)
-        card.text += MODEL_CARD_SECTION
-        return card
+        """LeRobot's model card plus a section naming the paper and this plugin (policy/model_card.py)."""
+        return kanweflow_model_card(
+            getattr(super(), "generate_model_card", None),
+            self.config,
+            dataset_repo_id,
+            model_type,
+            license,
+            tags,
+            cfg,
+            dataset_meta,
+        )
 
     # --- Acting.
     def reset(self) -> None:
@@ -377,8 +323,9 @@ class KANWeFlowPolicy(PreTrainedPolicy):
         inference_delay, prev_chunk_left_over: Real-Time Chunking, as LeRobot's RTC engine passes them.
             prev_chunk_left_over: the previous chunk's not yet executed (normalised) actions, (K, A) or
             (B, K, A), row 0 being this chunk's first step; trailing all-zero rows are the engine's
-            padding. The flow then starts from them, partially noised (`_flow_start`), and the first
-            `inference_delay` of them, executed while this chunk is computed, are returned unchanged.
+            padding. The flow then starts from them, partially noised (`policy/real_time_chunking.py`),
+            and the first `inference_delay` of them, executed while this chunk is computed, are
+            returned unchanged.
         """
         if inference_delay is not None and inference_delay < 0:
             raise ValueError(f"`inference_delay` must be >= 0, got {inference_delay}.")
@@ -388,12 +335,16 @@ class KANWeFlowPolicy(PreTrainedPolicy):
         batch_size = first.shape[0]
         shape = (batch_size, self.config.horizon, self.config.action_feature.shape[0])
         if noise is None:
-            noise = torch.randn(shape, device=first.device, dtype=next(self.model.parameters()).dtype)
+            noise = torch.randn(shape, device=first.device, dtype=next(self.acting_model.parameters()).dtype)
         elif tuple(noise.shape) != shape:
             raise ValueError(f"`noise` must have shape {shape}, got {tuple(noise.shape)}.")
-        prefix = self._rtc_prefix(prev_chunk_left_over, batch_size, noise)
-        start, start_time = self._flow_start(noise, prefix)
-        chunk = self._compute_chunk(observations, start, start_time)
+        prefix = real_time_chunking.leftover_prefix(
+            prev_chunk_left_over, batch_size, self.config.action_feature.shape[0], like=noise
+        )
+        start, start_time = real_time_chunking.flow_start(
+            noise, prefix, self.config.executed_window[0], self.config.inference.rtc_start_time
+        )
+        chunk = self.chunk_backend(observations, start, start_time)
         if not torch.isfinite(chunk).all():
             raise RuntimeError("The velocity network produced non-finite actions; the weights are corrupt.")
         window_start, window_stop = self.config.executed_window
@@ -402,78 +353,6 @@ class KANWeFlowPolicy(PreTrainedPolicy):
             kept = min(inference_delay, prefix.shape[1], chunk.shape[1])
             chunk[:, :kept] = prefix[:, :kept]
         return chunk
-
-    def _compute_chunk(self, observations: dict[str, Tensor], start: Tensor, start_time: float | None) -> Tensor:
-        """The full normalised chunk (B, horizon, A) by the configured `inference_backend`.
-
-        observations: checked (B, n_obs, ...) tensors; start: (B, horizon, A), the flow's start at
-        `start_time` (None: noise at t = eps; a Real-Time Chunking start is the partially noised previous
-        chunk at `rtc_start_time`). The exported ONNX graph takes the start time as an input, so both
-        kinds of chunk run on ONNX Runtime.
-        """
-        if self.config.inference_backend == "onnxruntime":
-            if self._onnx_runtime is None:
-                from .export.onnx_runtime import OnnxRuntimeChunk
-
-                self._onnx_runtime = OnnxRuntimeChunk.for_policy(self)
-            return self._onnx_runtime(observations, start, start_time)
-        return self._one_step_chunk(observations, start, start_time)
-
-    def _one_step_chunk(self, observations: dict[str, Tensor], start: Tensor, start_time: float | None) -> Tensor:
-        """The PyTorch act path (`KANWeFlowModel.sample_chunk`) from `start` at `start_time` to t = 1.
-
-        `config.num_inference_steps` network evaluations (one by default). `compile_model` compiles this
-        method, without graph breaks.
-        """
-        return self.model.sample_chunk(
-            observations,
-            start,
-            self.objective,
-            self.config.num_inference_steps,
-            self.config.clip_actions,
-            start_time=start_time,
-        )
-
-    def _rtc_prefix(self, prev_chunk_left_over: Tensor | None, batch_size: int, like: Tensor) -> Tensor | None:
-        """`prev_chunk_left_over` as (B, K, A) on the model's device without the padding rows, or None."""
-        if prev_chunk_left_over is None:
-            return None
-        action_dim = self.config.action_feature.shape[0]
-        prefix = prev_chunk_left_over
-        if prefix.ndim == 2:
-            prefix = prefix.unsqueeze(0).expand(batch_size, -1, -1)
-        if prefix.ndim != 3 or prefix.shape[0] != batch_size or prefix.shape[2] != action_dim:
-            raise ValueError(
-                f"`prev_chunk_left_over` must have shape (K, {action_dim}) or ({batch_size}, K, {action_dim}), "
-                f"got {tuple(prev_chunk_left_over.shape)}."
-            )
-        # LeRobot's RTC engine right-pads the leftover with all-zero rows up to its execution horizon
-        # (`_normalize_prev_actions_length`). A network output is exactly 0.0 in every action dimension
-        # with probability zero, so trailing all-zero rows are padding, not actions.
-        is_action = (prefix != 0).any(dim=2).any(dim=0)
-        if not is_action.any():
-            return None
-        length = int(is_action.nonzero().max()) + 1
-        return prefix[:, :length].to(device=like.device, dtype=like.dtype)
-
-    def _flow_start(self, noise: Tensor, prefix: Tensor | None) -> tuple[Tensor, float | None]:
-        """Where the flow starts: pure noise at t = eps, or, with an RTC prefix, the path point at t0.
-
-        The previous chunk's leftover, moved to this chunk's time steps (`prefix` (B, K, A) fills the
-        executed window from its first step on; steps before the window take its first action, steps
-        past its end its last one), is noised as training noises expert chunks (Eq. 15):
-        a_t0 = (1 - t0) noise + t0 guess, t0 = `rtc_start_time`. The network was trained to decode any
-        a_t in one step, a_t + (1 - t) v(a_t, t) ~ a_1 (ACR, and the last segment's consistency loss),
-        so the new chunk is a sample for the new observation that stays close to the previous plan.
-        noise: (B, horizon, A) -> ((B, horizon, A), start time or None for eps).
-        """
-        if prefix is None:
-            return noise, None
-        window_start = self.config.executed_window[0]
-        steps = torch.arange(self.config.horizon, device=noise.device) - window_start
-        guess = prefix[:, steps.clamp(0, prefix.shape[1] - 1)]
-        t0 = self.config.rtc_start_time
-        return (1.0 - t0) * noise + t0 * guess, t0
 
     def _observation_window(self, batch: dict[str, Tensor]) -> dict[str, Tensor]:
         """`batch` with (B, n_obs, ...) windows: as given, or built from the observation history.

@@ -35,7 +35,7 @@ CONFIG_KWARGS = dict(
     pointcloud_feature_dim=8,
     state_hidden_dims=(8, 8),
     kan_grid_size=3,
-    cam_reduction=2,
+    channel_affinity_reduction=2,
     device="cpu",
 )
 

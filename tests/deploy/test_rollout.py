@@ -59,7 +59,7 @@ def count_calls(ctx):
 
         return wrapper
 
-    policy.model.velocity_net.register_forward_hook(lambda *_: counts.__setitem__("network", counts["network"] + 1))
+    policy.acting_model.velocity_net.register_forward_hook(lambda *_: counts.__setitem__("network", counts["network"] + 1))
     policy.predict_action_chunk = counted("chunks", policy.predict_action_chunk)
     robot.send_action = counted("actions", robot.send_action)
     return counts

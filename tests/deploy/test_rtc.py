@@ -39,7 +39,7 @@ def leftover(rows: int, seed: int = 1) -> torch.Tensor:
 
 def record_network_inputs(policy) -> list[tuple[torch.Tensor, torch.Tensor]]:
     inputs = []
-    policy.model.velocity_net.register_forward_pre_hook(lambda _, args: inputs.append((args[0].clone(), args[1].clone())))
+    policy.acting_model.velocity_net.register_forward_pre_hook(lambda _, args: inputs.append((args[0].clone(), args[1].clone())))
     return inputs
 
 
@@ -78,7 +78,7 @@ def test_rtc_flow_starts_from_the_partially_noised_previous_chunk():
     # steps 1, 2 take the two leftover actions, step 3 is past them (last leftover action).
     assert cfg.horizon == 4 and cfg.executed_window == (1, 4)
     guess = torch.stack([prev[0], prev[0], prev[1], prev[1]])[None]
-    t0 = cfg.rtc_start_time
+    t0 = cfg.inference.rtc_start_time
     start, time = inputs[0]
     torch.testing.assert_close(start, (1 - t0) * noise + t0 * guess, rtol=0, atol=1e-6)
     assert torch.equal(time, torch.full((1,), t0))
@@ -195,7 +195,7 @@ def test_chunk_boundaries_are_smoother_with_rtc_on_the_sim_robot(tmp_path):
     policy = make_policy()
     horizon = policy.config.horizon
     field = ChunkOffsetFlowMap(mean=torch.tensor([0.2, -0.1, 0.0, 0.3]), std=0.4, horizon=horizon)
-    policy.model.velocity_net = field
+    policy.acting_model.velocity_net = field
     robot = make_robot_from_config(
         sim_robot_config(tmp_path, use_rgb=False, use_depth=False, pointcloud=True)
     )
@@ -210,7 +210,7 @@ def test_chunk_boundaries_are_smoother_with_rtc_on_the_sim_robot(tmp_path):
         return jumps.square().mean().sqrt().item()
 
     ratio = rms(smooth) / rms(plain)
-    expected = field.expected_jump_ratio(policy.config.rtc_start_time)  # 0.61 for s = 0.4, T = 4, t0 = 0.5
+    expected = field.expected_jump_ratio(policy.config.inference.rtc_start_time)  # 0.61 for s = 0.4, T = 4, t0 = 0.5
     # 160 jumps per run: each RMS has a relative standard error of about 6%, the ratio about 8%.
     assert ratio < 0.8, (ratio, expected)
     assert abs(ratio - expected) < 0.15, (ratio, expected)

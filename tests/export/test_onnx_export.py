@@ -1,4 +1,4 @@
-"""`kanweflow-export` + `inference_backend="onnxruntime"`: the ONNX act path acts like eager PyTorch.
+"""`kanweflow-export` + `inference.backend="onnxruntime"`: the ONNX act path acts like eager PyTorch.
 
 One tiny policy reading every modality (state, cloud, camera image) is saved as a checkpoint and exported
 once by the command-line tool; the tests load it back with either backend and compare what the
@@ -16,6 +16,7 @@ from lerobot.configs.policies import PreTrainedConfig
 from lerobot.configs.types import FeatureType, PolicyFeature
 
 from lerobot_kanweflow import KANWeFlowConfig, KANWeFlowPolicy
+from lerobot_kanweflow.configuration_kanweflow import InferenceConfig
 
 pytest.importorskip("onnxruntime")
 pytest.importorskip("onnxscript")
@@ -46,11 +47,12 @@ def checkpoint(tmp_path_factory):
 
 
 def load(directory, backend: str, **overrides) -> KANWeFlowPolicy:
-    """The checkpoint as `--policy.path=DIR --policy.inference_backend=<backend>` loads it."""
+    """The checkpoint as `--policy.path=DIR --policy.inference.backend=<backend>` loads it; `overrides` are
+    fields of the inference group, or of the config itself."""
     config = PreTrainedConfig.from_pretrained(directory)
-    config.inference_backend = backend
+    config.inference.backend = backend
     for key, value in overrides.items():
-        setattr(config, key, value)
+        setattr(config.inference if hasattr(config.inference, key) else config, key, value)
     config.pretrained_path = directory
     return KANWeFlowPolicy.from_pretrained(directory, config=config)
 
@@ -70,7 +72,7 @@ def test_exported_chunks_equal_eager_ones(checkpoint, batch):
     obs, start = observations(batch), noise(batch)
     expected = eager.predict_action_chunk(obs, noise=start)
     got = exported.predict_action_chunk(obs, noise=start)
-    assert exported._onnx_runtime is not None  # the chunk really came from ONNX Runtime
+    assert exported.chunk_backend.runtime is not None  # the chunk really came from ONNX Runtime
     assert got.shape == expected.shape == (batch, 3, 4)
     torch.testing.assert_close(got, expected, atol=TOLERANCE, rtol=0)
     # Every modality reaches the exported graph: changing any one input changes the actions.
@@ -104,7 +106,7 @@ def test_a_cloud_of_another_size_is_accepted_as_in_eager(checkpoint):
 def test_an_export_of_other_weights_is_refused(checkpoint):
     exported = load(checkpoint, "onnxruntime")
     with torch.no_grad():
-        next(exported.model.velocity_net.parameters()).add_(1e-3)
+        next(exported.acting_model.velocity_net.parameters()).add_(1e-3)
     with pytest.raises(ValueError, match="different policy .*weights.*kanweflow-export"):
         exported.predict_action_chunk(observations(1), noise=noise(1))
 
@@ -126,7 +128,7 @@ def test_int8_export_keeps_the_checks_and_stays_close(checkpoint, tmp_path):
     policy = load(checkpoint, "onnxruntime", onnx_path=str(quantized))
     obs, start = observations(8), noise(8)
     got = policy.predict_action_chunk(obs, noise=start)
-    assert policy._onnx_runtime.metadata["quantization"] == "int8"
+    assert policy.chunk_backend.runtime.metadata["quantization"] == "int8"
     difference = (got - load(checkpoint, "torch").predict_action_chunk(obs, noise=start)).abs().max()
     # int8 weights change the actions (it is not the float graph) but not by more than a small part of [-1, 1].
     assert 0 < difference < 0.2
@@ -135,18 +137,18 @@ def test_int8_export_keeps_the_checks_and_stays_close(checkpoint, tmp_path):
 def test_an_infinite_velocity_is_reported_although_actions_are_clipped(checkpoint):
     policy = load(checkpoint, "torch")
     with torch.no_grad():
-        policy.model.velocity_net.head[-1].bias.fill_(float("inf"))
+        policy.acting_model.velocity_net.head[-1].bias.fill_(float("inf"))
     with pytest.raises(RuntimeError, match="non-finite actions"):
         policy.predict_action_chunk(observations(1), noise=noise(1))
 
 
 @pytest.mark.parametrize(
     "field, value, match",
-    [("inference_backend", "tensorrt", "inference_backend"), ("onnx_threads", 0, "onnx_threads")],
+    [("backend", "tensorrt", "inference.backend"), ("onnx_threads", 0, "inference.onnx_threads")],
 )
 def test_config_rejects_bad_backend_settings(field, value, match):
     with pytest.raises(ValueError, match=match):
-        KANWeFlowConfig(**{field: value})
+        InferenceConfig(**{field: value})
 
 
 def test_runtime_refuses_a_file_that_is_not_an_export(tmp_path):
@@ -175,19 +177,19 @@ def test_rtc_chunks_run_on_onnx_runtime_like_eager_ones(checkpoint, batch):
     """A Real-Time Chunking start (the previous chunk's leftover, noised to rtc_start_time) goes through the
     exported graph, one network evaluation per chunk, within the tolerance of eager PyTorch."""
     eager, exported = load(checkpoint, "torch"), load(checkpoint, "onnxruntime", rtc_start_time=0.6)
-    eager.config.rtc_start_time = 0.6
+    eager.config.inference.rtc_start_time = 0.6
     obs, start, leftover = observations(batch, seed=4), noise(batch, seed=5), rtc_leftover(batch)
     evaluations = {"eager": 0, "exported": 0}
     for name, policy in (("eager", eager), ("exported", exported)):
-        policy.model.velocity_net.register_forward_hook(lambda *_, name=name: evaluations.__setitem__(name, evaluations[name] + 1))
+        policy.acting_model.velocity_net.register_forward_hook(lambda *_, name=name: evaluations.__setitem__(name, evaluations[name] + 1))
     expected = eager.predict_action_chunk(obs, noise=start, inference_delay=1, prev_chunk_left_over=leftover)
     got = exported.predict_action_chunk(obs, noise=start, inference_delay=1, prev_chunk_left_over=leftover)
     # One evaluation per chunk in eager; none of PyTorch's with the ONNX backend: ONNX Runtime computed it.
-    assert evaluations == {"eager": 1, "exported": 0} and exported._onnx_runtime is not None
+    assert evaluations == {"eager": 1, "exported": 0} and exported.chunk_backend.runtime is not None
     torch.testing.assert_close(got, expected, atol=TOLERANCE, rtol=0)
     torch.testing.assert_close(got[:, :1], leftover[:, :1])  # the executed prefix is kept exactly
     # The start time reaches the graph: another one gives other actions.
-    exported.config.rtc_start_time = eager.config.rtc_start_time = 0.2
+    exported.config.inference.rtc_start_time = eager.config.inference.rtc_start_time = 0.2
     other = exported.predict_action_chunk(obs, noise=start, prev_chunk_left_over=leftover)
     torch.testing.assert_close(other, eager.predict_action_chunk(obs, noise=start, prev_chunk_left_over=leftover), atol=TOLERANCE, rtol=0)
     assert (other - got)[:, 1:].abs().max() > 1e-3

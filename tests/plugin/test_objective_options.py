@@ -84,14 +84,17 @@ def test_ema_target_runs_the_target_model_without_gradients():
     assert calls[0][2].requires_grad and not calls[1][2].requires_grad
 
 
-def test_update_leaves_everything_alone_with_the_online_target():
+def test_update_leaves_the_unused_target_alone_with_the_online_target():
     policy = make_policy(consistency_target="online")
     with torch.no_grad():
         for p in policy.model.parameters():
             p.add_(1.0)
     before = {k: v.clone() for k, v in policy.state_dict().items()}
     policy.update()
-    assert all(torch.equal(v, before[k]) for k, v in policy.state_dict().items())
+    after = policy.state_dict()
+    # Only the acting EMA moves (its first update copies the online weights); target and online stay.
+    moved = {k for k, v in after.items() if not torch.equal(v, before[k])}
+    assert moved and all(k.startswith("ema_model.") or k == "ema_updates" for k in moved)
 
 
 def test_paper_reduction_scales_each_term_by_the_elements_its_norm_sums():

@@ -32,7 +32,7 @@ def training_batch(batch=4, seed=0):
 
 def count_network_calls(policy):
     calls = []
-    policy.model.velocity_net.register_forward_hook(lambda *_: calls.append(1))
+    policy.acting_model.velocity_net.register_forward_hook(lambda *_: calls.append(1))
     return calls
 
 
@@ -142,8 +142,8 @@ def test_one_step_chunk_equals_a_hand_computed_euler_step():
     # clipped to the normalised action range [-1, 1] (the projection Pi_a).
     eps = policy.config.time_eps
     with torch.no_grad():
-        cond = policy.model.encode(obs)
-        velocity = policy.model.velocity(noise, torch.full((1,), eps), cond)
+        cond = policy.acting_model.encode(obs)
+        velocity = policy.acting_model.velocity(noise, torch.full((1,), eps), cond)
         expected = (noise + (1 - eps) * velocity).clamp(-1, 1)
     start, stop = policy.config.executed_window
     torch.testing.assert_close(chunk, expected[:, start:stop])
@@ -472,7 +472,7 @@ def test_select_action_stacks_the_observation_windows_of_the_papers_schedule():
     "overrides",
     [
         {"down_dims": (256, 512, 830)},  # the first width divides by kan_groups=4, the last does not
-        {"down_dims": (32, 64, 100), "mixer": "attention", "attention_heads": 8, "calibration": "none"},
+        {"down_dims": (32, 64, 100), "mixer": "attention", "attention_heads": 8, "channel_calibration": "none"},
     ],
 )
 def test_every_stage_width_is_checked_against_groups_and_heads(overrides):

@@ -1,5 +1,7 @@
 """The committed checkpoint `tests/artifacts/kanweflow_tiny/` (written by an earlier version of the code,
 see `tests/artifacts/README.md`) still loads, through LeRobot's own loaders, and still acts the same.
+Its `config.json` has the flat field names of before the config groups (`inference_backend`,
+`calibration`, ...): loading it exercises `config_compat`.
 
 Reference: the actions saved next to it when it was written (fixed observation and flow noise).
 Tolerance 1e-6 (post-processed action units, ranges ~2-3): the float32 round-off a different BLAS
@@ -51,7 +53,49 @@ def test_compat_checkpoint_restores_online_and_target_weights_exactly():
     policy = load_policy()
     saved = load_file(str(ARTIFACT / "model.safetensors"))
     state = policy.state_dict()
-    assert saved.keys() == state.keys()
+    # The artifact predates the acting EMA: it starts as the saved (online) weights, with no update yet.
+    ema = {k: v for k, v in state.items() if k.startswith("ema_model.") or k == "ema_updates"}
+    assert saved.keys() == state.keys() - ema.keys()
     assert all(torch.equal(saved[k], state[k]) for k in saved)
+    assert all(torch.equal(v, saved[k.removeprefix("ema_")]) for k, v in ema.items() if k != "ema_updates")
+    assert int(ema["ema_updates"]) == 0
     # The artifact's target differs from its online model, so a loader that rebuilt one from the other fails here.
     assert any(not torch.equal(saved[k], saved["target_" + k]) for k in saved if k.startswith("model."))
+
+
+
+def test_the_flat_names_of_old_configs_land_in_their_groups_and_are_not_saved_again(tmp_path):
+    """The artifact's flat `calibration`/`cam_reduction`, plus the flat deployment names configs had
+    before the groups (as `config.json` of such a checkpoint lists them), load into their new places."""
+    import json
+
+    flat = json.loads((ARTIFACT / "config.json").read_text())
+    assert {"calibration", "cam_reduction"} <= flat.keys()
+    flat.update(inference_backend="onnxruntime", onnx_path="exported.onnx", onnx_threads=3, compile_model=True,
+                compile_mode="max-autotune", rtc_start_time=0.3)
+    (tmp_path / "old").mkdir()
+    (tmp_path / "old" / "config.json").write_text(json.dumps(flat))
+    register_third_party_plugins()
+    config = PreTrainedConfig.from_pretrained(tmp_path / "old")
+    assert config.channel_calibration == flat["calibration"]
+    assert config.channel_affinity_reduction == flat["cam_reduction"] != 4  # not the default: really read
+    inference = config.inference
+    assert (inference.backend, inference.onnx_path, inference.onnx_threads) == ("onnxruntime", "exported.onnx", 3)
+    assert (inference.torch_compile, inference.torch_compile_mode, inference.rtc_start_time) == (True, "max-autotune", 0.3)
+    (tmp_path / "new").mkdir()
+    config._save_pretrained(tmp_path / "new")
+    rewritten = json.loads((tmp_path / "new" / "config.json").read_text())
+    assert not {"calibration", "cam_reduction", "inference_backend", "rtc_start_time", "compile_model"} & rewritten.keys()
+    assert rewritten["inference"]["rtc_start_time"] == 0.3 and rewritten["type"] == "kanweflow"
+
+
+def test_an_old_flat_value_is_validated_in_its_group(tmp_path):
+    import json
+
+    import pytest
+
+    flat = {**json.loads((ARTIFACT / "config.json").read_text()), "inference_backend": "tensorrt"}
+    (tmp_path / "config.json").write_text(json.dumps(flat))
+    register_third_party_plugins()
+    with pytest.raises(ValueError, match="inference.backend"):
+        PreTrainedConfig.from_pretrained(tmp_path)

@@ -1,7 +1,9 @@
 """`lerobot-train --config_path=<ckpt>/pretrained_model/train_config.json --resume=true` continues the run.
 
-The EMA target is saved in the checkpoint's `training_state/` (not in `pretrained_model/model.safetensors`)
-and loaded from there by `from_pretrained` of `<checkpoint>/pretrained_model`, the path `--resume` takes.
+`pretrained_model/model.safetensors` holds the acting weights (the EMA of the weights); the online
+weights, the EMA's update count and the consistency target are saved in the checkpoint's
+`training_state/` and loaded from there by `from_pretrained` of `<checkpoint>/pretrained_model`, the
+path `--resume` takes.
 
 Reference: one uninterrupted 4-step run (batch 36 of the 72-frame tiny dataset = 2 steps per epoch,
 a checkpoint after every step). Every comparison is bit-exact (tolerance 0): the runs use the same
@@ -67,8 +69,9 @@ def resumed_at_epoch_boundary(straight):
 def test_resume_restores_weights_target_optimizer_scheduler_and_rng_bit_exactly(straight, resumed_at_epoch_boundary):
     dump, _ = resumed_at_epoch_boundary
     before_straight, before_resumed = load_step(straight / "dump_straight", 2), load_step(dump, 2)
-    # `lr` is the scheduler's output at the restored step; `online`/`target` are the whole state dict.
-    assert_equal_groups(before_straight, before_resumed, ["online", "target", "optim", "lr", "rng", "batch"])
+    # `lr` is the scheduler's output at the restored step; `online`/`target`/`ema` are the whole state dict.
+    assert group(before_straight, "ema"), "the probe recorded no acting EMA: is `ema.enable` on by default?"
+    assert_equal_groups(before_straight, before_resumed, ["online", "target", "ema", "optim", "lr", "rng", "batch"])
     # The resumed process really started at step 2 (no earlier step recorded).
     assert sorted(p.name for p in dump.iterdir()) == ["rank0_step0002.safetensors", "rank0_step0003.safetensors"]
 
@@ -80,12 +83,14 @@ def test_n_steps_straight_equal_half_plus_resume_plus_half(straight, resumed_at_
     expected = load_file(str(straight / "straight_final" / "pretrained_model" / "model.safetensors"))
     got = load_file(str(out / "checkpoints" / f"{STEPS:06d}" / "pretrained_model" / "model.safetensors"))
     assert expected.keys() == got.keys()
-    # The deployed weights are the online network only; the EMA target is training state (below).
+    # The deployed weights are the acting EMA alone, not the online weights (training state, below).
     assert expected and all(k.startswith("model.") for k in expected)
+    online = load_file(str(straight / "straight_final" / "training_state" / "kanweflow_online_weights.safetensors"))
+    assert any(not torch.equal(expected[k], online[k]) for k in expected)
     differing = [k for k in expected if not torch.equal(expected[k], got[k])]
     assert not differing, f"{len(differing)} tensors differ, e.g. {differing[:3]}"
     # The training state written at the end (EMA target, optimizer, scheduler, RNG, step) matches too.
-    for name in ("kanweflow_ema_target.safetensors", "optimizer_state.safetensors", "optimizer_param_groups.json",
+    for name in ("kanweflow_ema_target.safetensors", "kanweflow_online_weights.safetensors", "optimizer_state.safetensors", "optimizer_param_groups.json",
                  "scheduler_state.json", "rng_state.safetensors", "training_step.json"):
         a = straight / "straight_final" / "training_state" / name
         b = out / "checkpoints" / f"{STEPS:06d}" / "training_state" / name
@@ -101,7 +106,7 @@ def test_unmodified_lerobot_resume_in_epoch_1_replays_epoch_0_order(straight):
     """Pins LeRobot 0.6.1 issue 1 (see module docstring). If this fails, LeRobot fixed it: drop the workaround."""
     dump, _ = resume(straight, 2, "boundary_plain")
     before_straight, before_resumed = load_step(straight / "dump_straight", 2), load_step(dump, 2)
-    assert_equal_groups(before_straight, before_resumed, ["online", "target", "optim", "lr", "rng"])
+    assert_equal_groups(before_straight, before_resumed, ["online", "target", "ema", "optim", "lr", "rng"])
     first_epoch_batch = group(load_step(straight / "dump_straight", 0), "batch")
     assert_equal_groups(first_epoch_batch, group(before_resumed, "batch"), ["batch"])
 
@@ -111,7 +116,7 @@ def test_unmodified_lerobot_resume_mid_epoch_shifts_torch_rng_by_one_draw(straig
     """Pins LeRobot 0.6.1 issue 2: everything restored, the torch RNG then advanced by the iterator's seed draw."""
     dump, _ = resume(straight, 1, "mid_epoch_plain")
     before_straight, before_resumed = load_step(straight / "dump_straight", 1), load_step(dump, 1)
-    assert_equal_groups(before_straight, before_resumed, ["online", "target", "optim", "lr", "batch"])
+    assert_equal_groups(before_straight, before_resumed, ["online", "target", "ema", "optim", "lr", "batch"])
     torch_state = torch.get_rng_state()
     try:
         torch.set_rng_state(before_straight["rng.torch_rng_state"])

@@ -43,6 +43,15 @@ def _optimizer_tensors(optimizer) -> dict[str, torch.Tensor]:
     return out
 
 
+def _group_of(state_key: str) -> str:
+    """The record group of a policy state-dict key: the consistency target, the acting EMA, or the online weights."""
+    if state_key.startswith("target_model."):
+        return "target"
+    if state_key.startswith("ema_model.") or state_key == "ema_updates":
+        return "ema"
+    return "online"
+
+
 def install(dump_dir: Path, fix_resume_epoch: bool) -> None:
     import lerobot.scripts.lerobot_train as lerobot_train
     from lerobot.utils.random_utils import serialize_rng_state
@@ -55,8 +64,7 @@ def install(dump_dir: Path, fix_resume_epoch: bool) -> None:
         rank = accelerator.process_index
         unwrapped = accelerator.unwrap_model(policy)
         record = {
-            **{f"{'target' if k.startswith('target_model.') else 'online'}.{k}": v.detach().clone()
-               for k, v in unwrapped.state_dict().items()},
+            **{f"{_group_of(k)}.{k}": v.detach().clone() for k, v in unwrapped.state_dict().items()},
             **_optimizer_tensors(optimizer),
             **{f"rng.{k}": v.clone() for k, v in serialize_rng_state().items()},
             **{f"batch.{k}": v.detach().clone() for k, v in batch.items() if isinstance(v, torch.Tensor)},
