@@ -195,7 +195,7 @@ def test_a_recalibration_that_would_break_the_normaliser_or_the_inputs_is_refuse
 
 
 def test_the_command_refuses_an_existing_output_and_changes_to_the_trained_policy(tmp_path, monkeypatch):
-    from lerobot_kanweflow import set_calibration as command
+    from lerobot_kanweflow.depth import set_calibration as command
 
     existing = tmp_path / "existing"
     existing.mkdir()
