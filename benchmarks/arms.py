@@ -21,10 +21,14 @@ the same overrides build the policy for the efficiency tables (`efficiency.py`) 
   the backbone from the objective in the FlowPolicy comparison, and the EMA target from the online
   one), KAN-We-Flow with the online target (`kanweflow_online_target`: whether that target would be
   a better default with ACR on), and the literal loss reduction (`literal_reduction`).
+- Evaluation variants: an arm that trains nothing and evaluates another arm's checkpoints with extra
+  `lerobot-eval` flags, so both read the same training run. `kanweflow_online_weights` acts with the
+  online weights of `kanweflow`'s run instead of their EMA (`--policy.ema.enable=false`): the acting
+  EMA's effect, same data, steps and optimizer trajectory.
 """
 
 import json
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 POINTCLOUD_INPUTS = ("observation.state", "observation.pointcloud")
 IMAGE_INPUTS = ("observation.state", "observation.image")
@@ -37,6 +41,10 @@ class Arm:
     policy_type: str
     overrides: dict = field(default_factory=dict)
     inputs: tuple[str, ...] = POINTCLOUD_INPUTS
+    # An evaluation variant: the arm whose training runs it evaluates (it trains nothing itself) and the
+    # `lerobot-eval` flags it adds. None: the arm trains its own runs.
+    evaluates: str | None = None
+    eval_flags: tuple[str, ...] = ()
 
     @property
     def uses_images(self) -> bool:
@@ -65,7 +73,16 @@ TRAINING_ONLY_ARMS = (
     "literal_reduction",
 )
 
-ARMS = {
+
+def evaluation_variant(base: Arm, name: str, label: str, eval_flags: tuple[str, ...]) -> Arm:
+    """An arm that evaluates `base`'s checkpoints with `eval_flags` added: the same network and
+    training, so its config and widths are `base`'s."""
+    if base.evaluates is not None:
+        raise ValueError(f"arm {name!r}: {base.name!r} is itself a variant of {base.evaluates!r}; name that arm")
+    return replace(base, name=name, label=label, evaluates=base.name, eval_flags=tuple(eval_flags))
+
+
+_TRAINED_ARMS = {
     arm.name: arm
     for arm in (
         Arm("kanweflow", "KAN-We-Flow", "kanweflow"),
@@ -173,6 +190,20 @@ ARMS = {
         ),
     )
 }
+ARMS = {
+    **_TRAINED_ARMS,
+    "kanweflow_online_weights": evaluation_variant(
+        _TRAINED_ARMS["kanweflow"],
+        "kanweflow_online_weights",
+        "KAN-We-Flow, acting with the online weights (no EMA)",
+        ("--policy.ema.enable=false",),
+    ),
+}
+
+
+def training_arm(arm: Arm) -> Arm:
+    """The arm whose `lerobot-train` runs `arm` evaluates: its base for a variant, else itself."""
+    return arm if arm.evaluates is None else ARMS[arm.evaluates]
 
 
 def resolve_arms(names: list[str]) -> list[Arm]:

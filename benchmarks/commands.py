@@ -84,7 +84,9 @@ def eval_command(
     seed: int,
     device: str,
     num_points: int | None = None,
+    extra_flags: tuple[str, ...] = (),
 ) -> tuple[str, ...]:
+    """`extra_flags`: added last, e.g. an evaluation variant's `--policy.*` overrides of the saved config."""
     command = [
         str(BIN / "lerobot-eval"),
         f"--policy.path={checkpoint}",
@@ -103,4 +105,5 @@ def eval_command(
         command.append(f"--env.num_points={num_points}")
     if images:
         command.append("--env.include_pixels=true")
+    command += extra_flags
     return tuple(command)

@@ -3,12 +3,14 @@
 Per task: record the expert demos once (a second, image recording of the same episodes when an image
 arm runs). Per task, seed and arm: `lerobot-train` saves a checkpoint every `save_freq` steps; each is
 evaluated by its own `lerobot-eval` run; SR1/SR3/SR5 are the means of the best 1/3/5 checkpoint
-success rates. Every run goes through the `Ledger`, so an interrupted benchmark resumes where it was.
+success rates. An evaluation variant (`Arm.evaluates`) trains nothing: its evaluations read its base
+arm's run (trained once, whether or not the base arm is itself listed) with the variant's extra flags.
+Every run goes through the `Ledger`, so an interrupted benchmark resumes where it was.
 
 Layout of the output dir:
     datasets/<task>_cloud, datasets/<task>_image       LeRobotDatasets
     train/<task>/<arm>/seed<s>/                         lerobot-train output (checkpoints/<step>/...)
-    eval/<task>/<arm>/seed<s>/step<step>/eval_info.json lerobot-eval output
+    eval/<task>/<arm>/seed<s>/step<step>/eval_info.json lerobot-eval output (a variant's under its own name)
     logs/...                                            one log per run
 """
 
@@ -18,7 +20,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
-from .arms import Arm, arm_overrides, policy_flags
+from .arms import Arm, arm_overrides, policy_flags, training_arm
 from .commands import eval_command, record_command, resume_command, train_command
 from .ledger import Ledger, Run
 from .metrics import sr_metrics
@@ -133,12 +135,13 @@ class SuccessBenchmark:
             if self.scale.steps
             else (self.scale.epochs, self.scale.save_every_epochs)
         )
-        per_run = 1 + len(checkpoint_steps(steps, save))
+        evaluations = len(arms) * len(checkpoint_steps(steps, save))
+        trainings = len({training_arm(arm).name for arm in arms})
         records = sum(
             (1 + any(arm.uses_images for arm in arms)) * (task.demos is None)
             for task in tasks
         )
-        return records + len(tasks) * len(self.scale.seeds) * len(arms) * per_run
+        return records + len(tasks) * len(self.scale.seeds) * (trainings + evaluations)
 
     # --- one run each.
     def record(self, task: Task, images: bool) -> Path:
@@ -162,6 +165,9 @@ class SuccessBenchmark:
     def train(
         self, task: Task, arm: Arm, seed: int, dataset: Path
     ) -> tuple[Path, list[int], int]:
+        """(training dir, checkpoint steps, total steps) of `arm`'s run, trained unless the ledger has it."""
+        if arm.evaluates is not None:
+            raise ValueError(f"arm {arm.name!r} trains nothing: train {arm.evaluates!r}, whose runs it evaluates")
         num_frames, shapes = dataset_features(dataset)
         steps, save_freq = self.scale.steps_for(num_frames)
         train_dir = self.out / "train" / task.name / arm.name / f"seed{seed}"
@@ -232,6 +238,7 @@ class SuccessBenchmark:
                 EVAL_SEED_OFFSET + seed,
                 self.device,
                 self.scale.num_points,
+                arm.eval_flags,
             ),
             log=self.out
             / "logs"
@@ -276,16 +283,22 @@ class SuccessBenchmark:
                 "arms": {},
             }
             for seed in self.scale.seeds:
+                # One training per trained arm, shared by its evaluation variants.
+                trained: dict[str, tuple[Path, list[int], int]] = {}
                 for arm in arms:
-                    train_dir, steps, total = self.train(
-                        task, arm, seed, image if arm.uses_images else cloud
-                    )
+                    base = training_arm(arm)
+                    if base.name not in trained:
+                        trained[base.name] = self.train(
+                            task, base, seed, image if base.uses_images else cloud
+                        )
+                    train_dir, steps, total = trained[base.name]
                     checkpoints = [
                         self.evaluate(task, arm, seed, train_dir, s, total)
                         for s in steps
                     ]
                     entry["arms"].setdefault(arm.name, {})[str(seed)] = {
                         "train_dir": str(train_dir),
+                        "trained_by": base.name,
                         "total_steps": total,
                         "checkpoints": checkpoints,
                         "sr": sr_metrics([c["pc_success"] for c in checkpoints]),

@@ -12,7 +12,8 @@
   every arm of the paper's tables at the paper's widths, 10 demos, batch 128, 3000 epochs, a
   checkpoint every 200 epochs evaluated on 20 episodes (DP3's schedule).
 - `objective`: the objective study of `docs/objective.md`: KAN-We-Flow with and without ACR under the
-  paper's and FlowPolicy's time rules, FlowPolicy's whole objective on both networks, at
+  paper's and FlowPolicy's time rules, FlowPolicy's whole objective on both networks, and KAN-We-Flow's
+  checkpoints acting with the online weights instead of their EMA (an evaluation of the same runs), at
   `examples/demo.py`'s budget and widths (10 demos, 512-point clouds, 1000 steps at batch 32, two
   loader workers), checkpoints at 500 and 1000 steps, 20 episodes of at most 200 steps each, on an
   easy and a medium Meta-World task. The medium task, sweep-into-v3, has a scripted expert that solves
@@ -55,8 +56,11 @@ DEMO_WIDTHS = {
     "rwkv_kan": {"down_dims": (128, 256, 512), "blocks_per_stage": 1, "pointcloud_hidden_dims": (32, 64, 128)},
     "unet": {"unet_down_dims": (128, 256, 512), "pointcloud_hidden_dims": (32, 64, 128)},
 }
-# The arms of the paper's tables (the objective study's extra arms train the same networks).
-PAPER_ARMS = tuple(name for name in ARMS if name not in TRAINING_ONLY_ARMS)
+# The arms of the paper's tables (the objective study's extra arms train the same networks, and an
+# evaluation variant acts with its base arm's network).
+PAPER_ARMS = tuple(
+    name for name, arm in ARMS.items() if name not in TRAINING_ONLY_ARMS and arm.evaluates is None
+)
 OBJECTIVE_ARMS = (
     "kanweflow",
     "no_acr",
@@ -65,6 +69,7 @@ OBJECTIVE_ARMS = (
     "no_acr_fp_objective",
     "flowpolicy",
     "kanweflow_online_target",
+    "kanweflow_online_weights",
 )
 
 

@@ -4,6 +4,7 @@ import json
 
 import pytest
 
+import lerobot_kanweflow  # noqa: F401  (registers the `kanweflow` policy type with LeRobot)
 from benchmarks.arms import (
     ARMS,
     arm_overrides,
@@ -128,3 +129,26 @@ def test_objective_scale_trains_every_arm_with_the_demos_budget():
     small = {key: tuple(json.loads(value)) if value.startswith("[") else int(value) for key, value in demo.SMALL_MODEL.items()}
     assert small == DEMO_WIDTHS["rwkv_kan"]
     assert DEMO_WIDTHS["unet"]["pointcloud_hidden_dims"] == small["pointcloud_hidden_dims"]
+
+
+def test_the_online_weights_variant_is_kanweflow_acting_without_its_ema(tmp_path):
+    from lerobot.configs.parser import get_cli_overrides
+    from lerobot.configs.policies import PreTrainedConfig
+    from lerobot.policies.factory import make_policy_config
+
+    from benchmarks.arms import training_arm
+    from benchmarks.scales import OBJECTIVE_ARMS, PAPER_ARMS
+
+    variant, base = ARMS["kanweflow_online_weights"], ARMS["kanweflow"]
+    assert training_arm(variant) is base and training_arm(base) is base
+    assert (variant.policy_type, variant.overrides, variant.inputs) == (base.policy_type, base.overrides, base.inputs)
+    assert "kanweflow_online_weights" in OBJECTIVE_ARMS and "kanweflow_online_weights" not in PAPER_ARMS
+    # The flags override the saved config as lerobot-eval applies them (`--policy.path` plus `--policy.*`).
+    saved = make_policy_config(
+        "kanweflow", input_features=dict(METAWORLD_FEATURES), output_features=dict(ACTION_FEATURE)
+    )
+    assert saved.ema.enable
+    saved._save_pretrained(tmp_path)
+    loaded = PreTrainedConfig.from_pretrained(tmp_path, cli_overrides=get_cli_overrides("policy", variant.eval_flags))
+    assert loaded.ema.enable is False
+    assert loaded.ema.power == saved.ema.power

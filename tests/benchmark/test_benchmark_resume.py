@@ -207,3 +207,58 @@ def test_given_demos_are_used_instead_of_recording(scale, tmp_path):
     assert "--env.type=adroit_pointcloud" in tools.calls[1]
     with pytest.raises(ValueError, match="--tasks: .* is not a LeRobotDataset"):
         parse_task(f"adroit_pointcloud:pen@{tmp_path / 'missing'}")
+
+
+class FakeToolsWithOnlineWeights(FakeTools):
+    """An evaluation with `--policy.ema.enable=false` scores 5 points less, so each arm's numbers are its own."""
+
+    def __call__(self, command, log: Path) -> int:
+        status = super().__call__(command, log)
+        if Path(command[0]).name == "lerobot-eval" and "--policy.ema.enable=false" in command:
+            info = Path(_flag(command, "output_dir")) / "eval_info.json"
+            data = json.loads(info.read_text())
+            data["overall"]["pc_success"] -= 5.0
+            info.write_text(json.dumps(data))
+        return status
+
+
+def test_an_evaluation_variant_evaluates_its_base_arms_checkpoints_without_training(scale, tmp_path):
+    tools = FakeToolsWithOnlineWeights()
+    arms = resolve_arms(["kanweflow", "kanweflow_online_weights"])
+    progress = []
+    benchmark = SuccessBenchmark(
+        scale, tmp_path, "cpu", Ledger(tmp_path / "ledger.json", executor=tools), progress=progress.append
+    )
+    results = benchmark.run([parse_task("reach-v3")], arms)
+    # One recording, one training, three evaluations per arm; the progress bar counts each run once.
+    assert tools.tools() == ["kanweflow-record", "lerobot-train"] + ["lerobot-eval"] * 6
+    assert benchmark.num_runs([parse_task("reach-v3")], arms) == len(tools.calls) == len(progress)
+    assert len(set(progress)) == len(progress)
+    base_dir = tmp_path / "train" / "reach-v3" / "kanweflow" / "seed0"
+    variant_evals = [c for c in tools.calls if "--policy.ema.enable=false" in c]
+    assert [Path(_flag(c, "policy.path")) for c in variant_evals] == [
+        base_dir / "checkpoints" / f"{step:06d}" / "pretrained_model" for step in (10, 20, 25)
+    ]
+    assert [_flag(c, "output_dir") for c in variant_evals] == [
+        str(tmp_path / "eval" / "reach-v3" / "kanweflow_online_weights" / "seed0" / f"step{step:06d}")
+        for step in (10, 20, 25)
+    ]
+    variant = results["reach-v3"]["arms"]["kanweflow_online_weights"]["0"]
+    assert variant["train_dir"] == str(base_dir) and variant["trained_by"] == "kanweflow"
+    assert [c["pc_success"] for c in variant["checkpoints"]] == [15.0, 55.0, 35.0]
+    assert [c["pc_success"] for c in results["reach-v3"]["arms"]["kanweflow"]["0"]["checkpoints"]] == [20.0, 60.0, 40.0]
+
+
+def test_a_variant_listed_alone_trains_its_base_arm_once_and_resumes(scale, tmp_path):
+    arms = resolve_arms(["kanweflow_online_weights"])
+    tools = FakeToolsWithOnlineWeights()
+    benchmark = SuccessBenchmark(scale, tmp_path, "cpu", Ledger(tmp_path / "ledger.json", executor=tools))
+    benchmark.run([parse_task("reach-v3")], arms)
+    assert tools.tools() == ["kanweflow-record", "lerobot-train"] + ["lerobot-eval"] * 3
+    assert _flag(tools.calls[1], "output_dir") == str(tmp_path / "train" / "reach-v3" / "kanweflow" / "seed0")
+    assert benchmark.num_runs([parse_task("reach-v3")], arms) == len(tools.calls)
+    # Adding the base arm later reuses that training: only the base arm's own evaluations run.
+    tools = FakeToolsWithOnlineWeights()
+    _run(scale, tmp_path, tools)
+    assert tools.tools() == ["lerobot-eval"] * 3
+    assert not any("--policy.ema.enable=false" in c for c in tools.calls)
