@@ -1,63 +1,119 @@
-"""Unpickling only what LeRobot's async-inference protocol carries.
+"""Decoding LeRobot's async-inference messages from client pickles without trusting the bytes.
 
 LeRobot's policy server and robot client exchange pickles (`lerobot/async_inference`), and
-`pickle.loads` runs whatever callable a pickle names: anyone who reaches the port can run code on
-the server. `loads` here resolves only an allow-list of globals (Python's documented way to restrict
-unpickling, `Unpickler.find_class`): the protocol's dataclasses, numpy arrays and scalars, torch
-tensors and plain containers. Anything else raises `pickle.UnpicklingError` before it is called.
+`pickle.loads` runs whatever callable a pickle names; even an allow-list of globals
+(`Unpickler.find_class`) leaves numpy's array constructors, which read and dereference memory the
+pickle points them at, and BUILD, which sets attributes on any object, classes and functions
+included. `loads` runs the pickle on `PickleMachine` with the constructors below and nothing else:
 
-Torch tensors pickle their storage through `torch.storage._load_from_bytes`, which calls
-`torch.load(..., weights_only=False)`, itself an unrestricted unpickler; it is replaced by the same
-load with `weights_only=True`, torch's own restricted unpickler for tensor data.
+- LeRobot's message dataclasses (`TimedObservation`, `TimedAction`, `RemotePolicyConfig`,
+  `PolicyFeature`) with their fields type-checked, and `FeatureType` (`protocol_types`);
+- numpy arrays and scalars of bool and numeric dtypes, and torch tensors, rebuilt from checked
+  (shape, dtype, bytes) (`array_constructors`);
+- dicts, lists, tuples, str, bytes, numbers, and `OrderedDict`, `set`, `frozenset`, `complex`,
+  `bytearray` as `pickle` writes them (below).
+
+Anything else raises `RefusedMessage` (a `pickle.UnpicklingError`) before it is built, as does a
+message past its `DecodeLimits`; every other failure while decoding is raised as `RefusedMessage` too.
 """
 
 import io
-import pickle  # nosec: restricted below
+from collections import OrderedDict
 
-import torch
-
-# (module, name) a protocol message may name. Protocol-2 pickles spell builtins `__builtin__` and
-# pickle bytes through `_codecs.encode`.
-ALLOWED_GLOBALS = frozenset(
-    {
-        ("lerobot.async_inference.helpers", "TimedObservation"),
-        ("lerobot.async_inference.helpers", "TimedAction"),
-        ("lerobot.async_inference.helpers", "RemotePolicyConfig"),
-        ("lerobot.configs.types", "PolicyFeature"),
-        ("lerobot.configs.types", "FeatureType"),
-        ("collections", "OrderedDict"),
-        ("_codecs", "encode"),
-        *((module, name) for module in ("builtins", "__builtin__") for name in ("set", "frozenset", "complex", "bytearray")),
-        ("numpy", "ndarray"),
-        ("numpy", "dtype"),
-        *((module, name) for module in ("numpy.core.multiarray", "numpy._core.multiarray") for name in ("_reconstruct", "scalar")),
-        *((module, "_frombuffer") for module in ("numpy.core.numeric", "numpy._core.numeric")),
-        ("torch._utils", "_rebuild_tensor_v2"),
-    }
+from lerobot_kanweflow.serving import array_constructors, protocol_types
+from lerobot_kanweflow.serving.limits import DecodeLimits
+from lerobot_kanweflow.serving.pickle_machine import (
+    Budget,
+    Constructor,
+    PickleMachine,
+    RefusedMessage,
+    describe,
+    expect_args,
 )
 
-
-def _load_tensor_storage(data: bytes):
-    return torch.load(io.BytesIO(data), weights_only=True)
+__all__ = ["RefusedMessage", "loads"]
 
 
-SUBSTITUTES = {("torch.storage", "_load_from_bytes"): _load_tensor_storage}
+def _set_from_list(cls):
+    def call(machine, args):
+        if not args:
+            return cls()
+        (items,) = expect_args(args, 1, cls.__name__)
+        if type(items) is not list:
+            raise RefusedMessage(f"{cls.__name__} is unpickled from a list, got {describe(items)}")
+        return cls(machine.set_elements(items, cls.__name__))
+
+    return call
 
 
-class RestrictedUnpickler(pickle.Unpickler):
-    """`pickle.Unpickler` that resolves only `ALLOWED_GLOBALS` (and the safe tensor-storage loader)."""
-
-    def find_class(self, module: str, name: str):
-        if (module, name) in SUBSTITUTES:
-            return SUBSTITUTES[module, name]
-        if (module, name) in ALLOWED_GLOBALS:
-            return super().find_class(module, name)
-        raise pickle.UnpicklingError(
-            f"refused to unpickle the global {module}.{name}: LeRobot's async-inference messages carry only "
-            "their dataclasses, numpy arrays, torch tensors and plain containers"
-        )
+def _complex(machine, args):
+    real, imag = expect_args(args, 2, "complex")
+    if type(real) not in (int, float) or type(imag) not in (int, float):
+        raise RefusedMessage("complex is unpickled from two numbers")
+    return complex(real, imag)
 
 
-def loads(data: bytes):
-    """`pickle.loads` restricted to the async-inference protocol's types; raises `pickle.UnpicklingError`."""
-    return RestrictedUnpickler(io.BytesIO(data)).load()
+def _bytearray(machine, args):
+    if not args:
+        return bytearray()
+    (data,) = expect_args(args, 1, "bytearray")
+    if type(data) is not bytes:
+        raise RefusedMessage(f"bytearray is unpickled from bytes, got {describe(data)}")
+    machine.budget.charge(len(data), "a bytearray")
+    return bytearray(data)
+
+
+def _empty_bytes(machine, args):
+    expect_args(args, 0, "bytes")  # protocol 2 writes b"" as bytes(); other bytes as _codecs.encode
+    return b""
+
+
+def _latin1_encode(machine, args):
+    text, encoding = expect_args(args, 2, "_codecs.encode")
+    if type(text) is not str or type(encoding) is not str or encoding not in ("latin1", "latin-1"):
+        raise RefusedMessage("_codecs.encode is unpickled as protocol 2 writes bytes: (str, 'latin1')")
+    machine.budget.charge(len(text), "bytes")
+    return text.encode("latin1")
+
+
+def _ordered_dict(machine, args):
+    expect_args(args, 0, "OrderedDict")  # its items follow as SETITEMS
+    return OrderedDict()
+
+
+BUILTIN_CONSTRUCTORS = {
+    **{
+        (module, name): Constructor(name, call=call)
+        # Protocol 2 names the builtins module `__builtin__`.
+        for module in ("builtins", "__builtin__")
+        for name, call in {
+            "set": _set_from_list(set),
+            "frozenset": _set_from_list(frozenset),
+            "complex": _complex,
+            "bytearray": _bytearray,
+            "bytes": _empty_bytes,
+        }.items()
+    },
+    ("_codecs", "encode"): Constructor("_codecs.encode", call=_latin1_encode),
+    ("collections", "OrderedDict"): Constructor("collections.OrderedDict", call=_ordered_dict),
+}
+CONSTRUCTORS = {**BUILTIN_CONSTRUCTORS, **array_constructors.CONSTRUCTORS, **protocol_types.CONSTRUCTORS}
+
+
+def loads(data: bytes, limits: DecodeLimits | None = None):
+    """The message `data` pickles, built only from LeRobot's protocol types within `limits`.
+
+    Raises `RefusedMessage` for anything else, and for every failure while decoding (a `MemoryError`
+    included): the caller answers the client and goes on serving.
+    """
+    limits = limits or DecodeLimits()
+    if not isinstance(data, (bytes, bytearray, memoryview)):
+        raise RefusedMessage(f"a message is bytes, got {describe(data)}")
+    budget = Budget(limits.allocation_budget(len(data)), limits.max_entries)
+    machine = PickleMachine(CONSTRUCTORS, limits, budget, protocol_types.FIELDED_TYPES)
+    try:
+        return machine.load(io.BytesIO(data))
+    except RefusedMessage:
+        raise
+    except Exception as error:  # genops' ValueError for a malformed stream, IndexError for a short stack, ...
+        raise RefusedMessage(f"not a valid message ({type(error).__name__}: {str(error)[:200]})") from error
