@@ -26,6 +26,13 @@ LEGACY_FIELDS: dict[str, tuple[str, ...]] = {
     "compile_model": ("inference", "torch_compile"),
     "compile_mode": ("inference", "torch_compile_mode"),
     "rtc_start_time": ("inference", "rtc_start_time"),
+    **{
+        f"depth_{name}": ("depth", name)
+        for name in (
+            "calibration_path", "calibration", "num_points", "sampling", "voxel_size_m", "use_rgb", "rgb_as_image",
+            "min_valid_m", "max_empty_frames",
+        )
+    },
 }
 
 

@@ -18,13 +18,8 @@ from lerobot.optim import CosineDecayWithWarmupSchedulerConfig
 from lerobot.utils.constants import ACTION, OBS_STATE
 
 from .config_compat import LegacyFlatFields, register_encoder
-from .depth.calibration import (
-    DepthCalibration,
-    check_calibration_features,
-    load_calibration_file,
-    parse_calibration,
-)
-from .depth.sampling import SAMPLING_METHODS
+from .depth.calibration import check_calibration_features
+from .depth.config import DepthConfig
 from .model.flow_matching import LOSS_REDUCTIONS, TIME_SAMPLINGS
 from .model.unet_inputs import check_horizon
 from .optim import FusedAdamWConfig
@@ -239,32 +234,8 @@ class KANWeFlowConfig(PreTrainedConfig, LegacyFlatFields):
     # The projection Pi_a onto the action space (Section III-E, after Eq. 26): clip normalised actions to [-1, 1].
     clip_actions: bool = True
 
-    # --- Depth cameras (docs/depth.md). With a calibration, the depth maps a dataset or robot provides
-    # (`observation.images.<cam>_depth`, (1, H, W)) stay the input features, and the preprocessor turns
-    # them into `observation.pointcloud` (depth_num_points, 3|6) in the robot-base frame, which the
-    # network is built for. The calibration (`kanweflow-depth-calibration/1` JSON) comes from a file or
-    # inline; a file is read once, in `__post_init__`, and kept inline, so a checkpoint needs no file.
-    depth_calibration_path: str | None = None
-    depth_calibration: dict[str, Any] | None = None
-    # DP3 (and the paper after it) samples 1024 points for Meta-World.
-    depth_num_points: int = 1024
-    # "fps": farthest point sampling (DP3); "random": uniform without replacement (cheaper); "voxel": one
-    # point per occupied voxel of `depth_voxel_size_m` first (spatially even, like FPS), uniformly;
-    # "voxel_fps": farthest point sampling over one point per occupied voxel (deterministic, far fewer
-    # candidates than "fps" on a large depth map, not the same points). See `depth_sampling.py`.
-    depth_sampling: str = "fps"
-    depth_voxel_size_m: float = 0.01
-    # Colour each point from its camera's `rgb_key` image (must be pixel-aligned): (N, 6) clouds.
-    depth_use_rgb: bool = False
-    # The calibration's RGB cameras only colour the cloud unless this is set, which also feeds them to the
-    # image encoder. RGB cameras the calibration does not name are image inputs as usual.
-    depth_rgb_as_image: bool = False
-    # Pixels at or nearer than this are invalid: LeRobot stores a missing reading (0) as its depth
-    # quantiser's depth_min (0.01 m by default), and no depth camera measures that close.
-    depth_min_valid_m: float = DEFAULT_DEPTH_MIN
-    # On a live stream, a frame with no valid point (a sensor glitch) reuses the previous cloud for up to
-    # this many frames in a row; then, or on the first frame, the step raises. 0: always raise.
-    depth_max_empty_frames: int = 3
+    # --- Depth cameras as the cloud input (see `DepthConfig`).
+    depth: DepthConfig = field(default_factory=DepthConfig)
 
     # --- The weights the policy acts with: an EMA of the trained weights (see `WeightEMAConfig`).
     ema: WeightEMAConfig = field(default_factory=WeightEMAConfig)
@@ -325,37 +296,11 @@ class KANWeFlowConfig(PreTrainedConfig, LegacyFlatFields):
                     raise ValueError(
                         f"Every width in `down_dims` {tuple(self.down_dims)} must be divisible by `{name}`={divisor}."
                     )
-        _check_choice("depth_sampling", self.depth_sampling, SAMPLING_METHODS)
-        if self.depth_num_points < 1:
-            raise ValueError(f"`depth_num_points` must be >= 1, got {self.depth_num_points}.")
-        if not self.depth_voxel_size_m > 0:
-            raise ValueError(f"`depth_voxel_size_m` must be > 0 (metres), got {self.depth_voxel_size_m}.")
-        if not self.depth_min_valid_m >= 0:
-            raise ValueError(f"`depth_min_valid_m` must be >= 0 (metres), got {self.depth_min_valid_m}.")
-        if self.depth_max_empty_frames < 0:
-            raise ValueError(f"`depth_max_empty_frames` must be >= 0, got {self.depth_max_empty_frames}.")
         if not self.time_eps <= self.inference.rtc_start_time <= 1.0 - self.delta_t:
             raise ValueError(
                 "`inference.rtc_start_time` must lie in the trained time range [time_eps, 1 - delta_t] = "
                 f"[{self.time_eps}, {1.0 - self.delta_t}], got {self.inference.rtc_start_time}."
             )
-        self._read_depth_calibration()
-
-    def _read_depth_calibration(self) -> None:
-        """Validate the calibration and keep it inline, in its canonical form."""
-        source = "depth_calibration"
-        if self.depth_calibration_path is not None:
-            if self.depth_calibration is not None:
-                raise ValueError(
-                    "Give one of `depth_calibration_path` and `depth_calibration`, not both. A config loaded from a "
-                    "checkpoint already carries its calibration inline, and the checkpoint's preprocessor its own copy, "
-                    "so a new file here would not reach it; to re-calibrate a trained policy see docs/depth.md."
-                )
-            source = self.depth_calibration_path
-            self.depth_calibration = load_calibration_file(self.depth_calibration_path)
-            self.depth_calibration_path = None
-        if self.depth_calibration is not None:
-            self.depth_calibration = parse_calibration(self.depth_calibration, source).to_dict()
 
     # --- Features.
     # Set by `set_dataset_feature_metadata` (LeRobot's `make_policy` calls it with the dataset's features):
@@ -374,18 +319,11 @@ class KANWeFlowConfig(PreTrainedConfig, LegacyFlatFields):
         }
 
     @property
-    def depth_camera_calibration(self) -> DepthCalibration | None:
-        """The parsed depth calibration, or None without one."""
-        if self.depth_calibration is None:
-            return None
-        return parse_calibration(self.depth_calibration, "depth_calibration")
-
-    @property
     def depth_input_keys(self) -> set[str]:
         """Input features that are depth maps: named `*_depth`, flagged by the dataset, or calibrated."""
         inputs = set(self.input_features or {})
         keys = {key for key in inputs if is_depth_key(key)} | (inputs & self._dataset_depth_keys)
-        calibration = self.depth_camera_calibration
+        calibration = self.depth.cameras
         if calibration is not None:
             keys |= inputs & set(calibration.depth_keys)
         return keys
@@ -393,17 +331,17 @@ class KANWeFlowConfig(PreTrainedConfig, LegacyFlatFields):
     @property
     def pointcloud_feature(self) -> PolicyFeature | None:
         """The cloud the network reads: built from depth with a calibration, else the `observation.pointcloud` input."""
-        if self.depth_calibration is not None:
-            return PolicyFeature(FeatureType.STATE, (self.depth_num_points, 6 if self.depth_use_rgb else 3))
+        if self.depth.calibration is not None:
+            return PolicyFeature(FeatureType.STATE, (self.depth.num_points, 6 if self.depth.use_rgb else 3))
         return (self.input_features or {}).get(OBS_POINTCLOUD)
 
     @property
     def image_features(self) -> dict[str, PolicyFeature]:
-        """Image encoder inputs: every camera except depth maps and (unless `depth_rgb_as_image`) the RGB
+        """Image encoder inputs: every camera except depth maps and (unless `depth.rgb_as_image`) the RGB
         cameras that colour the cloud."""
         excluded = self.depth_input_keys
-        calibration = self.depth_camera_calibration
-        if calibration is not None and not self.depth_rgb_as_image:
+        calibration = self.depth.cameras
+        if calibration is not None and not self.depth.rgb_as_image:
             excluded |= set(calibration.rgb_keys)
         # Images are recognised by key as well as by type: a dataset written without video/image dtype
         # still reports its cameras under these names.
@@ -434,24 +372,24 @@ class KANWeFlowConfig(PreTrainedConfig, LegacyFlatFields):
             raise ValueError(f"`{ACTION}` must be a vector of shape (action_dim,), got shape {action_shape}.")
 
         depth_keys = self.depth_input_keys
-        calibration = self.depth_camera_calibration
+        calibration = self.depth.cameras
         if depth_keys and calibration is None:
             raise ValueError(
                 f"The input features {sorted(depth_keys)} are depth maps. KAN-We-Flow turns depth maps into a point "
-                "cloud given the cameras' calibration: pass --policy.depth_calibration_path=<calibration.json> (format: "
+                "cloud given the cameras' calibration: pass --policy.depth.calibration_path=<calibration.json> (format: "
                 "docs/depth.md), or leave them out of --policy.input_features. Depth maps are never fed to the image "
                 "encoder."
             )
         colour_keys = set()
         if calibration is not None:
-            check_calibration_features(calibration, inputs, depth_keys, self.depth_use_rgb)
+            check_calibration_features(calibration, inputs, depth_keys, self.depth.use_rgb)
             colour_keys = set(calibration.rgb_keys)
             for key in calibration.depth_keys:
                 floor = self._dataset_depth_floors_m.get(key)
-                if floor is not None and floor > self.depth_min_valid_m:
+                if floor is not None and floor > self.depth.min_valid_m:
                     raise ValueError(
                         f"The dataset stores `{key}` with depth_min={floor} m, so its missing readings (0) load as "
-                        f"{floor} m; pass --policy.depth_min_valid_m={floor} to keep them invalid."
+                        f"{floor} m; pass --policy.depth.min_valid_m={floor} to keep them invalid."
                     )
             if OBS_POINTCLOUD in inputs:
                 logging.warning(

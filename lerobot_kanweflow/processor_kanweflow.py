@@ -198,11 +198,11 @@ def make_kanweflow_pre_post_processors(
         ),
         steps.to_device,
     ]
-    calibration = config.depth_camera_calibration
+    calibration = config.depth.cameras
     if calibration is not None:
         check_depth_units(calibration, dataset_stats)
         input_steps.append(depth_step_from_config(config))
-        cloud_stats = crop_box_cloud_stats(calibration, config.depth_use_rgb)
+        cloud_stats = crop_box_cloud_stats(calibration, config.depth.use_rgb)
     return make_policy_processor_pipelines(
         input_steps=[*input_steps, steps.normalize, PointCloudNormalizerStep(stats=cloud_stats)],
         output_steps=[steps.unnormalize, steps.to_cpu],

@@ -108,11 +108,11 @@ def load_calibration_file(path: str | Path) -> dict[str, Any]:
     """Read a calibration JSON file into a dict (validate it with `parse_calibration`)."""
     path = Path(path)
     if not path.is_file():
-        raise CalibrationError(f"depth_calibration_path: no calibration file at {str(path)!r}.")
+        raise CalibrationError(f"depth.calibration_path: no calibration file at {str(path)!r}.")
     try:
         data = json.loads(path.read_text())
     except json.JSONDecodeError as error:
-        raise CalibrationError(f"depth_calibration_path: {str(path)!r} is not valid JSON ({error}).") from error
+        raise CalibrationError(f"depth.calibration_path: {str(path)!r} is not valid JSON ({error}).") from error
     return data
 
 
@@ -128,7 +128,7 @@ def save_calibration_file(data: Mapping[str, Any], path: str | Path) -> Path:
     return path
 
 
-def parse_calibration(data: Mapping[str, Any], source: str = "depth_calibration") -> DepthCalibration:
+def parse_calibration(data: Mapping[str, Any], source: str = "depth.calibration") -> DepthCalibration:
     """Validate a calibration dict (the JSON object) and return it parsed.
 
     `source` prefixes every error message (a file path or the config field's name).
@@ -289,7 +289,7 @@ def check_calibration_features(
     uncalibrated = sorted(depth_input_keys - calibrated)
     if uncalibrated:
         raise CalibrationError(
-            f"depth_calibration: the input depth features {uncalibrated} have no camera in the calibration "
+            f"depth.calibration: the input depth features {uncalibrated} have no camera in the calibration "
             f"(its cameras read {sorted(calibrated)}); add a camera for each (`cameras.<name>.depth_key`) or "
             "leave the feature out of --policy.input_features."
         )
@@ -298,12 +298,12 @@ def check_calibration_features(
         feature = input_features.get(camera.depth_key)
         if feature is None:
             raise CalibrationError(
-                f"depth_calibration: `{prefix}` reads the depth feature `{camera.depth_key}`, which is not an input "
+                f"depth.calibration: `{prefix}` reads the depth feature `{camera.depth_key}`, which is not an input "
                 f"feature (inputs: {sorted(input_features)}); record that camera's depth or remove it from the calibration."
             )
         if tuple(feature.shape) != camera.depth_shape:
             raise CalibrationError(
-                f"depth_calibration: `{prefix}.width`/`height` give depth maps of shape {camera.depth_shape}, but the "
+                f"depth.calibration: `{prefix}.width`/`height` give depth maps of shape {camera.depth_shape}, but the "
                 f"feature `{camera.depth_key}` has shape {tuple(feature.shape)}; calibrate the camera at the recorded "
                 "resolution (the intrinsics scale with it)."
             )
@@ -311,17 +311,17 @@ def check_calibration_features(
             continue
         if camera.rgb_key is None:
             raise CalibrationError(
-                f"depth_calibration: `{prefix}.rgb_key` is needed with depth_use_rgb=true (the RGB feature aligned "
+                f"depth.calibration: `{prefix}.rgb_key` is needed with depth.use_rgb=true (the RGB feature aligned "
                 "with this depth camera)."
             )
         rgb = input_features.get(camera.rgb_key)
         if rgb is None:
             raise CalibrationError(
-                f"depth_calibration: `{prefix}.rgb_key` names `{camera.rgb_key}`, which is not an input feature "
+                f"depth.calibration: `{prefix}.rgb_key` names `{camera.rgb_key}`, which is not an input feature "
                 f"(inputs: {sorted(input_features)})."
             )
         if tuple(rgb.shape) != (3, camera.height, camera.width):
             raise CalibrationError(
-                f"depth_calibration: `{prefix}.rgb_key` `{camera.rgb_key}` has shape {tuple(rgb.shape)}; colouring the "
+                f"depth.calibration: `{prefix}.rgb_key` `{camera.rgb_key}` has shape {tuple(rgb.shape)}; colouring the "
                 f"cloud needs an RGB image pixel-aligned with the depth map, shape (3, {camera.height}, {camera.width})."
             )

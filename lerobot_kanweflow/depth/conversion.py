@@ -4,13 +4,13 @@
         --calibration=calibration.json --output_repo_id=<user>/<name>_clouds --output_root=OUT \
         --depth_num_points=1024 --depth_sampling=fps
 
-Optional: `lerobot-train --policy.depth_calibration_path=...` trains on the depth maps directly. A
+Optional: `lerobot-train --policy.depth.calibration_path=...` trains on the depth maps directly. A
 CPU run spends much of each step building clouds (farthest point sampling of 64 frames per step
 at batch 32); converting once and training on `observation.pointcloud` removes that cost.
 
 The new dataset is the source with its calibrated depth maps replaced by `observation.pointcloud`
 ((N, 3), or (N, 6) with --depth_use_rgb), each frame's cloud built by the policy's own
-`DepthToPointCloudStep` with the same settings as the `--policy.depth_*` fields of the same names,
+`DepthToPointCloudStep` with the same settings as the `--policy.depth.*` fields of the same names,
 from the depth LeRobot loads (`--depth_output_unit`, as `--dataset.depth_output_unit`). FPS is
 deterministic, so these are the clouds a depth policy with those settings builds in training
 (`random` and `voxel` draw new points at every visit instead). Every other feature is copied
@@ -34,6 +34,7 @@ from lerobot.utils.constants import ACTION, OBS_STATE
 from lerobot.utils.feature_utils import dataset_to_policy_features
 
 from ..configuration_kanweflow import OBS_POINTCLOUD, KANWeFlowConfig
+from .config import DepthConfig
 from .calibration import load_calibration_file
 from .processor import DepthToPointCloudStep, check_depth_units, depth_step_from_config
 from .sampling import SAMPLING_METHODS
@@ -43,11 +44,13 @@ CONVERSION_FILE = "meta/depth_conversion.json"
 
 def depth_policy_config(dataset_meta, calibration: dict, **depth_fields) -> KANWeFlowConfig:
     """A depth policy config for this dataset, validated as `lerobot-train` validates it (calibration
-    against the features, depth unit against the statistics, the depth quantiser's floor)."""
-    config = KANWeFlowConfig(depth_calibration=calibration, **depth_fields)
-    calibration_ = config.depth_camera_calibration
+    against the features, depth unit against the statistics, the depth quantiser's floor).
+
+    depth_fields: fields of `DepthConfig` (`num_points`, `sampling`, ...)."""
+    config = KANWeFlowConfig(depth=DepthConfig(calibration=calibration, **depth_fields))
+    calibration_ = config.depth.cameras
     features = dataset_to_policy_features(dataset_meta.features)
-    inputs = [*calibration_.depth_keys, *(calibration_.rgb_keys if config.depth_use_rgb else []), OBS_STATE]
+    inputs = [*calibration_.depth_keys, *(calibration_.rgb_keys if config.depth.use_rgb else []), OBS_STATE]
     config.input_features = {key: features[key] for key in inputs if key in features}
     config.output_features = {ACTION: features[ACTION]}
     config.set_dataset_feature_metadata(dataset_meta.features)
@@ -95,10 +98,10 @@ def convert(
     source = LeRobotDataset(repo_id, root=root, depth_output_unit=depth_output_unit)
     config = depth_policy_config(source.meta, calibration, **depth_fields)
     step = depth_step_from_config(config)
-    calibration_ = config.depth_camera_calibration
+    calibration_ = config.depth.cameras
     depth_keys = calibration_.depth_keys
     clouds = dataset_clouds(
-        source, step, depth_keys + (calibration_.rgb_keys if config.depth_use_rgb else []), batch_size, num_workers
+        source, step, depth_keys + (calibration_.rgb_keys if config.depth.use_rgb else []), batch_size, num_workers
     )
     feature = {"dtype": "float32", "shape": list(clouds.shape[1:]), "names": None}
     scratch = output_root.with_name(output_root.name + ".without_cloud")
@@ -138,11 +141,11 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--output_repo_id", required=True)
     parser.add_argument("--output_root", required=True, help="a new folder for the cloud dataset")
     parser.add_argument("--depth_output_unit", default="mm", choices=["mm", "m"], help="as --dataset.depth_output_unit")
-    parser.add_argument("--depth_num_points", type=int, default=1024, help="as --policy.depth_num_points")
-    parser.add_argument("--depth_sampling", default="fps", choices=SAMPLING_METHODS, help="as --policy.depth_sampling")
-    parser.add_argument("--depth_voxel_size_m", type=float, default=0.01, help="as --policy.depth_voxel_size_m")
-    parser.add_argument("--depth_use_rgb", action="store_true", help="(N, 6) clouds, as --policy.depth_use_rgb=true")
-    parser.add_argument("--depth_min_valid_m", type=float, default=DEFAULT_DEPTH_MIN, help="as --policy.depth_min_valid_m")
+    parser.add_argument("--depth_num_points", type=int, default=1024, help="as --policy.depth.num_points")
+    parser.add_argument("--depth_sampling", default="fps", choices=SAMPLING_METHODS, help="as --policy.depth.sampling")
+    parser.add_argument("--depth_voxel_size_m", type=float, default=0.01, help="as --policy.depth.voxel_size_m")
+    parser.add_argument("--depth_use_rgb", action="store_true", help="(N, 6) clouds, as --policy.depth.use_rgb=true")
+    parser.add_argument("--depth_min_valid_m", type=float, default=DEFAULT_DEPTH_MIN, help="as --policy.depth.min_valid_m")
     parser.add_argument("--batch_size", type=int, default=64, help="frames per call of the step")
     parser.add_argument("--num_workers", type=int, default=0, help="data-loading processes")
     args = parser.parse_args(argv)
@@ -155,11 +158,11 @@ def main(argv: list[str] | None = None) -> None:
         depth_output_unit=args.depth_output_unit,
         batch_size=args.batch_size,
         num_workers=args.num_workers,
-        depth_num_points=args.depth_num_points,
-        depth_sampling=args.depth_sampling,
-        depth_voxel_size_m=args.depth_voxel_size_m,
-        depth_use_rgb=args.depth_use_rgb,
-        depth_min_valid_m=args.depth_min_valid_m,
+        num_points=args.depth_num_points,
+        sampling=args.depth_sampling,
+        voxel_size_m=args.depth_voxel_size_m,
+        use_rgb=args.depth_use_rgb,
+        min_valid_m=args.depth_min_valid_m,
     )
     shape = tuple(converted.meta.features[OBS_POINTCLOUD]["shape"])
     print(f"wrote {converted.root}: {converted.num_episodes} episodes, {converted.num_frames} frames, "

@@ -35,8 +35,8 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--depth_output_unit", default="mm", choices=["mm", "m"], help="as --dataset.depth_output_unit")
     parser.add_argument("--num_points", type=int, default=1024)
     parser.add_argument("--sampling", default="fps", choices=SAMPLING_METHODS)
-    parser.add_argument("--use_rgb", action="store_true", help="colour the points (as --policy.depth_use_rgb)")
-    parser.add_argument("--min_valid_m", type=float, default=DEFAULT_DEPTH_MIN, help="as --policy.depth_min_valid_m")
+    parser.add_argument("--use_rgb", action="store_true", help="colour the points (as --policy.depth.use_rgb)")
+    parser.add_argument("--min_valid_m", type=float, default=DEFAULT_DEPTH_MIN, help="as --policy.depth.min_valid_m")
     parser.add_argument("--output", default="cloud.png")
     args = parser.parse_args(argv)
 

@@ -162,15 +162,16 @@ class DepthToPointCloudStep(ObservationProcessorStep):
 
 
 def depth_step_from_config(config: "KANWeFlowConfig") -> DepthToPointCloudStep:
-    """The depth -> cloud step of a config with a depth calibration (its `depth_*` fields)."""
+    """The depth -> cloud step of a config with a depth calibration (its `depth` group)."""
+    depth = config.depth
     return DepthToPointCloudStep(
-        calibration=config.depth_calibration,
-        num_points=config.depth_num_points,
-        sampling=config.depth_sampling,
-        voxel_size_m=config.depth_voxel_size_m,
-        use_rgb=config.depth_use_rgb,
-        min_valid_depth_m=config.depth_min_valid_m,
-        max_empty_frames=config.depth_max_empty_frames,
+        calibration=depth.calibration,
+        num_points=depth.num_points,
+        sampling=depth.sampling,
+        voxel_size_m=depth.voxel_size_m,
+        use_rgb=depth.use_rgb,
+        min_valid_depth_m=depth.min_valid_m,
+        max_empty_frames=depth.max_empty_frames,
     )
 
 
@@ -192,7 +193,7 @@ def check_depth_units(calibration: DepthCalibration, dataset_stats: dict[str, di
         looks_like = "m" if largest < DEPTH_UNIT_SPLIT else "mm"
         if looks_like != camera.depth_unit:
             raise ValueError(
-                f"depth_calibration: `cameras.{camera.name}.depth_unit` is {camera.depth_unit!r} but the dataset's "
+                f"depth.calibration: `cameras.{camera.name}.depth_unit` is {camera.depth_unit!r} but the dataset's "
                 f"`{camera.depth_key}` reaches {largest:g}, which is depth in {looks_like!r}; set depth_unit to "
                 f"{looks_like!r} or load the dataset with --dataset.depth_output_unit={camera.depth_unit}."
             )

@@ -24,8 +24,8 @@ Either way the calibration is parsed by the policy's own parser (`depth/calibrat
 and checked against the new input features (`KANWeFlowConfig.validate_features`), and the network
 must read exactly what it read before (same observation features and shapes), else nothing is written.
 The depth step's settings come from the checkpoint's config and may be changed on the way with
-`--policy.depth_sampling`, `--policy.depth_voxel_size_m`, `--policy.depth_min_valid_m` and
-`--policy.depth_max_empty_frames`; for a cloud checkpoint the default `fps` sampling is the one
+`--policy.depth.sampling`, `--policy.depth.voxel_size_m`, `--policy.depth.min_valid_m` and
+`--policy.depth.max_empty_frames`; for a cloud checkpoint the default `fps` sampling is the one
 `kanweflow-record` samples its clouds with. `train_config.json` (the training run, with its dataset
 and features) is not copied: the new directory is for acting; resume training from the original.
 """
@@ -62,8 +62,9 @@ from lerobot_kanweflow.processor_kanweflow import (
 PREPROCESSOR_FILE = f"{POLICY_PREPROCESSOR_DEFAULT_NAME}.json"
 # Files of the input checkpoint that the new one writes itself or leaves out (see the module docstring).
 _REWRITTEN = ("config.json", "train_config.json", PREPROCESSOR_FILE)
-# The depth step's settings, which change how depth becomes a cloud but not what the network was trained on.
-STEP_SETTINGS = ("depth_sampling", "depth_voxel_size_m", "depth_min_valid_m", "depth_max_empty_frames")
+# The depth step's settings (fields of `config.depth`), which change how depth becomes a cloud but not what
+# the network was trained on.
+STEP_SETTINGS = ("sampling", "voxel_size_m", "min_valid_m", "max_empty_frames")
 # How far (metres) the training clouds may reach past the crop box before the warning: float rounding.
 CROP_TOLERANCE_M = 1e-6
 
@@ -94,8 +95,8 @@ def set_calibration(
     """Write a copy of `checkpoint` (a `pretrained_model` directory) that acts with `calibration` to `output`.
 
     calibration: the calibration dict, or the path of its JSON file. config: the checkpoint's config with
-    command-line overrides applied (default: read from `checkpoint`); only the `STEP_SETTINGS` fields may
-    differ from the saved config. Returns `output`. Raises before writing anything if the calibration
+    command-line overrides applied (default: read from `checkpoint`); only the `STEP_SETTINGS` fields of
+    its `depth` group may differ from the saved config. Returns `output`. Raises before writing anything if the calibration
     or the checkpoint does not fit (see the module docstring).
     """
     checkpoint, output = Path(checkpoint), Path(output)
@@ -111,12 +112,15 @@ def set_calibration(
         raise ValueError(f"--policy.path: {checkpoint} holds a {config.type!r} policy; this command is for kanweflow.")
     changed = sorted(
         f.name for f in dataclasses.fields(KANWeFlowConfig)
-        if f.name not in STEP_SETTINGS and getattr(config, f.name) != getattr(saved, f.name)
+        if f.init and f.name != "depth" and getattr(config, f.name) != getattr(saved, f.name)
+    ) + sorted(
+        f"depth.{f.name}" for f in dataclasses.fields(config.depth)
+        if f.name not in STEP_SETTINGS and getattr(config.depth, f.name) != getattr(saved.depth, f.name)
     )
     if changed:
         raise ValueError(
-            f"--policy: only the depth step's settings {list(STEP_SETTINGS)} may be changed here, not {changed} "
-            "(they would change the trained policy)."
+            f"--policy: only the depth step's settings {[f'depth.{name}' for name in STEP_SETTINGS]} may be changed "
+            f"here, not {changed} (they would change the trained policy)."
         )
     source = str(calibration) if isinstance(calibration, (str, Path)) else "--calibration"
     data = load_calibration_file(calibration) if isinstance(calibration, (str, Path)) else calibration
@@ -125,7 +129,7 @@ def set_calibration(
     preprocessor = PolicyProcessorPipeline.from_pretrained(
         checkpoint, config_filename=PREPROCESSOR_FILE, to_transition=batch_to_transition, to_output=transition_to_batch
     )
-    if config.depth_calibration is None:
+    if config.depth.calibration is None:
         new_config = _cloud_to_depth(config, new_calibration, preprocessor, source)
     else:
         new_config = _replace_calibration(config, new_calibration, source)
@@ -202,19 +206,19 @@ def _cloud_to_depth(
             inputs.setdefault(camera.rgb_key, PolicyFeature(FeatureType.VISUAL, (3, camera.height, camera.width)))
     # An RGB camera the policy already feeds its image encoder keeps feeding it.
     images = set(config.image_features)
-    return dataclasses.replace(
-        config,
-        input_features=inputs,
-        depth_calibration=calibration.to_dict(),
-        depth_num_points=num_points,
-        depth_use_rgb=use_rgb,
-        depth_rgb_as_image=bool(images & set(calibration.rgb_keys)),
+    depth = dataclasses.replace(
+        config.depth,
+        calibration=calibration.to_dict(),
+        num_points=num_points,
+        use_rgb=use_rgb,
+        rgb_as_image=bool(images & set(calibration.rgb_keys)),
     )
+    return dataclasses.replace(config, input_features=inputs, depth=depth)
 
 
 def _replace_calibration(config: KANWeFlowConfig, calibration: DepthCalibration, source: str) -> KANWeFlowConfig:
     """A depth checkpoint's config with `calibration` instead of its own, which must describe the same images."""
-    old = config.depth_camera_calibration
+    old = config.depth.cameras
 
     def refuse(what: str, was: Any, now: Any) -> None:
         raise CalibrationError(
@@ -229,12 +233,12 @@ def _replace_calibration(config: KANWeFlowConfig, calibration: DepthCalibration,
         for field in ("depth_key", "width", "height"):
             if getattr(now, field) != getattr(was, field):
                 refuse(f"`cameras.{now.name}.{field}`", getattr(was, field), getattr(now, field))
-        if (config.depth_use_rgb or config.depth_rgb_as_image) and now.rgb_key != was.rgb_key:
+        if (config.depth.use_rgb or config.depth.rgb_as_image) and now.rgb_key != was.rgb_key:
             refuse(f"`cameras.{now.name}.rgb_key`", was.rgb_key, now.rgb_key)
     for field in ("crop_min", "crop_max"):
         if not np.allclose(getattr(calibration, field), getattr(old, field), rtol=0, atol=1e-9):
             refuse(f"`{field}`", list(getattr(old, field)), list(getattr(calibration, field)))
-    return dataclasses.replace(config, depth_calibration=calibration.to_dict())
+    return dataclasses.replace(config, depth=dataclasses.replace(config.depth, calibration=calibration.to_dict()))
 
 
 def _only_step(pipeline: PolicyProcessorPipeline, step_type: type) -> Any:

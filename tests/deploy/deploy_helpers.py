@@ -150,8 +150,8 @@ def _input_features(**features) -> str:
 def depth_checkpoint() -> Path:
     """A tiny checkpoint trained on state + the recorded `corner2_depth` frames with the robot's calibration."""
     return _train(recorded_rgbd_dataset(), "depth_policy", [
-        f"--policy.depth_calibration_path={robot_calibration_file()}",
-        f"--policy.depth_num_points={SIM_POINTS}",
+        f"--policy.depth.calibration_path={robot_calibration_file()}",
+        f"--policy.depth.num_points={SIM_POINTS}",
         _input_features(**{
             "observation.state": ("STATE", (TINY_STATE_DIM,)),
             DEPTH_KEY: ("VISUAL", (1, SIM_IMAGE_SIZE, SIM_IMAGE_SIZE)),

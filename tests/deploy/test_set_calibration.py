@@ -65,8 +65,8 @@ def test_a_cloud_checkpoint_reads_depth_and_keeps_its_network_and_cloud_normalis
     config = json.loads((output / "config.json").read_text())
     assert set(config["input_features"]) == {"observation.state", DEPTH_KEY}
     assert config["input_features"][DEPTH_KEY]["shape"] == [1, SIM_IMAGE_SIZE, SIM_IMAGE_SIZE]
-    assert config["depth_calibration"] == parse_calibration(robot_calibration()).to_dict()
-    assert config["depth_num_points"] == SIM_POINTS and config["depth_use_rgb"] is False
+    assert config["depth"]["calibration"] == parse_calibration(robot_calibration()).to_dict()
+    assert config["depth"]["num_points"] == SIM_POINTS and config["depth"]["use_rgb"] is False
     assert digest(output)["model.safetensors"] == before["model.safetensors"]
     assert "train_config.json" not in digest(output)
 
@@ -74,7 +74,7 @@ def test_a_cloud_checkpoint_reads_depth_and_keeps_its_network_and_cloud_normalis
     assert names == [s["registry_name"] for s in steps(source)][:5] + ["kanweflow_depth_to_pointcloud"] + names[6:]
     assert names[4] == "device_processor"  # where training puts the depth step: on the policy's device
     depth_step = steps(output)[5]["config"]
-    assert depth_step["calibration"] == config["depth_calibration"]
+    assert depth_step["calibration"] == config["depth"]["calibration"]
     assert (depth_step["num_points"], depth_step["sampling"], depth_step["use_rgb"]) == (SIM_POINTS, "fps", False)
     shapes = next(s for s in steps(output) if s["registry_name"] == "kanweflow_observation_shape_check")["config"]
     assert shapes["shapes"] == {"observation.state": [9], DEPTH_KEY: [1, SIM_IMAGE_SIZE, SIM_IMAGE_SIZE]}
@@ -164,8 +164,12 @@ def test_recalibrating_a_depth_checkpoint_replaces_both_copies_and_nothing_else(
     output = set_calibration(source, calibration, tmp_path / "moved", config=None)
     expected = parse_calibration(calibration).to_dict()
     old_config, new_config = (json.loads((d / "config.json").read_text()) for d in (source, output))
-    assert new_config["depth_calibration"] == expected
-    assert {**new_config, "depth_calibration": None} == {**old_config, "depth_calibration": None}
+    assert new_config["depth"]["calibration"] == expected
+
+    def without_calibration(config):
+        return {**config, "depth": {**config["depth"], "calibration": None}}
+
+    assert without_calibration(new_config) == without_calibration(old_config)
     old_steps, new_steps = steps(source), steps(output)
     for old, new in zip(old_steps, new_steps, strict=True):
         if new["registry_name"] == "kanweflow_depth_to_pointcloud":
@@ -212,7 +216,7 @@ def test_the_command_refuses_an_existing_output_and_changes_to_the_trained_polic
 
     with pytest.raises(ValueError, match=r"not \['horizon'\]"):
         run_command(f"--output={tmp_path / 'longer'}", "--policy.horizon=8")
-    output = run_command(f"--output={tmp_path / 'random'}", "--policy.depth_sampling=random")
+    output = run_command(f"--output={tmp_path / 'random'}", "--policy.depth.sampling=random")
     (depth_step,) = [s for s in steps(output) if s["registry_name"] == "kanweflow_depth_to_pointcloud"]
     assert depth_step["config"]["sampling"] == "random"
     assert json.loads((output / "config.json").read_text())["pretrained_path"] is None
@@ -248,7 +252,7 @@ def test_coloured_cloud_checkpoints_need_an_rgb_camera_per_depth_camera(tmp_path
     new_config = json.loads((output / "config.json").read_text())
     rgb_key = robot_calibration()["cameras"]["corner2"]["rgb_key"]
     assert new_config["input_features"][rgb_key]["shape"] == [3, SIM_IMAGE_SIZE, SIM_IMAGE_SIZE]
-    assert new_config["depth_use_rgb"] is True and new_config["depth_num_points"] == 16
+    assert new_config["depth"]["use_rgb"] is True and new_config["depth"]["num_points"] == 16
     step = DepthToPointCloudStep(**{
         k: v for k, v in next(s for s in steps(output) if s["registry_name"] == "kanweflow_depth_to_pointcloud")["config"].items()
     })

@@ -17,12 +17,14 @@ from lerobot.utils.feature_utils import dataset_to_policy_features, hw_to_datase
 
 from lerobot_kanweflow import KANWeFlowConfig, KANWeFlowPolicy, make_kanweflow_pre_post_processors
 from lerobot_kanweflow.depth.calibration import CalibrationError, parse_calibration, save_calibration_file
+from lerobot_kanweflow.depth.config import DepthConfig
 
 ACTION = {"action": PolicyFeature(FeatureType.ACTION, (4,))}
 
 
-def build_policy(calib=None, inputs=None, **overrides):
-    cfg = KANWeFlowConfig(**{**TINY_POLICY_KWARGS, "depth_num_points": 32, **overrides}, depth_calibration=calib)
+def build_policy(calib=None, inputs=None, **depth):
+    """The tiny policy with a depth calibration; `depth`: fields of `DepthConfig`."""
+    cfg = KANWeFlowConfig(**TINY_POLICY_KWARGS, depth=DepthConfig(**{"num_points": 32, **depth, "calibration": calib}))
     cfg.input_features = inputs if inputs is not None else depth_features()
     cfg.output_features = dict(ACTION)
     return KANWeFlowPolicy(cfg)
@@ -79,7 +81,7 @@ BAD_LAST_ROW[3, 0] = 0.1
 )
 def test_each_invalid_field_is_refused_by_name_when_the_config_is_built(path, value, match):
     with pytest.raises(CalibrationError, match=match):
-        KANWeFlowConfig(depth_calibration=edited(path, value))
+        DepthConfig(calibration=edited(path, value))
 
 
 def test_two_cameras_reading_the_same_depth_feature_are_refused():
@@ -90,35 +92,35 @@ def test_two_cameras_reading_the_same_depth_feature_are_refused():
 def test_a_calibration_file_is_read_once_and_kept_inline(tmp_path):
     path = tmp_path / "calibration.json"
     path.write_text(json.dumps(calibration()))
-    cfg = KANWeFlowConfig(depth_calibration_path=str(path))
-    assert cfg.depth_calibration_path is None
-    assert cfg.depth_camera_calibration == parse_calibration(calibration())
+    depth = KANWeFlowConfig(depth=DepthConfig(calibration_path=str(path))).depth
+    assert depth.calibration_path is None
+    assert depth.cameras == parse_calibration(calibration())
     # Defaults are written out: the depth key is given, the unit and max range are filled in.
-    assert cfg.depth_calibration["cameras"]["top"]["max_depth_m"] is None
+    assert depth.calibration["cameras"]["top"]["max_depth_m"] is None
     path.unlink()
-    assert KANWeFlowConfig(depth_calibration=cfg.depth_calibration).depth_calibration == cfg.depth_calibration
+    assert DepthConfig(calibration=depth.calibration).calibration == depth.calibration
 
 
 def test_a_bad_calibration_file_names_the_file_and_the_field(tmp_path):
     path = tmp_path / "calibration.json"
     with pytest.raises(CalibrationError, match="no calibration file"):
-        KANWeFlowConfig(depth_calibration_path=str(path))
+        DepthConfig(calibration_path=str(path))
     path.write_text("{not json")
     with pytest.raises(CalibrationError, match="not valid JSON"):
-        KANWeFlowConfig(depth_calibration_path=str(path))
+        DepthConfig(calibration_path=str(path))
     path.write_text(json.dumps(edited("cameras.top.fx", -1)))
     with pytest.raises(CalibrationError, match=rf"{path}: `cameras.top.fx`"):
-        KANWeFlowConfig(depth_calibration_path=str(path))
+        DepthConfig(calibration_path=str(path))
     path.write_text(json.dumps(calibration()))
-    with pytest.raises(ValueError, match="one of `depth_calibration_path` and `depth_calibration`"):
-        KANWeFlowConfig(depth_calibration_path=str(path), depth_calibration=calibration())
+    with pytest.raises(ValueError, match="one of `depth.calibration_path` and `depth.calibration`"):
+        DepthConfig(calibration_path=str(path), calibration=calibration())
 
 
 def test_saving_writes_the_canonical_form_and_refuses_a_bad_calibration_before_writing(tmp_path):
     path = save_calibration_file(calibration(), tmp_path / "meta" / "calibration.json")
     written = json.loads(path.read_text())
     assert written == parse_calibration(calibration()).to_dict() and written["cameras"]["top"]["max_depth_m"] is None
-    assert KANWeFlowConfig(depth_calibration_path=str(path)).depth_calibration == written
+    assert DepthConfig(calibration_path=str(path)).calibration == written
     bad = tmp_path / "bad.json"
     with pytest.raises(CalibrationError, match=rf"{bad}: `cameras.top.camera_to_base` must be a rigid transform"):
         save_calibration_file(edited("cameras.top.camera_to_base", SCALED.tolist()), bad)
@@ -140,17 +142,17 @@ def test_a_depth_feature_without_a_camera_and_a_camera_without_a_feature_are_ref
 
 
 def test_colour_needs_an_aligned_rgb_feature():
-    with pytest.raises(CalibrationError, match=r"`cameras.top.rgb_key` is needed with depth_use_rgb"):
-        build_policy(edited("cameras.top.rgb_key", None), depth_use_rgb=True)
+    with pytest.raises(CalibrationError, match=r"`cameras.top.rgb_key` is needed with depth.use_rgb"):
+        build_policy(edited("cameras.top.rgb_key", None), use_rgb=True)
     with pytest.raises(CalibrationError, match=r"`cameras.top.rgb_key`.*not an input feature"):
-        build_policy(calibration(), depth_features(with_rgb=False), depth_use_rgb=True)
+        build_policy(calibration(), depth_features(with_rgb=False), use_rgb=True)
     misaligned = {**depth_features(), RGB_KEY: PolicyFeature(FeatureType.VISUAL, (3, 16, 20))}
     with pytest.raises(CalibrationError, match=r"pixel-aligned with the depth map, shape \(3, 8, 10\)"):
-        build_policy(calibration(), misaligned, depth_use_rgb=True)
+        build_policy(calibration(), misaligned, use_rgb=True)
 
 
 def test_depth_maps_without_a_calibration_are_refused_and_never_reach_the_image_encoder():
-    with pytest.raises(ValueError, match=r"depth maps.*--policy.depth_calibration_path=<calibration.json>"):
+    with pytest.raises(ValueError, match=r"depth maps.*--policy.depth.calibration_path=<calibration.json>"):
         build_policy(None)
     # Without a calibration a depth map is recognised by LeRobot's `<camera>_depth` name or the
     # dataset's is_depth_map flag (which `make_policy` passes in).
@@ -173,31 +175,31 @@ def test_lerobot_rgbd_features_give_a_cloud_policy_whose_rgb_camera_is_optional_
         "observation.pointcloud": PolicyFeature(FeatureType.STATE, (32, 3)),
     }
     assert policy.model.observation_encoder.image_keys == []
-    as_image = build_policy(calibration(), inputs, depth_rgb_as_image=True, depth_use_rgb=True)
+    as_image = build_policy(calibration(), inputs, rgb_as_image=True, use_rgb=True)
     assert as_image.model.observation_encoder.image_keys == [RGB_KEY]
     assert as_image.config.pointcloud_feature.shape == (32, 6)
 
 
 def test_a_dataset_whose_missing_depth_loads_above_the_validity_threshold_is_refused():
-    cfg = KANWeFlowConfig(**TINY_POLICY_KWARGS, depth_calibration=calibration())
+    cfg = KANWeFlowConfig(**TINY_POLICY_KWARGS, depth=DepthConfig(calibration=calibration()))
     cfg.input_features, cfg.output_features = depth_features(), dict(ACTION)
     cfg.set_dataset_feature_metadata(
         {DEPTH_KEY: {"dtype": "video", "info": {"is_depth_map": True, "video.depth_min": 0.1}}}
     )
-    with pytest.raises(ValueError, match=r"depth_min=0.1 m.*--policy.depth_min_valid_m=0.1"):
+    with pytest.raises(ValueError, match=r"depth_min=0.1 m.*--policy.depth.min_valid_m=0.1"):
         KANWeFlowPolicy(cfg)
 
 
 @pytest.mark.parametrize(("unit", "largest", "looks_like"), [("m", 4000.0, "mm"), ("mm", 3.5, "m")])
 def test_a_depth_unit_that_contradicts_the_dataset_values_is_refused(unit, largest, looks_like):
-    cfg = KANWeFlowConfig(**TINY_POLICY_KWARGS, depth_calibration=edited("cameras.top.depth_unit", unit))
+    cfg = KANWeFlowConfig(**TINY_POLICY_KWARGS, depth=DepthConfig(calibration=edited("cameras.top.depth_unit", unit)))
     cfg.input_features, cfg.output_features = depth_features(), dict(ACTION)
     stats = {DEPTH_KEY: {"min": np.zeros((1, 1, 1)), "max": np.full((1, 1, 1), largest)}}
     with pytest.raises(ValueError, match=rf"depth_unit` is '{unit}'.*depth in '{looks_like}'"):
         make_kanweflow_pre_post_processors(cfg, stats)
     consistent = {DEPTH_KEY: {"max": np.full((1, 1, 1), largest)}}
-    make_kanweflow_pre_post_processors(KANWeFlowConfig(**TINY_POLICY_KWARGS, depth_calibration=edited(
-        "cameras.top.depth_unit", looks_like)), consistent)
+    make_kanweflow_pre_post_processors(KANWeFlowConfig(**TINY_POLICY_KWARGS, depth=DepthConfig(calibration=edited(
+        "cameras.top.depth_unit", looks_like))), consistent)
 
 
 def test_the_canonical_form_round_trips():
@@ -218,9 +220,8 @@ def test_the_example_in_the_docs_is_a_valid_calibration():
 
 @pytest.mark.parametrize(
     ("field", "value"),
-    [("depth_sampling", "grid"), ("depth_num_points", 0), ("depth_voxel_size_m", 0.0), ("depth_min_valid_m", -0.1),
-     ("depth_max_empty_frames", -1)],
+    [("sampling", "grid"), ("num_points", 0), ("voxel_size_m", 0.0), ("min_valid_m", -0.1), ("max_empty_frames", -1)],
 )
 def test_depth_config_fields_are_validated_by_name(field, value):
-    with pytest.raises(ValueError, match=f"`{field}`"):
-        KANWeFlowConfig(**{field: value})
+    with pytest.raises(ValueError, match=f"`depth.{field}`"):
+        DepthConfig(**{field: value})

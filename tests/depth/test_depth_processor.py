@@ -18,14 +18,16 @@ from lerobot.processor import ProcessorStepRegistry
 from lerobot_kanweflow import KANWeFlowConfig, KANWeFlowPolicy, make_kanweflow_pre_post_processors
 from lerobot_kanweflow.depth.calibration import parse_calibration
 from lerobot_kanweflow.depth.pointcloud import depth_to_pointcloud
+from lerobot_kanweflow.depth.config import DepthConfig
 from lerobot_kanweflow.depth.processor import DepthToPointCloudStep
 
 POINTS, STATE, ACTION_DIM = 32, 9, 4
 
 
-def make_config(calib=None, **overrides) -> KANWeFlowConfig:
-    cfg = KANWeFlowConfig(**{**TINY_POLICY_KWARGS, "depth_num_points": POINTS, **overrides},
-                          depth_calibration=calib if calib is not None else calibration())
+def make_config(calib=None, **depth) -> KANWeFlowConfig:
+    """The tiny policy config with a depth calibration; `depth`: fields of `DepthConfig`."""
+    depth = DepthConfig(**{"num_points": POINTS, **depth, "calibration": calib if calib is not None else calibration()})
+    cfg = KANWeFlowConfig(**TINY_POLICY_KWARGS, depth=depth)
     cfg.input_features = depth_features(state_dim=STATE)
     cfg.output_features = {"action": PolicyFeature(FeatureType.ACTION, (ACTION_DIM,))}
     return cfg
@@ -93,7 +95,7 @@ def test_training_windows_give_the_clouds_of_their_frames():
 
 
 def test_colours_are_read_before_normalisation_and_the_rgb_camera_can_also_be_an_image_input():
-    cfg = make_config(depth_use_rgb=True, depth_rgb_as_image=True)
+    cfg = make_config(use_rgb=True, rgb_as_image=True)
     pre, _ = make_kanweflow_pre_post_processors(cfg, stats())
     frame = frames()
     out = pre(dict(frame))
@@ -102,7 +104,7 @@ def test_colours_are_read_before_normalisation_and_the_rgb_camera_can_also_be_an
     torch.testing.assert_close(out["observation.pointcloud"][..., 3:], 2 * cloud[..., 3:] - 1)  # rgb in [0, 1] -> [-1, 1]
     torch.testing.assert_close(out[RGB_KEY], (frame[RGB_KEY] - 0.5) / 0.25)  # LeRobot's mean-std, for the image encoder
     # Colour only: LeRobot's normaliser leaves the camera alone, the network does not read it.
-    cfg = make_config(depth_use_rgb=True)
+    cfg = make_config(use_rgb=True)
     pre, _ = make_kanweflow_pre_post_processors(cfg, stats())
     torch.testing.assert_close(pre(dict(frame))[RGB_KEY], frame[RGB_KEY])
     assert set(cfg.observation_features) == {"observation.state", "observation.pointcloud"}
@@ -111,7 +113,7 @@ def test_colours_are_read_before_normalisation_and_the_rgb_camera_can_also_be_an
 def test_a_checkpoint_is_self_contained_and_reproduces_clouds_and_actions(tmp_path):
     path = tmp_path / "calibration.json"
     path.write_text(json.dumps(calibration()))
-    cfg = KANWeFlowConfig(**{**TINY_POLICY_KWARGS, "depth_num_points": POINTS}, depth_calibration_path=str(path))
+    cfg = KANWeFlowConfig(**TINY_POLICY_KWARGS, depth=DepthConfig(num_points=POINTS, calibration_path=str(path)))
     cfg.input_features = depth_features(state_dim=STATE)
     cfg.output_features = {"action": PolicyFeature(FeatureType.ACTION, (ACTION_DIM,))}
     torch.manual_seed(0)
@@ -125,7 +127,7 @@ def test_a_checkpoint_is_self_contained_and_reproduces_clouds_and_actions(tmp_pa
 
     loaded = KANWeFlowPolicy.from_pretrained(checkpoint).eval()
     loaded_pre, loaded_post = make_pre_post_processors(loaded.config, pretrained_path=str(checkpoint))
-    assert loaded.config.depth_camera_calibration == parse_calibration(calibration())
+    assert loaded.config.depth.cameras == parse_calibration(calibration())
     frame = frames(lead=(1,), dtype=torch.uint16)
     noise = torch.randn(1, cfg.horizon, ACTION_DIM, generator=torch.Generator().manual_seed(1))
     clouds, actions = [], []
@@ -142,7 +144,7 @@ def test_a_checkpoint_is_self_contained_and_reproduces_clouds_and_actions(tmp_pa
 
 
 def test_a_policy_trains_from_depth_windows_and_acts_on_a_live_uint16_frame():
-    cfg = make_config(depth_use_rgb=True)
+    cfg = make_config(use_rgb=True)
     torch.manual_seed(0)
     policy = KANWeFlowPolicy(cfg)
     pre, post = make_kanweflow_pre_post_processors(cfg, stats())

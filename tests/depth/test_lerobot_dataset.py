@@ -15,6 +15,7 @@ from lerobot.policies.factory import make_policy, make_pre_post_processors
 
 from lerobot_kanweflow import KANWeFlowConfig
 from lerobot_kanweflow.depth import preview
+from lerobot_kanweflow.depth.config import DepthConfig
 
 H, W, STATE = 8, 10, 4
 
@@ -46,7 +47,7 @@ def rgbd_dataset(tmp_path_factory):
 
 
 def test_lerobot_builds_trains_and_batches_a_depth_policy_from_the_dataset(rgbd_dataset):
-    cfg = KANWeFlowConfig(**TINY_POLICY_KWARGS, depth_calibration=calibration(), depth_num_points=16, depth_use_rgb=True)
+    cfg = KANWeFlowConfig(**TINY_POLICY_KWARGS, depth=DepthConfig(calibration=calibration(), num_points=16, use_rgb=True))
     meta = LeRobotDataset("local/tiny_rgbd", root=rgbd_dataset).meta
     policy = make_policy(cfg, ds_meta=meta)  # input features from the dataset, as lerobot-train does
     assert set(cfg.input_features) == {"observation.state", DEPTH_KEY, RGB_KEY}

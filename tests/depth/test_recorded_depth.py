@@ -33,6 +33,7 @@ from lerobot_kanweflow.depth.calibration import load_calibration_file, parse_cal
 from lerobot_kanweflow.depth.processor import DepthToPointCloudStep
 from lerobot_kanweflow.depth.sampling import sample_points
 from lerobot_kanweflow.record import DEPTH_CALIBRATION_FILE, SimDepthEncoderConfig
+from lerobot_kanweflow.depth.config import DepthConfig
 
 pytest.importorskip("metaworld")
 
@@ -187,7 +188,7 @@ def test_lerobot_train_from_recorded_depth_then_lerobot_eval_in_the_depth_env(re
     dataset = SimpleNamespace(repo_id=REPO_ID, root=recorded)
     run([
         BIN / "lerobot-train", *train_flags(dataset, train_dir, steps=3, batch_size=4, save_freq=3),
-        f"--policy.depth_calibration_path={calibration_path}", "--policy.depth_num_points=32",
+        f"--policy.depth.calibration_path={calibration_path}", "--policy.depth.num_points=32",
         f"--policy.input_features={json.dumps(inputs)}",
     ], timeout=300)
     checkpoint = train_dir / "checkpoints" / "last" / "pretrained_model"
@@ -234,7 +235,7 @@ def test_the_offline_conversion_writes_the_clouds_the_step_builds_in_training(re
     for name, value in (("min", every_point.amin(0)), ("max", every_point.amax(0)), ("mean", every_point.mean(0))):
         np.testing.assert_allclose(converted.meta.stats[CLOUD][name], value.numpy(), rtol=1e-5, atol=1e-6)
     # A training batch: the windows of (cloud) frames a depth policy builds equal the stored windows.
-    config = KANWeFlowConfig(depth_calibration=calibration_dict, depth_num_points=64)
+    config = KANWeFlowConfig(depth=DepthConfig(calibration=calibration_dict, num_points=64))
     windows = {}
     for name, dataset_root, repo_id in (("depth", recorded, REPO_ID), ("clouds", output, "local/reach_clouds")):
         meta = LeRobotDataset(repo_id, root=dataset_root).meta

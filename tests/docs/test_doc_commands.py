@@ -160,7 +160,7 @@ COMMANDS: dict[str, Run | Covered] = {
     "--env.include_pointcloud=false --dataset.repo_id=local/reach_depth --dataset.root=data/reach_depth "
     "--dataset.num_episodes=10": Run(creates=("data/reach_depth/meta/depth_calibration.json",)),
     "lerobot-train --policy.type=kanweflow --dataset.repo_id=local/reach_depth --dataset.root=data/reach_depth "
-    "--policy.depth_calibration_path=data/reach_depth/meta/depth_calibration.json --batch_size=128 --steps=20000 "
+    "--policy.depth.calibration_path=data/reach_depth/meta/depth_calibration.json --batch_size=128 --steps=20000 "
     "--output_dir=outputs/train/reach_depth --policy.push_to_hub=false": Run(),
     "lerobot-rollout --strategy.type=base --policy.path=outputs/train/reach_depth/checkpoints/last/pretrained_model "
     "--robot.type=kanweflow_sim_metaworld --robot.task=reach-v3 --fps=10 --duration=30 --inference.type=rtc "
@@ -168,7 +168,7 @@ COMMANDS: dict[str, Run | Covered] = {
     "kanweflow-export --policy.path=outputs/train/reach_depth/checkpoints/last/pretrained_model": Run(
         creates=("outputs/train/reach_depth/checkpoints/last/pretrained_model/model.onnx",)),
     "lerobot-rollout --strategy.type=base --policy.path=outputs/train/reach_depth/checkpoints/last/pretrained_model "
-    "--policy.inference_backend=onnxruntime --robot.type=kanweflow_sim_metaworld --robot.task=reach-v3 --fps=10 "
+    "--policy.inference.backend=onnxruntime --robot.type=kanweflow_sim_metaworld --robot.task=reach-v3 --fps=10 "
     "--duration=30 --inference.type=rtc --inference.queue_threshold=1": Run(),
     # docs/benchmarks.md
     'python -m benchmarks --scale=smoke --output_dir=outputs/benchmark_smoke': Covered(
@@ -220,7 +220,7 @@ COMMANDS: dict[str, Run | Covered] = {
     '--dataset.num_episodes=10': Run(),
     'lerobot-train --policy.type=kanweflow --dataset.repo_id=local/reach_rgbd '
     '--dataset.root=outputs/deploy/reach_rgbd '
-    '--policy.depth_calibration_path=outputs/deploy/reach_rgbd/meta/depth_calibration.json '
+    '--policy.depth.calibration_path=outputs/deploy/reach_rgbd/meta/depth_calibration.json '
     '--policy.input_features=\'{"observation.state": {"type": "STATE", "shape": [9]}, '
     '"observation.images.corner2_depth": {"type": "VISUAL", "shape": [1, 128, 128]}}\' '
     '--output_dir=outputs/deploy/train_depth --steps=2000 --policy.push_to_hub=false': Run(),
@@ -261,7 +261,7 @@ COMMANDS: dict[str, Run | Covered] = {
     '--dataset.num_episodes=10': Run(),
     'cp data/reach_rgbd/meta/depth_calibration.json calibration.json': Run(),
     'lerobot-train --policy.type=kanweflow --dataset.repo_id=local/reach_rgbd --dataset.root=data/reach_rgbd '
-    '--policy.depth_calibration_path=calibration.json --batch_size=64 --steps=20000 '
+    '--policy.depth.calibration_path=calibration.json --batch_size=64 --steps=20000 '
     '--output_dir=outputs/train/kanweflow_depth --policy.push_to_hub=false': Run(),
     'python -m lerobot_kanweflow.depth.preview --repo_id=local/reach_rgbd --root=data/reach_rgbd '
     '--calibration=calibration.json --episode=0 --frame=0 --output=cloud.png': Run(creates=("cloud.png",)),
@@ -289,8 +289,8 @@ COMMANDS: dict[str, Run | Covered] = {
     '--dataset.root=data/button_press_rgbd --dataset.num_episodes=10': Run(),
     'lerobot-train --policy.type=kanweflow --dataset.repo_id=local/button_press_rgbd '
     '--dataset.root=data/button_press_rgbd '
-    '--policy.depth_calibration_path=data/button_press_rgbd/meta/depth_calibration.json '
-    '--policy.depth_num_points=512 --policy.input_features=\'{"observation.state": {"type": "STATE", "shape": '
+    '--policy.depth.calibration_path=data/button_press_rgbd/meta/depth_calibration.json '
+    '--policy.depth.num_points=512 --policy.input_features=\'{"observation.state": {"type": "STATE", "shape": '
     '[9]}, "observation.images.corner2_depth": {"type": "VISUAL", "shape": [1, 128, 128]}}\' '
     "--policy.down_dims='[128,256,512]' --policy.blocks_per_stage=1 "
     "--policy.pointcloud_hidden_dims='[32,64,128]' --steps=1000 --batch_size=32 --num_workers=2 "
@@ -349,14 +349,14 @@ COMMANDS: dict[str, Run | Covered] = {
     'kanweflow-export --policy.path=outputs/demo/train/checkpoints/last/pretrained_model': Run(
         creates=("outputs/demo/train/checkpoints/last/pretrained_model/model.onnx",)),
     'lerobot-eval --policy.path=outputs/demo/train/checkpoints/last/pretrained_model '
-    '--policy.inference_backend=onnxruntime --policy.device=cpu --env.type=metaworld_pointcloud '
+    '--policy.inference.backend=onnxruntime --policy.device=cpu --env.type=metaworld_pointcloud '
     '--env.task=button-press-v3 --env.num_points=512 --eval.n_episodes=2 --eval.batch_size=1 '
     '--output_dir=outputs/demo/eval_onnx': Run(),
     'kanweflow-export --policy.path=outputs/demo/train/checkpoints/last/pretrained_model --quantize=int8': Run(
         creates=("outputs/demo/train/checkpoints/last/pretrained_model/model.int8.onnx",)),
     'lerobot-eval --policy.path=outputs/demo/train/checkpoints/last/pretrained_model '
-    '--policy.inference_backend=onnxruntime '
-    '--policy.onnx_path=outputs/demo/train/checkpoints/last/pretrained_model/model.int8.onnx '
+    '--policy.inference.backend=onnxruntime '
+    '--policy.inference.onnx_path=outputs/demo/train/checkpoints/last/pretrained_model/model.int8.onnx '
     '--policy.device=cpu --env.type=metaworld_pointcloud --env.task=button-press-v3 --env.num_points=512 '
     '--eval.n_episodes=2 --eval.batch_size=1 --output_dir=outputs/demo/eval_onnx_int8': Run(),
     'lerobot-train --policy.type=kanweflow --dataset.repo_id=local/button-press-v3_pointcloud '
