@@ -72,7 +72,8 @@ def test_the_flat_names_of_old_configs_land_in_their_groups_and_are_not_saved_ag
     flat = json.loads((ARTIFACT / "config.json").read_text())
     assert {"calibration", "cam_reduction"} <= flat.keys()
     flat.update(inference_backend="onnxruntime", onnx_path="exported.onnx", onnx_threads=3, compile_model=True,
-                compile_mode="max-autotune", rtc_start_time=0.3)
+                compile_mode="max-autotune", rtc_start_time=0.3, depth_calibration=None, depth_num_points=256,
+                depth_sampling="random", depth_max_empty_frames=5)
     (tmp_path / "old").mkdir()
     (tmp_path / "old" / "config.json").write_text(json.dumps(flat))
     register_third_party_plugins()
@@ -83,9 +84,12 @@ def test_the_flat_names_of_old_configs_land_in_their_groups_and_are_not_saved_ag
     assert (inference.backend, inference.onnx_path, inference.onnx_threads) == ("onnxruntime", "exported.onnx", 3)
     assert (inference.torch_compile, inference.torch_compile_mode, inference.rtc_start_time) == (True, "max-autotune", 0.3)
     (tmp_path / "new").mkdir()
+    depth = config.depth
+    assert (depth.calibration, depth.num_points, depth.sampling, depth.max_empty_frames) == (None, 256, "random", 5)
     config._save_pretrained(tmp_path / "new")
     rewritten = json.loads((tmp_path / "new" / "config.json").read_text())
-    assert not {"calibration", "cam_reduction", "inference_backend", "rtc_start_time", "compile_model"} & rewritten.keys()
+    assert not {"calibration", "cam_reduction", "inference_backend", "rtc_start_time", "compile_model",
+                "depth_num_points"} & rewritten.keys()
     assert rewritten["inference"]["rtc_start_time"] == 0.3 and rewritten["type"] == "kanweflow"
 
 
