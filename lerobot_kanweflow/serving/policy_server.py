@@ -18,20 +18,22 @@ LeRobot's own `robot_client` drives it (`--policy_type=kanweflow`). What differs
   action is the one to take next (LeRobot labels it t, which its client then drops as already done).
 - A new observation is planned for unless its control step was planned for already (LeRobot also
   skips observations whose state moved less than 1 unit, which is every step for a state in metres).
-- Client messages are unpickled with an allow-list (`restricted_pickle`): a pickle that names any
-  other callable is refused and the server keeps serving. The server binds to 127.0.0.1 by default
-  and warns when bound elsewhere: it has no authentication.
-- The client names the checkpoint to serve (LeRobot's protocol), so the server loads only a local
-  checkpoint directory whose processors consist of registered steps (`servable_checkpoint`): LeRobot's
-  pipeline loader imports and instantiates whatever `"class"` a processor JSON names, and a hub id
-  would let the client pick that JSON.
+- Client messages are decoded by `restricted_pickle`, not `pickle`: only LeRobot's message types,
+  numpy arrays of numeric dtypes and tensors rebuilt from checked bytes, plain containers, within
+  `DecodeLimits` (`--decode.*`). Anything else is answered `INVALID_ARGUMENT` and the server goes on.
+- Clients are bounded (`ServerLimits`, `--limits.*`): bytes and seconds per observation stream, RPCs
+  in flight per host and in all (each with its own worker thread), sessions per host and in all; a
+  `Ready` makes room only by ending an idle session (`sessions`).
+- The client names the checkpoint (LeRobot's protocol), so the server loads only a checkpoint
+  directory under `--checkpoint_root` whose processors consist of registered steps, on a device it
+  has (`checkpoint_access`), and keeps a bounded number loaded (`policy_cache`).
+- The server binds to 127.0.0.1 by default and warns when bound elsewhere; it can require a token
+  (`--auth_token_file`) and serve TLS (`--tls_cert`, `--tls_key`) (`transport_security`).
 """
 
 # No `from __future__ import annotations`: draccus.wrap reads the real config class from `serve`'s annotation.
 import ipaddress
-import json
 import logging
-import pickle  # nosec: only for the outgoing action messages; incoming ones use restricted_pickle
 import threading
 from collections import OrderedDict
 from concurrent import futures
@@ -48,8 +50,7 @@ from lerobot.async_inference.policy_server import PolicyServer
 from lerobot.policies.factory import make_pre_post_processors
 from lerobot.policies.utils import prepare_observation_for_inference
 from lerobot.transport import services_pb2, services_pb2_grpc  # type: ignore
-from lerobot.transport.utils import receive_bytes_in_chunks
-from lerobot.utils.constants import POLICY_POSTPROCESSOR_DEFAULT_NAME, POLICY_PREPROCESSOR_DEFAULT_NAME
+from lerobot.transport.utils import MAX_MESSAGE_SIZE
 from lerobot.utils.feature_utils import build_dataset_frame
 from lerobot.utils.import_utils import register_third_party_plugins
 from torch import Tensor
@@ -57,44 +58,26 @@ from torch import Tensor
 from lerobot_kanweflow.configuration_kanweflow import OBS_POINTCLOUD
 from lerobot_kanweflow.modeling_kanweflow import KANWeFlowPolicy
 from lerobot_kanweflow.serving import restricted_pickle
+from lerobot_kanweflow.serving.checkpoint_access import (
+    REFUSED_CHECKPOINT,
+    CheckpointRefused,
+    servable_checkpoint,
+    validated_device,
+)
+from lerobot_kanweflow.serving.chunked_receiver import StreamRefused, StreamTooLarge, receive_message
+from lerobot_kanweflow.serving.limits import DecodeLimits, ServerLimits
+from lerobot_kanweflow.serving.policy_cache import LoadedPolicy, PolicyCache
+from lerobot_kanweflow.serving.sessions import SessionRegistry, SessionsExhausted
+from lerobot_kanweflow.serving.transport_security import TokenInterceptor, read_token, server_credentials
 
 logger = logging.getLogger(__name__)
 
 SERVED_POLICY = KANWeFlowPolicy.name
 # The raw observation key of a robot's point cloud (`kanweflow_sim_metaworld` with `--robot.pointcloud=true`).
 ROBOT_POINTCLOUD_KEY = "pointcloud"
-# Sessions kept at once; the least recently active one is dropped beyond this.
-MAX_SESSIONS = 8
 # Frames kept per client: the window reaches back n_obs_steps - 1 control steps from the planned one,
 # which may be a little older than the newest frame received.
 HISTORY_FRAMES_PER_OBS_STEP = 4
-
-
-def servable_checkpoint(path: str) -> Path:
-    """The local checkpoint directory `path` a client asked for, if the server may load it.
-
-    Raises ValueError unless `path` is a directory with `config.json` and both processor JSON files, and
-    every processor step is named by `registry_name` (a step named by import path, `"class"`, would make
-    LeRobot import and call it).
-    """
-    directory = Path(path).expanduser()
-    if not (directory / "config.json").is_file():
-        raise ValueError(
-            f"pretrained_name_or_path={path!r} is not a checkpoint directory on the server (no config.json there); "
-            "the server loads local checkpoints only: download a hub checkpoint to the server first"
-        )
-    for name in (POLICY_PREPROCESSOR_DEFAULT_NAME, POLICY_POSTPROCESSOR_DEFAULT_NAME):
-        file = directory / f"{name}.json"
-        try:
-            steps = json.loads(file.read_text())["steps"]
-            unregistered = [step.get("class", step) for step in steps if "registry_name" not in step]
-        except (OSError, ValueError, KeyError, TypeError, AttributeError) as error:
-            raise ValueError(f"{file}: not a readable processor file ({error!r})") from error
-        if unregistered:
-            raise ValueError(
-                f"{file} names processor steps by import path {unregistered}; the server builds registered steps only"
-            )
-    return directory
 
 
 def is_loopback(host: str) -> bool:
@@ -108,9 +91,26 @@ def is_loopback(host: str) -> bool:
 
 @dataclass
 class KANWeFlowPolicyServerConfig(PolicyServerConfig):
-    """LeRobot's `PolicyServerConfig` (same flags), bound to the loopback interface by default."""
+    """LeRobot's `PolicyServerConfig` (same flags), bound to the loopback interface by default, plus where
+    checkpoints may come from, optional token and TLS, and the limits on what clients may hold."""
 
     host: str = field(default="127.0.0.1", metadata={"help": "Address to bind to (127.0.0.1: this machine only)"})
+    checkpoint_root: str = field(
+        default=".",
+        metadata={"help": "Serve only checkpoints under this directory (a client's relative path is taken from it)"},
+    )
+    auth_token_file: str | None = field(
+        default=None, metadata={"help": "File holding a token every RPC must carry (metadata 'authorization: Bearer <token>')"}
+    )
+    tls_cert: str | None = field(default=None, metadata={"help": "PEM certificate chain: serve TLS (with --tls_key)"})
+    tls_key: str | None = field(default=None, metadata={"help": "PEM private key of --tls_cert"})
+    limits: ServerLimits = field(default_factory=ServerLimits)
+    decode: DecodeLimits = field(default_factory=DecodeLimits)
+
+    def __post_init__(self):
+        super().__post_init__()
+        if (self.tls_cert is None) != (self.tls_key is None):
+            raise ValueError("give both --tls_cert and --tls_key, or neither")
 
 
 class ObservationHistory:
@@ -146,72 +146,121 @@ class ObservationHistory:
         return {key: torch.stack([frame[key] for frame in chosen], dim=1) for key in chosen[-1]}
 
 
-@dataclass
-class LoadedPolicy:
-    """A policy loaded once and shared by the sessions that asked for the same checkpoint and device."""
-
-    policy: KANWeFlowPolicy
-    lock: threading.Lock = field(default_factory=threading.Lock)
+def decode(data: bytes, expected: type, context, limits: DecodeLimits):
+    """The `expected` message pickled in `data`, or the RPC answered `INVALID_ARGUMENT`."""
+    try:
+        message = restricted_pickle.loads(data, limits)
+    except restricted_pickle.RefusedMessage as error:
+        refusal = str(error)
+    except Exception as error:  # a MemoryError or RecursionError is the message's fault too: refuse it
+        refusal = f"{type(error).__name__} while decoding"
+    else:
+        if isinstance(message, expected):
+            return message
+        refusal = f"expected a {expected.__name__}, got {type(message).__name__}"
+    logger.warning("%s: refused a message: %s", context.peer(), refusal)
+    context.abort(grpc.StatusCode.INVALID_ARGUMENT, f"refused message: {refusal}")
 
 
 class ClientSession(PolicyServer):
     """LeRobot's `PolicyServer` state for one client, with KAN-We-Flow's observation handling."""
 
-    def __init__(self, config: PolicyServerConfig, load_policy):
+    def __init__(self, config: "KANWeFlowPolicyServerConfig", policies: PolicyCache, checkpoint_root: Path):
         super().__init__(config)
-        self._load_policy = load_policy
+        self._policies = policies
+        self._checkpoint_root = checkpoint_root
         self._shared: LoadedPolicy | None = None
         self.history: ObservationHistory | None = None
 
     def SendPolicyInstructions(self, request, context):  # noqa: N802
-        specs = _unpickle(request.data, RemotePolicyConfig, context)
+        specs = decode(request.data, RemotePolicyConfig, context, self.config.decode)
         if specs.policy_type != SERVED_POLICY:
             context.abort(
                 grpc.StatusCode.INVALID_ARGUMENT,
-                f"this server serves `{SERVED_POLICY}` policies, got policy_type={specs.policy_type!r}; serve other "
-                "policies with LeRobot's own policy server",
+                f"this server serves `{SERVED_POLICY}` policies, got policy_type={specs.policy_type[:40]!r}; serve "
+                "other policies with LeRobot's own policy server",
             )
         try:
-            checkpoint = str(servable_checkpoint(specs.pretrained_name_or_path))
+            device = validated_device(specs.device)
         except ValueError as error:
-            logger.warning("%s: refused a checkpoint: %s", context.peer(), error)
             context.abort(grpc.StatusCode.INVALID_ARGUMENT, str(error))
-        self._shared = self._load_policy(checkpoint, specs.device)
+        if specs.actions_per_chunk < 1 or not all(type(v) is str for v in (*specs.rename_map, *specs.rename_map.values())):
+            context.abort(grpc.StatusCode.INVALID_ARGUMENT, "actions_per_chunk must be >= 1 and rename_map a dict of str")
+        loaded = self._load(specs, device, context.peer())
+        if loaded is None:
+            context.abort(grpc.StatusCode.INVALID_ARGUMENT, REFUSED_CHECKPOINT)
+        checkpoint, self._shared, (self.preprocessor, self.postprocessor) = loaded
         self.policy = self._shared.policy
-        self.device = specs.device
+        self.device = device
         self.policy_type = specs.policy_type
         self.lerobot_features = specs.lerobot_features
         self.actions_per_chunk = specs.actions_per_chunk
-        device_override = {"device": specs.device}
-        self.preprocessor, self.postprocessor = make_pre_post_processors(
-            self.policy.config,
-            pretrained_path=checkpoint,
-            preprocessor_overrides={
-                "device_processor": device_override,
-                "rename_observations_processor": {"rename_map": specs.rename_map},
-            },
-            postprocessor_overrides={"device_processor": device_override},
-        )
         self.history = ObservationHistory(self.policy.config.n_obs_steps)
-        self.logger.info(f"{context.peer()}: serving {checkpoint} on {specs.device}")
+        self.logger.info(f"{context.peer()}: serving {checkpoint} on {device}")
         return services_pb2.Empty()
+
+    def _load(self, specs: RemotePolicyConfig, device: str, peer: str):
+        """(checkpoint, shared policy, processors) for `specs`, or None (the reason logged) if refused."""
+        checkpoint = specs.pretrained_name_or_path
+        try:
+            checkpoint = servable_checkpoint(self._checkpoint_root, specs.pretrained_name_or_path)
+            shared = self._policies.get(checkpoint, device)
+            device_override = {"device": device}
+            processors = make_pre_post_processors(
+                shared.policy.config,
+                pretrained_path=str(checkpoint),
+                preprocessor_overrides={
+                    "device_processor": device_override,
+                    "rename_observations_processor": {"rename_map": specs.rename_map},
+                },
+                postprocessor_overrides={"device_processor": device_override},
+            )
+        except CheckpointRefused as reason:
+            logger.warning("%s: refused a checkpoint: %s", peer, reason)
+            return None
+        except Exception as error:  # a checkpoint that passed the checks and does not load is refused alike
+            logger.warning("%s: could not load %s on %s: %r", peer, checkpoint, device, error)
+            return None
+        return checkpoint, shared, processors
 
     def SendObservations(self, request_iterator, context):  # noqa: N802
         if self.history is None:
             context.abort(grpc.StatusCode.FAILED_PRECONDITION, "send the policy instructions first")
-        received = receive_bytes_in_chunks(request_iterator, None, self.shutdown_event, self.logger)
-        if received is None:  # the server is resetting this session
+        data = self._receive(request_iterator, context)
+        if data is None:  # cancelled: the stream's time limit, or the client went away
             return services_pb2.Empty()
-        observation = _unpickle(received, TimedObservation, context)
-        if not isinstance(observation.get_observation(), dict):
-            context.abort(grpc.StatusCode.INVALID_ARGUMENT, "TimedObservation.observation must be a dict")
+        observation = decode(data, TimedObservation, context, self.config.decode)
         try:
             frame = self._policy_frame(observation.get_observation())
-        except (KeyError, ValueError, TypeError) as error:
-            context.abort(grpc.StatusCode.INVALID_ARGUMENT, f"observation #{observation.get_timestep()}: {error!r}")
-        self.history.add(observation.get_timestep(), frame)
-        self._enqueue_observation(observation)
-        return services_pb2.Empty()
+        except Exception as error:  # whatever the robot's values make numpy, torch or the processors raise
+            refusal = f"observation #{observation.get_timestep()}: {type(error).__name__}: {str(error)[:200]}"
+        else:
+            self.history.add(observation.get_timestep(), frame)
+            self._enqueue_observation(observation)
+            return services_pb2.Empty()
+        context.abort(grpc.StatusCode.INVALID_ARGUMENT, refusal)
+
+    def _receive(self, request_iterator, context) -> bytes | None:
+        """The stream's message within `--limits.max_message_bytes` and `--limits.stream_timeout_s`, None if
+        the RPC was cancelled; a stream past a limit is answered with an error."""
+        limits = self.config.limits
+        # A stalled client would hold this worker thread forever: cancelling the RPC ends the wait for chunks.
+        deadline = threading.Timer(limits.stream_timeout_s, context.cancel)
+        deadline.daemon = True
+        deadline.start()
+        try:
+            return receive_message(request_iterator, limits.max_message_bytes)
+        except grpc.RpcError:
+            logger.warning("%s: observation stream cancelled (client gone or past --limits.stream_timeout_s=%s)",
+                           context.peer(), limits.stream_timeout_s)
+            return None
+        except StreamRefused as error:
+            refused = error
+        finally:
+            deadline.cancel()
+        logger.warning("%s: refused an observation stream: %s", context.peer(), refused)
+        too_large = isinstance(refused, StreamTooLarge)
+        context.abort(grpc.StatusCode.RESOURCE_EXHAUSTED if too_large else grpc.StatusCode.INVALID_ARGUMENT, str(refused))
 
     def _obs_sanity_checks(self, obs: TimedObservation, previous_obs: TimedObservation) -> bool:
         with self._predicted_timesteps_lock:
@@ -242,81 +291,84 @@ class ClientSession(PolicyServer):
         )
 
 
-def _unpickle(data: bytes, expected: type, context):
-    try:
-        message = restricted_pickle.loads(data)
-    except (pickle.UnpicklingError, EOFError, AttributeError, ValueError, TypeError) as error:
-        logger.warning("%s: refused a message: %s", context.peer(), error)
-        context.abort(grpc.StatusCode.INVALID_ARGUMENT, f"refused message: {error}")
-    if not isinstance(message, expected):
-        context.abort(grpc.StatusCode.INVALID_ARGUMENT, f"expected a {expected.__name__}, got {type(message).__name__}")
-    return message
+def load_policy(checkpoint: Path, device: str) -> KANWeFlowPolicy:
+    return KANWeFlowPolicy.from_pretrained(checkpoint).to(device).eval()
 
 
 class KANWeFlowPolicyServer(services_pb2_grpc.AsyncInferenceServicer):
     """The gRPC servicer: routes each RPC to the `ClientSession` of its peer (created by `Ready`)."""
 
-    def __init__(self, config: PolicyServerConfig):
+    def __init__(self, config: KANWeFlowPolicyServerConfig):
         self.config = config
-        self._sessions: OrderedDict[str, ClientSession] = OrderedDict()
-        self._policies: dict[tuple[str, str], LoadedPolicy] = {}
-        self._lock = threading.Lock()
+        self.checkpoint_root = Path(config.checkpoint_root).resolve(strict=True)
+        self.policies = PolicyCache(config.limits.max_cached_policies, load_policy)
+        self.sessions = SessionRegistry(
+            config.limits, lambda: ClientSession(config, self.policies, self.checkpoint_root)
+        )
 
     def Ready(self, request, context):  # noqa: N802
-        session = ClientSession(self.config, self._shared_policy)
-        with self._lock:
-            old = self._sessions.pop(context.peer(), None)
-            self._sessions[context.peer()] = session
-            evicted = [self._sessions.popitem(last=False)[1] for _ in range(len(self._sessions) - MAX_SESSIONS)]
-        for stale in [old, *evicted]:
-            if stale is not None:
-                stale.stop()
+        try:
+            session = self.sessions.open(context.peer())
+        except SessionsExhausted as error:
+            logger.warning("%s: refused a Ready: %s", context.peer(), error)
+            context.abort(grpc.StatusCode.RESOURCE_EXHAUSTED, str(error))
         return session.Ready(request, context)
 
     def SendPolicyInstructions(self, request, context):  # noqa: N802
-        return self._session(context).SendPolicyInstructions(request, context)
+        return self._on_session(context, lambda session: session.SendPolicyInstructions(request, context))
 
     def SendObservations(self, request_iterator, context):  # noqa: N802
-        return self._session(context).SendObservations(request_iterator, context)
+        return self._on_session(context, lambda session: session.SendObservations(request_iterator, context))
 
     def GetActions(self, request, context):  # noqa: N802
-        return self._session(context).GetActions(request, context)
+        return self._on_session(context, lambda session: session.GetActions(request, context))
 
-    def _session(self, context) -> ClientSession:
-        with self._lock:
-            session = self._sessions.get(context.peer())
-            if session is not None:
-                self._sessions.move_to_end(context.peer())
-        if session is None:
-            context.abort(grpc.StatusCode.FAILED_PRECONDITION, "unknown client: call Ready first")
-        return session
-
-    def _shared_policy(self, path: str, device: str) -> LoadedPolicy:
-        with self._lock:
-            if (path, device) not in self._policies:
-                policy = KANWeFlowPolicy.from_pretrained(path)
-                self._policies[path, device] = LoadedPolicy(policy.to(device).eval())
-            return self._policies[path, device]
+    def _on_session(self, context, call):
+        """`call(session)` for the peer's session, as one RPC admitted by `SessionRegistry.admit`."""
+        try:
+            admission = self.sessions.admit(context.peer())
+        except SessionsExhausted as error:
+            context.abort(grpc.StatusCode.RESOURCE_EXHAUSTED, str(error))
+        with admission as session:
+            if session is None:
+                context.abort(grpc.StatusCode.FAILED_PRECONDITION, "unknown client: call Ready first")
+            return call(session)
 
 
-def start_server(config: PolicyServerConfig, port: int | None = None) -> tuple[grpc.Server, KANWeFlowPolicyServer, int]:
+def start_server(config: KANWeFlowPolicyServerConfig, port: int | None = None) -> tuple[grpc.Server, KANWeFlowPolicyServer, int]:
     """Start the gRPC server on `config.host` and `port` (default `config.port`; 0 picks a free one).
 
     Returns the running gRPC server, its servicer and the port it is bound to.
     """
+    tls = config.tls_cert is not None
     if not is_loopback(config.host):
         logger.warning(
             "kanweflow-policy-server is bound to %s, not a loopback address: anyone who reaches that port can "
-            "drive the robot (the server has no authentication; it unpickles only the protocol's own types). "
-            "Use 127.0.0.1 with an SSH tunnel, or a firewalled network.",
+            "drive the robot%s. Use 127.0.0.1 with an SSH tunnel, or a firewalled network.",
             config.host,
+            "" if config.auth_token_file else " (the server has no authentication; it decodes only the protocol's "
+            "own types)",
         )
-    server = grpc.server(futures.ThreadPoolExecutor(max_workers=4))
+        if config.auth_token_file and not tls:
+            logger.warning("the token travels in clear text without --tls_cert/--tls_key")
     servicer = KANWeFlowPolicyServer(config)
+    interceptors = [TokenInterceptor(read_token(config.auth_token_file))] if config.auth_token_file else []
+    workers = config.limits.max_concurrent_rpcs
+    server = grpc.server(
+        futures.ThreadPoolExecutor(max_workers=workers, thread_name_prefix="kanweflow-rpc"),
+        interceptors=interceptors,
+        options=[("grpc.max_receive_message_length", MAX_MESSAGE_SIZE)],
+        # As many RPCs as threads: beyond that gRPC answers RESOURCE_EXHAUSTED instead of queueing them.
+        maximum_concurrent_rpcs=workers,
+    )
     services_pb2_grpc.add_AsyncInferenceServicer_to_server(servicer, server)
-    bound = server.add_insecure_port(f"{config.host}:{config.port if port is None else port}")
+    address = f"{config.host}:{config.port if port is None else port}"
+    if tls:
+        bound = server.add_secure_port(address, server_credentials(config.tls_cert, config.tls_key))
+    else:
+        bound = server.add_insecure_port(address)
     server.start()
-    logger.info("kanweflow-policy-server listening on %s:%d", config.host, bound)
+    logger.info("kanweflow-policy-server listening on %s:%d%s", config.host, bound, " (TLS)" if tls else "")
     return server, servicer, bound
 
 

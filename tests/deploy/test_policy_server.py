@@ -42,9 +42,30 @@ def lerobot_async(tmp_path_factory):
 
 
 @pytest.fixture(scope="module")
-def server(lerobot_async):
+def checkpoint_root(tmp_path_factory):
+    """The server's --checkpoint_root, holding a copy of the tiny cloud checkpoint as `cloud`."""
+    import shutil
+
+    root = tmp_path_factory.mktemp("checkpoint_root")
+    shutil.copytree(cloud_checkpoint(), root / "cloud")
+    return root
+
+
+@pytest.fixture(scope="module")
+def checkpoint(checkpoint_root):
+    return checkpoint_root / "cloud"
+
+
+@pytest.fixture(scope="module")
+def server(lerobot_async, checkpoint_root):
     module = lerobot_async["server"]
-    config = module.KANWeFlowPolicyServerConfig(fps=10, inference_latency=0.0, obs_queue_timeout=1.0)
+    from lerobot_kanweflow.serving.limits import ServerLimits
+
+    # Every test here opens its own client on 127.0.0.1 within seconds: room for all their sessions.
+    limits = ServerLimits(max_sessions=32, max_sessions_per_host=32)
+    config = module.KANWeFlowPolicyServerConfig(
+        fps=10, inference_latency=0.0, obs_queue_timeout=1.0, checkpoint_root=str(checkpoint_root), limits=limits
+    )
     grpc_server, servicer, port = module.start_server(config, port=0)
     yield {"servicer": servicer, "address": f"127.0.0.1:{port}"}
     grpc_server.stop(grace=None)
@@ -122,10 +143,10 @@ def expected_chunk(checkpoint, frames: list[dict], seed: int) -> torch.Tensor:
         return post(policy.predict_action_chunk(window))[0]
 
 
-def test_round_trip_with_the_observation_history_kept_per_client(lerobot_async, server, robot):
+def test_round_trip_with_the_observation_history_kept_per_client(lerobot_async, server, robot, checkpoint):
     client = Client(lerobot_async, server["address"])
     try:
-        client.setup(robot, cloud_checkpoint())
+        client.setup(robot, checkpoint)
         sent = []
         for step in range(4):
             sent.append(robot.get_observation())
@@ -135,7 +156,7 @@ def test_round_trip_with_the_observation_history_kept_per_client(lerobot_async, 
             assert [a.get_timestep() for a in chunk] == [step + 1, step + 2, step + 3]
             actions = torch.stack([a.get_action() for a in chunk])
             # The robot's cloud reached the policy, and the window is (previous frame, this frame).
-            reference = expected_chunk(cloud_checkpoint(), [sent[max(step - 1, 0)], sent[step]], seed=100 + step)
+            reference = expected_chunk(checkpoint, [sent[max(step - 1, 0)], sent[step]], seed=100 + step)
             torch.testing.assert_close(actions, reference, rtol=1e-5, atol=1e-5)
             robot.send_action(dict(zip(ACTION_NAMES, actions[0].tolist(), strict=True)))
     finally:
@@ -146,9 +167,9 @@ def hand_made_observation(value: float) -> dict:
     return {**dict.fromkeys(STATE_NAMES, value), "pointcloud": np.full((SIM_POINTS, 3), value, dtype=np.float32)}
 
 
-def test_a_client_that_disconnects_mid_episode_does_not_break_the_next(lerobot_async, server, robot):
+def test_a_client_that_disconnects_mid_episode_does_not_break_the_next(lerobot_async, server, robot, checkpoint):
     first = Client(lerobot_async, server["address"])
-    first.setup(robot, cloud_checkpoint())
+    first.setup(robot, checkpoint)
     for step in range(4):
         first.send(hand_made_observation(0.3 + 0.1 * step), step)
         assert first.actions() is not None
@@ -159,7 +180,7 @@ def test_a_client_that_disconnects_mid_episode_does_not_break_the_next(lerobot_a
 
     second = Client(lerobot_async, server["address"])
     try:
-        second.setup(robot, cloud_checkpoint())
+        second.setup(robot, checkpoint)
         start, later = hand_made_observation(-0.2), hand_made_observation(-0.4)
         # Its windows hold only its own frames: step 1 was not sent, so step 2's window is (step 0, step 2),
         # not the first client's step 1.
@@ -169,7 +190,7 @@ def test_a_client_that_disconnects_mid_episode_does_not_break_the_next(lerobot_a
             chunk = second.actions()
             assert [a.get_timestep() for a in chunk] == [step + 1, step + 2, step + 3]
             actions = torch.stack([a.get_action() for a in chunk])
-            torch.testing.assert_close(actions, expected_chunk(cloud_checkpoint(), window, seed=7 + step))
+            torch.testing.assert_close(actions, expected_chunk(checkpoint, window, seed=7 + step))
     finally:
         second.close()
 
@@ -184,11 +205,13 @@ class RunsCode:
         return os.system, (f"touch {self.marker}",)
 
 
-def test_a_pickle_that_would_run_code_is_refused_and_the_server_keeps_serving(lerobot_async, server, robot, tmp_path):
+def test_a_pickle_that_would_run_code_is_refused_and_the_server_keeps_serving(
+    lerobot_async, server, robot, checkpoint, tmp_path
+):
     client = Client(lerobot_async, server["address"])
     marker = tmp_path / "code_ran"
     try:
-        client.setup(robot, cloud_checkpoint())
+        client.setup(robot, checkpoint)
         for send in (client.send_bytes, lambda data: client.stub.SendPolicyInstructions(
                 lerobot_async["pb2"].PolicySetup(data=data), timeout=DEADLINE_S)):
             with pytest.raises(grpc.RpcError) as refused:
@@ -203,29 +226,33 @@ def test_a_pickle_that_would_run_code_is_refused_and_the_server_keeps_serving(le
     assert not marker.exists()
 
 
-def test_only_local_checkpoints_of_registered_processor_steps_are_loaded(lerobot_async, server, robot, tmp_path):
+def test_only_local_checkpoints_of_registered_processor_steps_are_loaded(
+    lerobot_async, server, robot, checkpoint, checkpoint_root, tmp_path
+):
     """The client names the checkpoint; LeRobot's pipeline loader would import and call any `"class"` a
     processor JSON names (here `subprocess.Popen`, creating a marker file), and a hub id would let the
-    client choose that JSON. Both are refused before anything is loaded, and the server keeps serving."""
+    client choose that JSON. Both are refused before anything is loaded, with the one answer every
+    refused checkpoint gets, and the server keeps serving."""
     import json
     import shutil
 
     marker = tmp_path / "code_ran"
-    trojan = tmp_path / "trojan"
-    shutil.copytree(cloud_checkpoint(), trojan)
+    trojan = checkpoint_root / "trojan"
+    shutil.copytree(checkpoint, trojan)
     processor = trojan / "policy_preprocessor.json"
     pipeline = json.loads(processor.read_text())
     pipeline["steps"].insert(0, {"class": "subprocess.Popen", "config": {"args": ["touch", str(marker)]}})
     processor.write_text(json.dumps(pipeline))
+    refused_text = lerobot_async["server"].REFUSED_CHECKPOINT
     client = Client(lerobot_async, server["address"])
     try:
-        for checkpoint, reason in ((trojan, "by import path"), ("someone/policy", "local checkpoints only")):
+        for name in (trojan, "trojan", "someone/policy"):
             with pytest.raises(grpc.RpcError) as refused:
-                client.setup(robot, checkpoint)
+                client.setup(robot, name)
             assert refused.value.code() == grpc.StatusCode.INVALID_ARGUMENT
-            assert reason in refused.value.details()
+            assert refused.value.details() == refused_text
         assert not marker.exists()
-        client.setup(robot, cloud_checkpoint())
+        client.setup(robot, checkpoint)
         client.send(robot.get_observation(), step=0)
         assert len(client.actions()) == 3
     finally:
@@ -233,24 +260,25 @@ def test_only_local_checkpoints_of_registered_processor_steps_are_loaded(lerobot
     assert not marker.exists()
 
 
-def test_the_server_serves_kanweflow_only(lerobot_async, server, robot):
+def test_the_server_serves_kanweflow_only(lerobot_async, server, robot, checkpoint):
     client = Client(lerobot_async, server["address"])
     try:
         with pytest.raises(grpc.RpcError) as refused:
-            client.setup(robot, cloud_checkpoint(), policy_type="act")
+            client.setup(robot, checkpoint, policy_type="act")
         assert refused.value.code() == grpc.StatusCode.INVALID_ARGUMENT and "kanweflow" in refused.value.details()
     finally:
         client.close()
 
 
-def test_lerobot_robot_client_drives_the_sim_robot(lerobot_async, server, tmp_path):
-    """LeRobot's own `RobotClient` (what `python -m lerobot.async_inference.robot_client` runs), for 3 s."""
+def test_lerobot_robot_client_drives_the_sim_robot(lerobot_async, server, checkpoint, tmp_path):
+    """LeRobot's own `RobotClient` (what `python -m lerobot.async_inference.robot_client` runs), for 3 s,
+    against the hardened server with its default limits."""
     robot_client = lerobot_async["robot_client"]
     from lerobot.async_inference.configs import RobotClientConfig
 
     config = RobotClientConfig(
         policy_type="kanweflow",
-        pretrained_name_or_path=str(cloud_checkpoint()),
+        pretrained_name_or_path=str(checkpoint),
         robot=sim_robot_config(tmp_path, use_rgb=False, use_depth=False, pointcloud=True),
         actions_per_chunk=3,
         server_address=server["address"],
@@ -316,3 +344,89 @@ def test_the_command_takes_lerobots_policy_server_flags(lerobot_async, monkeypat
     usage = capsys.readouterr().out
     for flag in (field.name for field in dataclasses.fields(PolicyServerConfig)):
         assert f"--{flag}" in usage
+    for flag in ("checkpoint_root", "auth_token_file", "tls_cert", "tls_key", "limits.max_message_bytes",
+                 "limits.stream_timeout_s", "limits.max_sessions_per_host", "decode.max_depth"):
+        assert f"--{flag}" in usage
+
+
+@pytest.mark.parametrize("failure", [MemoryError, RecursionError, ValueError])
+def test_every_decode_failure_is_answered_invalid_argument(lerobot_async, server, robot, checkpoint, monkeypatch, failure):
+    """Whatever decoding raises (a MemoryError under a memory cap, a RecursionError), the client is told
+    INVALID_ARGUMENT, not UNKNOWN, and the server serves the next message."""
+    from lerobot_kanweflow.serving import restricted_pickle
+
+    def failing_loads(data, limits=None):
+        raise failure()
+
+    client = Client(lerobot_async, server["address"])
+    loads = restricted_pickle.loads
+    try:
+        client.setup(robot, checkpoint)
+        monkeypatch.setattr(restricted_pickle, "loads", failing_loads)
+        with pytest.raises(grpc.RpcError) as refused:
+            client.send(hand_made_observation(0.1), step=0)
+        assert refused.value.code() == grpc.StatusCode.INVALID_ARGUMENT
+        monkeypatch.setattr(restricted_pickle, "loads", loads)
+        client.send(hand_made_observation(0.1), step=0)
+        assert len(client.actions()) == 3
+    finally:
+        client.close()
+
+
+def self_signed_certificate(directory):
+    """A certificate and key for 127.0.0.1 / localhost, made with the openssl command."""
+    import shutil
+    import subprocess
+
+    if shutil.which("openssl") is None:
+        pytest.skip("needs the openssl command to make a certificate")
+    cert, key = directory / "cert.pem", directory / "key.pem"
+    subprocess.run(
+        ["openssl", "req", "-x509", "-newkey", "ec", "-pkeyopt", "ec_paramgen_curve:prime256v1", "-nodes",
+         "-keyout", str(key), "-out", str(cert), "-days", "1", "-subj", "/CN=localhost",
+         "-addext", "subjectAltName=DNS:localhost,IP:127.0.0.1"],
+        check=True, capture_output=True, timeout=60,
+    )
+    return cert, key
+
+
+def test_a_token_and_tls_when_configured(lerobot_async, checkpoint_root, tmp_path):
+    """With --auth_token_file every RPC needs `authorization: Bearer <token>` (UNAUTHENTICATED otherwise);
+    with --tls_cert/--tls_key the port speaks TLS only (gRPC's SSL credentials)."""
+    module, pb2, stubs = lerobot_async["server"], lerobot_async["pb2"], lerobot_async["grpc"]
+    token_file = tmp_path / "token"
+    token_file.write_text("s3cret-token\n")
+    cert, key = self_signed_certificate(tmp_path)
+
+    def start(**security):
+        config = module.KANWeFlowPolicyServerConfig(checkpoint_root=str(checkpoint_root), **security)
+        return module.start_server(config, port=0)
+
+    def ready(channel, **call):
+        try:
+            stubs.AsyncInferenceStub(channel).Ready(pb2.Empty(), timeout=DEADLINE_S, **call)
+            return grpc.StatusCode.OK
+        except grpc.RpcError as error:
+            return error.code()
+        finally:
+            channel.close()
+
+    plain, _, plain_port = start(auth_token_file=str(token_file))
+    tls, _, tls_port = start(auth_token_file=str(token_file), tls_cert=str(cert), tls_key=str(key))
+    try:
+        address = f"127.0.0.1:{plain_port}"
+        assert ready(grpc.insecure_channel(address)) == grpc.StatusCode.UNAUTHENTICATED
+        assert ready(grpc.insecure_channel(address), metadata=[("authorization", "Bearer wrong")]) == (
+            grpc.StatusCode.UNAUTHENTICATED)
+        assert ready(grpc.insecure_channel(address), metadata=[("authorization", "Bearer s3cret-token")]) == (
+            grpc.StatusCode.OK)
+
+        address = f"127.0.0.1:{tls_port}"
+        ssl = grpc.ssl_channel_credentials(root_certificates=cert.read_bytes())
+        assert ready(grpc.insecure_channel(address)) == grpc.StatusCode.UNAVAILABLE  # no TLS: no connection
+        assert ready(grpc.secure_channel(address, ssl)) == grpc.StatusCode.UNAUTHENTICATED
+        with_token = grpc.composite_channel_credentials(ssl, grpc.access_token_call_credentials("s3cret-token"))
+        assert ready(grpc.secure_channel(address, with_token)) == grpc.StatusCode.OK
+    finally:
+        plain.stop(grace=None)
+        tls.stop(grace=None)
