@@ -29,7 +29,8 @@ test: setup
 test-slow: setup
 	$(PY) -m pytest -q -m slow
 
-# Runs every command README.md and docs/*.md show, with small budgets (tests/docs/test_doc_commands.py).
+# Runs every command README.md and docs/*.md show, with small budgets, and the slow tests that cover the
+# others (tests/docs/test_doc_commands.py).
 check-docs: setup
 	$(PY) -m pytest -q -m slow tests/docs
 

@@ -16,7 +16,10 @@ How the check works
     to pyproject works before the venv is reinstalled; LeRobot's are the installed ones.
   - `Covered(test, why)`: a named test (a pytest node id, or `.ci/run`) runs it, or the same thing
     where the command itself cannot run here (a robot, a GPU, a download);
-    `test_every_covering_test_exists` checks that the test exists.
+    `test_every_covering_test_exists` checks that the test exists. A slow-marked test does not run in
+    `make test`, so it covers the command only in `make check-docs`: such an entry must say so,
+    `Covered(test, why, slow=True)` (the bookkeeping test fails on a named test whose `slow` mark and
+    entry disagree), and `test_slow_covering_tests_pass` runs it there.
 - `test_every_documented_command_is_known` fails on a documented command missing from `COMMANDS`, so a
   command cannot be added to the docs without saying how it is run. It also fails on a `COMMANDS`
   entry that no page shows any more.
@@ -33,11 +36,12 @@ Adding a command to a page
 3. Add it to `COMMANDS`: `Run()` if it runs in seconds to a minute here once `OVERRIDES` has its program's
    budget flags (add them there: e.g. `--steps` -> 2), with `overrides={...}` for flags of this command
    only; or `Covered("tests/path.py::test_name", "why")` when another test already runs it or it cannot
-   run here (a GPU, a robot, a download).
+   run here (a GPU, a robot, a download), with `slow=True` if that test is slow-marked.
 4. Run `pytest -m slow tests/docs -k "run and (README or <page>)"` to see it pass.
 A new page (docs/<name>.md) needs nothing else: every docs/*.md is read.
 """
 
+import ast
 import os
 import re
 import shlex
@@ -88,10 +92,15 @@ class Run:
 
 @dataclass(frozen=True)
 class Covered:
-    """Run by another test: `test` is a pytest node id (`tests/x.py::test_y`) or `.ci/run`."""
+    """Run by another test: `test` is a pytest node id (`tests/x.py::test_y`) or `.ci/run`.
+
+    `slow`: the test is slow-marked, so the default suite (`make test`) does not run it and the command is
+    checked by `make check-docs` only (`test_slow_covering_tests_pass`).
+    """
 
     test: str
     why: str
+    slow: bool = False
 
 
 # Small budgets, per program: a flag present in a command gets this value, a flag absent is appended.
@@ -105,7 +114,7 @@ OVERRIDES: dict[str, dict[str, str]] = {
     "lerobot-rollout": {"--duration": "2"},
     # The speed commands' own small sizes (tiny widths, few calls), and torch.compile with its eager backend
     # (inductor compiles for minutes; tests/deploy/test_compile.py compiles the act path). The paper-size
-    # export is run by the README's `kanweflow-export`.
+    # export is run by deploy.md's `kanweflow-export`.
     "python -m benchmarks.speed": {"--quick": "", "--repeats": "2", "--train-steps": "1",
                                    "--unet-repeats": "1", "--e2e-steps": "2",
                                    "--compile-backend": "eager"},
@@ -129,7 +138,7 @@ ADROIT = Covered("tests/envs/test_minari_conversion.py::test_converts_recorded_s
 # Every documented command (its key) and how it is checked.
 COMMANDS: dict[str, Run | Covered] = {
     # README.md
-    'pip install -e ".[sim]"': Covered(
+    'pip install ".[sim]"': Covered(
         ".ci/run",
         "`make setup` (run by `make test`) installs the project with every extra into a fresh venv; "
         "test_install_commands_name_extras_that_exist checks the extras' names"),
@@ -137,25 +146,10 @@ COMMANDS: dict[str, Run | Covered] = {
     'make test': Covered(".ci/run", "`.ci/run` is `make test`"),
     'kanweflow-record --env.type=metaworld_pointcloud --env.task=reach-v3 --dataset.repo_id=local/reach_pc '
     '--dataset.root=data/reach_pc --dataset.num_episodes=10': Run(),
-    'kanweflow-view-cloud --repo_id=local/reach_pc --root=data/reach_pc --episode=0 --frame=0 '
-    '--output=cloud.png': Run(creates=("cloud.png",)),
-    'kanweflow-record --env.type=adroit_pointcloud --env.task=door --source=minari '
-    '--minari.dataset_path=~/.minari/datasets/D4RL/door/expert-v2 --dataset.repo_id=local/door_pc '
-    '--dataset.root=data/door_pc --dataset.num_episodes=10': ADROIT,
     'lerobot-train --policy.type=kanweflow --dataset.repo_id=local/reach_pc --dataset.root=data/reach_pc '
     '--batch_size=128 --steps=20000 --output_dir=outputs/train/reach_kanweflow --policy.push_to_hub=false': Run(),
     'lerobot-eval --policy.path=outputs/train/reach_kanweflow/checkpoints/last/pretrained_model '
     '--env.type=metaworld_pointcloud --env.task=reach-v3 --eval.n_episodes=20': Run(),
-    'lerobot-train '
-    '--config_path=outputs/train/reach_kanweflow/checkpoints/last/pretrained_model/train_config.json '
-    '--resume=true': Run(
-        overrides={"--steps": "3"},
-        creates=("outputs/train/reach_kanweflow/checkpoints/000003/pretrained_model/model.safetensors",)),
-    'accelerate launch --multi_gpu --num_processes 2 $(which lerobot-train) --policy.type=kanweflow '
-    '--dataset.repo_id=local/reach_pc --dataset.root=data/reach_pc --batch_size=64 '
-    '--output_dir=outputs/train/reach_kanweflow_ddp --policy.push_to_hub=false': Run(
-        overrides={"--steps": "2", "--batch_size": "2", "--num_workers": "0", "--policy.device": "cpu"},
-        creates=("outputs/train/reach_kanweflow_ddp/checkpoints/000002/pretrained_model/model.safetensors",)),
     "kanweflow-record --env.type=metaworld_pointcloud --env.task=reach-v3 --env.include_depth=true "
     "--env.include_pointcloud=false --dataset.repo_id=local/reach_depth --dataset.root=data/reach_depth "
     "--dataset.num_episodes=10": Run(creates=("data/reach_depth/meta/depth_calibration.json",)),
@@ -165,19 +159,43 @@ COMMANDS: dict[str, Run | Covered] = {
     "lerobot-rollout --strategy.type=base --policy.path=outputs/train/reach_depth/checkpoints/last/pretrained_model "
     "--robot.type=kanweflow_sim_metaworld --robot.task=reach-v3 --fps=10 --duration=30 --inference.type=rtc "
     "--inference.queue_threshold=1": Run(),
-    "kanweflow-export --policy.path=outputs/train/reach_depth/checkpoints/last/pretrained_model": Run(
-        creates=("outputs/train/reach_depth/checkpoints/last/pretrained_model/model.onnx",)),
-    "lerobot-rollout --strategy.type=base --policy.path=outputs/train/reach_depth/checkpoints/last/pretrained_model "
-    "--policy.inference.backend=onnxruntime --robot.type=kanweflow_sim_metaworld --robot.task=reach-v3 --fps=10 "
-    "--duration=30 --inference.type=rtc --inference.queue_threshold=1": Run(),
     # docs/benchmarks.md
     'python -m benchmarks --scale=smoke --output_dir=outputs/benchmark_smoke': Covered(
         "tests/benchmark/test_cli.py::test_smoke_scale_end_to_end",
-        "the same command, into a tmp dir"),
+        "the same command, into a tmp dir", slow=True),
     'nohup python -m benchmarks --scale=cpu --output_dir=outputs/benchmark_cpu &': Run(),
     'python -m benchmarks --scale=paper --output_dir=outputs/benchmark_paper --device=cuda': Run(),
+    'kanweflow-record --env.type=metaworld_pointcloud --env.task=button-press-v3 --env.num_points=512 '
+    '--env.include_depth=true --env.include_pointcloud=true --dataset.repo_id=local/button_press_rgbd '
+    '--dataset.root=data/button_press_rgbd --dataset.num_episodes=10': Run(),
+    'lerobot-train --policy.type=kanweflow --dataset.repo_id=local/button_press_rgbd '
+    '--dataset.root=data/button_press_rgbd '
+    '--policy.depth.calibration_path=data/button_press_rgbd/meta/depth_calibration.json '
+    '--policy.depth.num_points=512 --policy.input_features=\'{"observation.state": {"type": "STATE", "shape": '
+    '[9]}, "observation.images.corner2_depth": {"type": "VISUAL", "shape": [1, 128, 128]}}\' '
+    "--policy.down_dims='[128,256,512]' --policy.blocks_per_stage=1 "
+    "--policy.pointcloud_hidden_dims='[32,64,128]' --steps=1000 --batch_size=32 --num_workers=2 "
+    '--save_freq=1000 --log_freq=100 --env_eval_freq=0 --seed=0 --policy.device=cpu '
+    '--policy.push_to_hub=false --wandb.enable=false --output_dir=outputs/train/button_press_from_depth': Run(),
+    'lerobot-train --policy.type=kanweflow --dataset.repo_id=local/button_press_rgbd '
+    '--dataset.root=data/button_press_rgbd --policy.input_features=\'{"observation.state": {"type": "STATE", '
+    '"shape": [9]}, "observation.pointcloud": {"type": "STATE", "shape": [512, 3]}}\' '
+    "--policy.down_dims='[128,256,512]' --policy.blocks_per_stage=1 "
+    "--policy.pointcloud_hidden_dims='[32,64,128]' --steps=1000 --batch_size=32 --num_workers=2 "
+    '--save_freq=1000 --log_freq=100 --env_eval_freq=0 --seed=0 --policy.device=cpu '
+    '--policy.push_to_hub=false --wandb.enable=false --output_dir=outputs/train/button_press_from_clouds': Run(),
+    'lerobot-eval --policy.path=outputs/train/button_press_from_depth/checkpoints/last/pretrained_model '
+    '--env.type=metaworld_pointcloud --env.task=button-press-v3 --env.include_depth=true '
+    '--env.include_pointcloud=false --eval.n_episodes=20 --eval.batch_size=1 --policy.device=cpu '
+    '--output_dir=outputs/eval/button_press_from_depth': Run(),
+    'lerobot-eval --policy.path=outputs/train/button_press_from_clouds/checkpoints/last/pretrained_model '
+    '--env.type=metaworld_pointcloud --env.task=button-press-v3 --env.num_points=512 --eval.n_episodes=20 '
+    '--eval.batch_size=1 --policy.device=cpu --output_dir=outputs/eval/button_press_from_clouds': Run(),
+    'lerobot-edit-dataset --repo_id=local/button_press_rgbd --root=data/button_press_rgbd '
+    '--new_repo_id=local/button_press_clouds --new_root=data/button_press_clouds '
+    '--operation.type=remove_feature --operation.feature_names=\'["observation.images.corner2_depth"]\'': Run(),
     # docs/deploy.md
-    'pip install -e ".[sim,async]"': Covered(
+    'pip install ".[sim,async]"': Covered(
         ".ci/run",
         "`make setup` installs every extra; the extras' names are checked by "
         "test_install_commands_name_extras_that_exist"),
@@ -236,7 +254,7 @@ COMMANDS: dict[str, Run | Covered] = {
     '--robot.type=kanweflow_sim_metaworld --robot.task=reach-v3 --rename_map=\'{"observation.images.corner2": '
     '"observation.image"}\' --fps=10 --duration=30 --use_torch_compile=true': Covered(
         "tests/deploy/test_rollout.py::test_lerobot_rollout_with_torch_compile",
-        "the same rollout with a tiny image checkpoint: compiling takes minutes on a CPU"),
+        "the same rollout with a tiny image checkpoint: compiling takes minutes on a CPU", slow=True),
     'lerobot-rollout --strategy.type=base '
     '--policy.path=outputs/train/so101_depth/checkpoints/last/pretrained_model --robot.type=so101_follower '
     '--robot.port=/dev/ttyACM0 --robot.id=my_follower --robot.cameras="{ front: {type: intelrealsense, '
@@ -254,6 +272,11 @@ COMMANDS: dict[str, Run | Covered] = {
         "tests/deploy/test_policy_server.py::test_lerobot_robot_client_drives_the_sim_robot",
         "needs a Koch arm, a RealSense and a GPU; the test drives the sim robot with LeRobot's RobotClient "
         "through our server"),
+    "kanweflow-export --policy.path=outputs/deploy/train_depth/checkpoints/last/pretrained_model": Run(
+        creates=("outputs/deploy/train_depth/checkpoints/last/pretrained_model/model.onnx",)),
+    "lerobot-rollout --strategy.type=base --policy.path=outputs/deploy/train_depth/checkpoints/last/pretrained_model "
+    "--policy.inference.backend=onnxruntime --robot.type=kanweflow_sim_metaworld --robot.task=reach-v3 --fps=10 "
+    "--duration=30 --inference.type=rtc --inference.queue_threshold=1": Run(),
     'python -m benchmarks.deploy_latency --ticks=60': Run(),
     # docs/depth.md
     'kanweflow-record --env.type=metaworld_pointcloud --env.task=reach-v3 --env.include_depth=true '
@@ -284,35 +307,17 @@ COMMANDS: dict[str, Run | Covered] = {
     'lerobot-train --policy.type=kanweflow --dataset.repo_id=local/reach_clouds '
     '--dataset.root=data/reach_clouds --batch_size=64 --steps=20000 '
     '--output_dir=outputs/train/kanweflow_clouds --policy.push_to_hub=false': Run(),
-    'kanweflow-record --env.type=metaworld_pointcloud --env.task=button-press-v3 --env.num_points=512 '
-    '--env.include_depth=true --env.include_pointcloud=true --dataset.repo_id=local/button_press_rgbd '
-    '--dataset.root=data/button_press_rgbd --dataset.num_episodes=10': Run(),
-    'lerobot-train --policy.type=kanweflow --dataset.repo_id=local/button_press_rgbd '
-    '--dataset.root=data/button_press_rgbd '
-    '--policy.depth.calibration_path=data/button_press_rgbd/meta/depth_calibration.json '
-    '--policy.depth.num_points=512 --policy.input_features=\'{"observation.state": {"type": "STATE", "shape": '
-    '[9]}, "observation.images.corner2_depth": {"type": "VISUAL", "shape": [1, 128, 128]}}\' '
-    "--policy.down_dims='[128,256,512]' --policy.blocks_per_stage=1 "
-    "--policy.pointcloud_hidden_dims='[32,64,128]' --steps=1000 --batch_size=32 --num_workers=2 "
-    '--save_freq=1000 --log_freq=100 --env_eval_freq=0 --seed=0 --policy.device=cpu '
-    '--policy.push_to_hub=false --wandb.enable=false --output_dir=outputs/train/button_press_from_depth': Run(),
-    'lerobot-train --policy.type=kanweflow --dataset.repo_id=local/button_press_rgbd '
-    '--dataset.root=data/button_press_rgbd --policy.input_features=\'{"observation.state": {"type": "STATE", '
-    '"shape": [9]}, "observation.pointcloud": {"type": "STATE", "shape": [512, 3]}}\' '
-    "--policy.down_dims='[128,256,512]' --policy.blocks_per_stage=1 "
-    "--policy.pointcloud_hidden_dims='[32,64,128]' --steps=1000 --batch_size=32 --num_workers=2 "
-    '--save_freq=1000 --log_freq=100 --env_eval_freq=0 --seed=0 --policy.device=cpu '
-    '--policy.push_to_hub=false --wandb.enable=false --output_dir=outputs/train/button_press_from_clouds': Run(),
-    'lerobot-eval --policy.path=outputs/train/button_press_from_depth/checkpoints/last/pretrained_model '
-    '--env.type=metaworld_pointcloud --env.task=button-press-v3 --env.include_depth=true '
-    '--env.include_pointcloud=false --eval.n_episodes=20 --eval.batch_size=1 --policy.device=cpu '
-    '--output_dir=outputs/eval/button_press_from_depth': Run(),
-    'lerobot-eval --policy.path=outputs/train/button_press_from_clouds/checkpoints/last/pretrained_model '
-    '--env.type=metaworld_pointcloud --env.task=button-press-v3 --env.num_points=512 --eval.n_episodes=20 '
-    '--eval.batch_size=1 --policy.device=cpu --output_dir=outputs/eval/button_press_from_clouds': Run(),
-    'lerobot-edit-dataset --repo_id=local/button_press_rgbd --root=data/button_press_rgbd '
-    '--new_repo_id=local/button_press_clouds --new_root=data/button_press_clouds '
-    '--operation.type=remove_feature --operation.feature_names=\'["observation.images.corner2_depth"]\'': Run(),
+    # docs/design.md
+    'lerobot-train '
+    '--config_path=outputs/train/reach_kanweflow/checkpoints/last/pretrained_model/train_config.json '
+    '--resume=true': Run(
+        overrides={"--steps": "3"},
+        creates=("outputs/train/reach_kanweflow/checkpoints/000003/pretrained_model/model.safetensors",)),
+    'accelerate launch --multi_gpu --num_processes 2 $(which lerobot-train) --policy.type=kanweflow '
+    '--dataset.repo_id=local/reach_pc --dataset.root=data/reach_pc --batch_size=64 '
+    '--output_dir=outputs/train/reach_kanweflow_ddp --policy.push_to_hub=false': Run(
+        overrides={"--steps": "2", "--batch_size": "2", "--num_workers": "0", "--policy.device": "cpu"},
+        creates=("outputs/train/reach_kanweflow_ddp/checkpoints/000002/pretrained_model/model.safetensors",)),
     # docs/objective.md
     'nohup python -m benchmarks --scale=objective --output_dir=outputs/benchmark_objective &': Run(),
     'nohup python -m benchmarks --scale=objective --seeds=0,42,100 --output_dir=outputs/benchmark_objective &': Run(),
@@ -342,7 +347,7 @@ COMMANDS: dict[str, Run | Covered] = {
     # docs/speed.md
     'python -m benchmarks.speed --json outputs/speed/cpu.json': Run(),
     'python -m benchmarks.speed --sections=act --no-compile --onnx-profile': Run(),
-    "pip install -e '.[export]'": Covered(
+    'pip install ".[export]"': Covered(
         ".ci/run",
         "`make setup` installs every extra; the extras' names are checked by "
         "test_install_commands_name_extras_that_exist"),
@@ -475,16 +480,65 @@ def test_every_documented_command_is_known():
     assert not gone, f"COMMANDS entries no page shows any more (remove them): {gone}"
 
 
+def is_slow_marked(decorators: list[ast.expr]) -> bool:
+    """Whether decorators (or a module's `pytestmark` value) include `pytest.mark.slow`."""
+    return any(
+        isinstance(node, ast.Attribute) and node.attr == "slow"
+        and isinstance(node.value, ast.Attribute) and node.value.attr == "mark"
+        for decorator in decorators for node in ast.walk(decorator)
+    )
+
+
+def covering_test(node_id: str) -> ast.FunctionDef | None:
+    """The module-level test function a node id (`tests/x.py::test_y`, parameters allowed) names."""
+    path, _, name = node_id.partition("::")
+    module = ast.parse((REPO / path).read_text())
+    name = name.split("[")[0]
+    return next((n for n in module.body if isinstance(n, ast.FunctionDef) and n.name == name), None)
+
+
+def node_is_slow(node_id: str) -> bool:
+    path = node_id.partition("::")[0]
+    module = ast.parse((REPO / path).read_text())
+    marks = [n.value for n in module.body if isinstance(n, ast.Assign)
+             and any(isinstance(t, ast.Name) and t.id == "pytestmark" for t in n.targets)]
+    return is_slow_marked(marks) or is_slow_marked(covering_test(node_id).decorator_list)
+
+
+def slow_covering_tests() -> list[str]:
+    return sorted({c.test for c in COMMANDS.values() if isinstance(c, Covered) and c.slow})
+
+
 def test_every_covering_test_exists():
+    """Every named test exists, and a slow-marked one is declared `slow=True` (the default suite skips it)."""
     for command, check in COMMANDS.items():
         if not isinstance(check, Covered):
             continue
         if check.test == ".ci/run":
             assert (REPO / ".ci" / "run").is_file()
+            assert not check.slow, f"{command!r}: `.ci/run` is the default suite, not a slow test"
             continue
-        path, _, name = check.test.partition("::")
-        source = (REPO / path).read_text()
-        assert re.search(rf"^def {re.escape(name)}\(", source, re.M), f"{command!r}: {check.test} not found"
+        assert covering_test(check.test) is not None, f"{command!r}: {check.test} not found"
+        slow = node_is_slow(check.test)
+        assert slow == check.slow, (
+            f"{command!r}: {check.test} is {'' if slow else 'not '}slow-marked but its entry says slow={check.slow}. "
+            "A slow test covers the command only in `make check-docs`: say `slow=True`, or name a test of the "
+            "default suite."
+        )
+
+
+def test_slow_marks_are_read_from_decorators_and_pytestmark(tmp_path, monkeypatch):
+    module = tmp_path / "tests" / "test_marks.py"
+    module.parent.mkdir()
+    module.write_text(
+        "import pytest\n\n@pytest.mark.slow\n@pytest.mark.timeout(9)\ndef test_a():\n    pass\n\n"
+        "@pytest.mark.parametrize('x', [1])\ndef test_b(x):\n    pass\n"
+    )
+    monkeypatch.setattr(sys.modules[__name__], "REPO", tmp_path)
+    assert node_is_slow("tests/test_marks.py::test_a") and not node_is_slow("tests/test_marks.py::test_b[1]")
+    module.write_text("import pytest\n\npytestmark = [pytest.mark.slow]\n\ndef test_b():\n    pass\n")
+    assert node_is_slow("tests/test_marks.py::test_b")
+    assert covering_test("tests/test_marks.py::test_c") is None
 
 
 def test_overrides_name_programs_that_the_docs_run():
@@ -707,3 +761,15 @@ def test_documented_commands_run(scratch, page):
         for line, seconds in scratch.timings:
             print(f"{seconds:7.1f} s  {line[:160]}")
         scratch.timings.clear()
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(3600)
+@pytest.mark.parametrize("node_id", slow_covering_tests())
+def test_slow_covering_tests_pass(node_id):
+    """The slow-marked tests that cover documented commands (`Covered(..., slow=True)`), which `make test` skips."""
+    proc = subprocess.run(
+        [sys.executable, "-m", "pytest", "-q", "-m", "slow", "-p", "no:cacheprovider", node_id],
+        cwd=REPO, capture_output=True, text=True, timeout=3500,
+    )
+    assert proc.returncode == 0, f"{node_id} failed:\n{proc.stdout[-8000:]}\n{proc.stderr[-2000:]}"
