@@ -78,8 +78,11 @@ def _shape(value, what: str) -> tuple[int, ...]:
     return value
 
 
-def numpy_array(machine: PickleMachine, data, dtype: np.dtype, shape: tuple[int, ...], order: str) -> np.ndarray:
-    """A new `shape` array of `dtype` holding a copy of `data` (bytes in `order`, "C" or "F")."""
+def numpy_array(
+    machine: PickleMachine, data, dtype: np.dtype, shape: tuple[int, ...], order: str, native: bool = False
+) -> np.ndarray:
+    """A new `shape` array holding a copy of `data`, bytes of `dtype` in `order` ("C" or "F"); in the native
+    byte order if `native` (as numpy's own array state is unpickled), else of `dtype` itself."""
     if type(data) is not bytes and type(data) is not bytearray:
         raise RefusedMessage(f"numpy array data must be bytes, got {describe(data)}")
     count = math.prod(shape)
@@ -88,9 +91,10 @@ def numpy_array(machine: PickleMachine, data, dtype: np.dtype, shape: tuple[int,
             f"numpy array of shape {shape} and dtype {dtype}: {len(data)} bytes of data for {count * dtype.itemsize}"
         )
     machine.budget.charge(len(data) + ARRAY_OVERHEAD_BYTES, "a numpy array")
+    built = dtype.newbyteorder("=") if native else dtype
     if count == 0:
-        return np.empty(shape, dtype=dtype, order=order)
-    return np.frombuffer(data, dtype=dtype, count=count).reshape(shape, order=order).copy(order=order)
+        return np.empty(shape, dtype=built, order=order)
+    return np.frombuffer(data, dtype=dtype, count=count).reshape(shape, order=order).astype(built, order=order)
 
 
 class PendingArray(Pending):
@@ -103,7 +107,8 @@ class PendingArray(Pending):
         if type(is_fortran) is not bool:
             raise RefusedMessage(f"a numpy array's is_fortran must be a bool, got {describe(is_fortran)}")
         what = "numpy array"
-        return numpy_array(machine, data, _numeric_dtype(dtype, what), _shape(shape, what), "F" if is_fortran else "C")
+        order = "F" if is_fortran else "C"
+        return numpy_array(machine, data, _numeric_dtype(dtype, what), _shape(shape, what), order, native=True)
 
 
 class PendingDtype(Pending):
