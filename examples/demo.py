@@ -1,6 +1,6 @@
 """The main job, end to end with LeRobot's own tools: record expert demos, train, evaluate, report.
 
-    python examples/demo.py                      # Meta-World button-press-v3, minutes on a 2-core CPU
+    python examples/demo.py                      # Meta-World button-press-v3, minutes on a laptop CPU
     python examples/demo.py --task=push-v3 --steps=6000 --model=paper
 
 1. `kanweflow-record` records scripted-expert demos with 3D point clouds into a LeRobotDataset
@@ -26,7 +26,7 @@ BIN = Path(sys.executable).parent
 
 # A narrower network (6.2M parameters) than the paper's 33.6M one, so the demo trains enough steps on
 # a laptop CPU; on 1024-point clouds the point encoder is most of a training step, so it is narrowed
-# too. `--model=paper` uses the paper's widths (see the README for its parameter count and speed).
+# too. `--model=paper` uses the paper's widths (its parameter count and speed: docs/benchmarks.md).
 SMALL_MODEL = {"down_dims": "[128,256,512]", "blocks_per_stage": "1", "pointcloud_hidden_dims": "[32,64,128]"}
 
 
@@ -63,8 +63,8 @@ def main() -> None:
     os.environ.setdefault("MUJOCO_GL", "egl")
     os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
     os.environ.setdefault("WANDB_MODE", "disabled")
-    # OpenMP's default busy-waiting makes PyTorch many times slower when another process shares the
-    # cores (measured here); passive waiting costs little on an idle machine.
+    # OpenMP's default busy-waiting makes PyTorch threads spin against any other process on the same
+    # cores, which slows both many times; passive waiting costs little on an idle machine.
     os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
     out = args.output_dir.resolve()
     out.mkdir(parents=True, exist_ok=True)

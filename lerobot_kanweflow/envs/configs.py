@@ -104,7 +104,7 @@ class PointCloudEnvConfig(EnvConfig):
     agent_pos_dim: int = 0
     action_dim: int = 0
 
-    # --- Depth camera (issue 10): depth maps in the layout of a LeRobot depth camera ---------------
+    # --- Depth camera: depth maps in the layout of a LeRobot depth camera ---------------------------
     # Return the camera's depth map as observation.images.<camera_name>_depth: what a policy gets
     # from a real depth camera at deployment, uint16 millimetres (B, 1, H, W). The image of
     # include_pixels then takes the camera's name too, observation.images.<camera_name>, and is

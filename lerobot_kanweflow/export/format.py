@@ -12,9 +12,9 @@ import json
 import torch
 from torch import nn
 
-# /2: the flow's start time is a graph input (/1 started at time_eps, so RTC chunks could not run on it).
+# The flow's start time is a graph input, so Real-Time Chunking starts run on the file too.
 FORMAT = "kanweflow-act-onnx/2"
-# Earlier layouts, with what the runtime tells the user that changed since.
+# Layouts the runtime recognises and refuses, with the reason it tells the user.
 OLDER_FORMATS = {"kanweflow-act-onnx/1": "its flow starts at time_eps only, so Real-Time Chunking starts cannot run on it"}
 DEFAULT_FILENAME = "model.onnx"
 NOISE_INPUT = "noise"

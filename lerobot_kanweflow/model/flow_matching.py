@@ -33,10 +33,10 @@ weight 1, the plain mean over t; FlowPolicy has no lambda_i).
 Reduction (`loss_reduction`). Eq. 21-22 are squared norms over the whole chunk (T steps x D action
 dims) and Eq. 25 averages the per-step squared norm over the |W| window steps, so literally ACR weighs
 1/|W| per squared element and L_MFM 1.
-- "mean" (default): every term is a mean over its elements (FlowPolicy's `reduce_op = mean`, and what
-  this project has always trained with). This does NOT keep the relative weights: per squared element
-  ACR weighs 1/(|W| D) and L_MFM 1/(T D), so ACR counts T (= horizon) times more relative to L_MFM than
-  in the literal Eq. 26, and the whole loss is T D times smaller.
+- "mean" (default): every term is a mean over its elements (FlowPolicy's `reduce_op = mean`). This does
+  NOT keep the relative weights: per squared element ACR weighs 1/(|W| D) and L_MFM 1/(T D), so ACR
+  counts T (= horizon) times more relative to L_MFM than in the literal Eq. 26, and the whole loss is
+  T D times smaller.
 - "paper": the literal reduction: the per-element means times the elements each norm sums over
   (T D for Eq. 21-22, D for Eq. 25). Without padding this is exactly the batch mean of the paper's
   squared norms; with padding, padded steps count as if they held the mean unpadded value.

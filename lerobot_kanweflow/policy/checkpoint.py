@@ -76,7 +76,7 @@ def load_policy_weights(model_file: str | Path, with_ema: bool) -> dict[str, Ten
     """The full state dict of a policy (with an acting EMA when `with_ema`) from a saved `model.safetensors`.
 
     Online weights: from the training state if the checkpoint has one, else the acting weights. Target:
-    from `model.safetensors` itself (checkpoints written before the target moved out), else from the
+    from `model.safetensors` itself (where older checkpoints keep it), else from the
     training state, else a copy of the online weights. EMA: the acting weights, with the update count
     of the training state (0 without one). Loads on the CPU.
     """

@@ -66,7 +66,7 @@ def test_compile_settings_are_validated():
 
 @pytest.mark.slow
 def test_compiled_chunks_equal_eager_chunks():
-    """Inductor compilation (minutes for the paper-size model on a 2-core CPU; seconds for this one)."""
+    """Inductor compilation (minutes for the paper-size model on a CPU; seconds for this one)."""
     eager, compiled = make_policy(), make_policy(inference=InferenceConfig(torch_compile=True))
     noise = torch.randn(2, eager.config.horizon, ACTION_DIM)
     prev = torch.rand(2, 3, ACTION_DIM) * 2 - 1

@@ -73,7 +73,7 @@ def test_ddp_checkpoint_loads_in_one_process_with_rank_1s_target(ddp_run, tiny_d
 
 @pytest.mark.slow
 def test_the_documented_command_with_the_real_lerobot_train_script(tiny_dataset, tmp_path):
-    """The README command as typed (`$(which lerobot-train)`, no probe), then the checkpoint in one process."""
+    """docs/design.md's command as typed (`$(which lerobot-train)`, no probe), then the checkpoint in one process."""
     from lerobot_kanweflow import KANWeFlowPolicy
 
     out = tmp_path / "run"
@@ -89,7 +89,7 @@ def test_the_documented_command_with_the_real_lerobot_train_script(tiny_dataset,
 
 @pytest.mark.slow
 def test_accelerate_cpu_flag_starts_a_single_process(tiny_dataset, tmp_path):
-    """Pins accelerate 1.16 behaviour behind the README's advice: `--cpu --num_processes 2` is NOT data parallel."""
+    """Pins accelerate 1.16 behaviour behind docs/design.md's advice: `--cpu --num_processes 2` is NOT data parallel."""
     proc = run([
         BIN / "accelerate", "launch", "--cpu", "--num_processes", "2", "--num_machines", "1",
         "--mixed_precision", "no", "--dynamo_backend", "no", BIN / "lerobot-train",

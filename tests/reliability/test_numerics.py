@@ -89,7 +89,7 @@ def test_bf16_autocast_training_keeps_wkv_in_float32_with_finite_loss_and_grads(
     assert torch.isfinite(loss16)
     grads = [p.grad for p in policy.model.parameters() if p.grad is not None]
     assert grads and all(torch.isfinite(g).all() for g in grads)
-    # bf16 keeps 8 mantissa bits (0.4% per rounding); measured 0.2% here with the fix, 5% leaves room.
+    # bf16 keeps 8 mantissa bits (0.4% per rounding), with the WKV in float32 the loss moves by less; 5% leaves room.
     assert abs(loss16.item() - loss32.item()) <= 0.05 * abs(loss32.item())
     # Autocast reached the WKV (bf16 keys), and its output is the float32 computation rounded once to
     # bf16: bit-equal to evaluating it on the same inputs in float32 outside autocast.
