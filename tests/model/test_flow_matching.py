@@ -1,5 +1,4 @@
-"""ConsistencyFlowMatching (Eq. 15-26) against closed forms, plain loops, FlowPolicy's own loss, and
-reference values recorded from the code before the time-sampling rules were added."""
+"""ConsistencyFlowMatching (Eq. 15-26) against closed forms, plain loops and FlowPolicy's own loss."""
 
 import pytest
 import torch
@@ -29,49 +28,105 @@ def test_straight_line_velocity_gives_zero_loss():
     assert abs(loss.item()) < 1e-24
 
 
-def test_terms_match_a_plain_loop():
-    torch.manual_seed(1)
-    batch, horizon, dim, segments, delta = 6, 4, 2, 2, 0.01
-    actions = torch.randn(batch, horizon, dim, dtype=torch.float64)
-    noise = torch.randn_like(actions)
-    is_pad = torch.zeros(batch, horizon, dtype=torch.bool)
-    is_pad[0, 3] = is_pad[1, 2:] = True
-    weight = torch.randn(dim, dim, dtype=torch.float64)
-    online = Recorder(lambda a, t: a @ weight + t[:, None, None])
-    target = Recorder(lambda a, t: 0.5 * a.cumsum(dim=1) - t[:, None, None])
-    objective = ConsistencyFlowMatching(num_segments=segments, delta_t=delta, velocity_weight=0.3, segment_weights=[0.2, 0.8])
-    loss, logs = objective.loss(online, target, actions, is_pad, acr_window=(1, 3), noise=noise)
+def held_actions(actions, is_pad):
+    """Padded steps replaced by the closest earlier unpadded step (before the first one: the first), in a loop."""
+    held = actions.clone()
+    for b in range(actions.shape[0]):
+        valid = [u for u in range(actions.shape[1]) if not is_pad[b, u]]
+        for u in range(actions.shape[1]):
+            if valid:
+                earlier = [v for v in valid if v <= u]
+                held[b, u] = actions[b, earlier[-1] if earlier else valid[0]]
+    return held
 
-    a_t, t, _ = online.calls[0]
-    a_r, r, target_grad = target.calls[0]
-    assert not target_grad
+
+def plain_loop_loss(online, target, actions, is_pad, window, noise, num_segments, delta, eps, velocity_weight,
+                    segment_weights, acr_weight):
+    """Eq. 21-26 with the "paper" time rule and "mean" reduction, element by element, from the (a_t, t) and
+    (a_r, r) the objective passed to `online` and `target` (Recorders). Checks r = t + delta, t in mu_i, and
+    that a_t and a_r lie on one straight path from the noise to the held actions (with `noise` None: the
+    path's own noise). Returns (loss, endpoint, velocity, acr) as tensors that differentiate through
+    `online.fn`."""
+    batch, horizon, dim = actions.shape
+    (a_t, t, online_grad), (a_r, r, target_grad) = online.calls[0], target.calls[0]
+    assert online_grad and not target_grad
     torch.testing.assert_close(r, t + delta)
-    v_t, v_r = online.fn(a_t, t), target.fn(a_r, r)
+    held = held_actions(actions, is_pad)
+    if noise is None:  # the path through a_t and a_r, at t and r, meets the actions at 1
+        noise = (a_t - t[:, None, None] * held) / (1 - t[:, None, None])
+    torch.testing.assert_close(a_t, (1 - t[:, None, None]) * noise + t[:, None, None] * held)
+    torch.testing.assert_close(a_r, (1 - r[:, None, None]) * noise + r[:, None, None] * held)
+    v_t = online.fn(a_t, t)
+    with torch.no_grad():
+        v_r = target.fn(a_r, r)
+    start, stop = window or (0, horizon)
     endpoint = velocity = acr = 0.0
     count = window_count = 0
     for b in range(batch):
-        segment = int(t[b].item() * segments)
-        assert segment / segments <= t[b] <= (segment + 1) / segments - delta + 1e-12
-        lam = segments * [0.2, 0.8][segment]
-        end = (segment + 1) / segments
+        segment = min(int(t[b].item() * num_segments), num_segments - 1)
+        end = (segment + 1) / num_segments
+        assert max(segment / num_segments, eps) - 1e-6 <= t[b] <= end - delta + 1e-6
+        lam = num_segments * segment_weights[segment]
         for u in range(horizon):
             if is_pad[b, u]:
                 continue
             for d in range(dim):
                 f_t = a_t[b, u, d] + (end - t[b]) * v_t[b, u, d]
                 f_r = a_r[b, u, d] + (end - r[b]) * v_r[b, u, d]
-                endpoint += lam * (f_t - f_r) ** 2
-                velocity += lam * (v_t[b, u, d] - v_r[b, u, d]) ** 2
+                endpoint = endpoint + lam * (f_t - f_r) ** 2
+                velocity = velocity + lam * (v_t[b, u, d] - v_r[b, u, d]) ** 2
                 count += 1
-                if 1 <= u < 3:
+                if start <= u < stop:
                     decoded = a_t[b, u, d] + (1 - t[b]) * v_t[b, u, d]
-                    acr += (decoded - actions[b, u, d]) ** 2
+                    acr = acr + (decoded - actions[b, u, d]) ** 2
                     window_count += 1
-    assert logs["endpoint_loss"] == pytest.approx((endpoint / count).item(), rel=1e-10)
-    assert logs["velocity_loss"] == pytest.approx((velocity / count).item(), rel=1e-10)
-    assert logs["acr_loss"] == pytest.approx((acr / window_count).item(), rel=1e-10)
-    expected_total = (endpoint + 0.3 * velocity) / count + acr / window_count
-    assert loss.item() == pytest.approx(expected_total.item(), rel=1e-10)
+    endpoint, velocity, acr = endpoint / count, velocity / count, acr / window_count
+    return endpoint + velocity_weight * velocity + acr_weight * acr, endpoint, velocity, acr
+
+
+# (dtype, ConsistencyFlowMatching kwargs, seed, padding, noise given, ACR window)
+PLAIN_LOOP_CASES = [
+    (torch.float64, dict(segment_weights=[0.2, 0.8], velocity_weight=0.3), 1, True, True, (1, 3)),
+    (torch.float32, {}, 0, False, True, (1, 4)),
+    (torch.float64, dict(num_segments=3, segment_weights=[0.2, 0.3, 0.5], delta_t=0.02, eps=0.05,
+                         velocity_weight=0.3, acr_weight=0.5), 1, True, False, (0, 3)),
+    (torch.float32, dict(num_segments=2, velocity_weight=1.0), 2, True, True, None),
+]
+
+
+@pytest.mark.parametrize(
+    "dtype, kwargs, seed, pad, give_noise, window", PLAIN_LOOP_CASES,
+    ids=["float64-weighted-padded", "float32-defaults", "float64-K3-noise-drawn", "float32-padded-whole-chunk"],
+)
+def test_loss_logs_and_gradients_match_a_plain_loop(dtype, kwargs, seed, pad, give_noise, window):
+    generator = torch.Generator().manual_seed(seed)
+    batch, horizon, dim = 8, 4, 3
+    actions = torch.randn(batch, horizon, dim, generator=generator, dtype=dtype)
+    noise = torch.randn(batch, horizon, dim, generator=generator, dtype=dtype) if give_noise else None
+    weight = torch.randn(dim, dim, generator=generator, dtype=dtype).requires_grad_(True)
+    bias = torch.randn(horizon, 1, generator=generator, dtype=dtype).requires_grad_(True)
+    mixing = torch.randn(dim, dim, generator=generator, dtype=dtype)
+    is_pad = torch.zeros(batch, horizon, dtype=torch.bool)
+    if pad:
+        is_pad[0, 3] = is_pad[2, 2:] = is_pad[5, :1] = True
+    online = Recorder(lambda a, t: torch.tanh(a @ weight) + bias * torch.sin(3 * t)[:, None, None])
+    target = Recorder(lambda a, t: 0.5 * a.cumsum(dim=1) @ mixing - t[:, None, None] ** 2)
+    objective = ConsistencyFlowMatching(**kwargs)
+    loss, logs = objective.loss(online, target, actions, is_pad if pad else None, window, noise=noise)
+    grads = torch.autograd.grad(loss, (weight, bias))
+
+    expected, endpoint, velocity, acr = plain_loop_loss(
+        online, target, actions, is_pad, window, noise, objective.num_segments, objective.delta_t, objective.eps,
+        objective.velocity_weight, objective.segment_weights, objective.acr_weight,
+    )
+    rel = 1e-10 if dtype == torch.float64 else 1e-5
+    assert logs["endpoint_loss"] == pytest.approx(endpoint.item(), rel=rel)
+    assert logs["velocity_loss"] == pytest.approx(velocity.item(), rel=rel)
+    assert logs["acr_loss"] == pytest.approx(acr.item(), rel=rel)
+    assert logs["cfm_loss"] == pytest.approx((endpoint + objective.velocity_weight * velocity).item(), rel=rel)
+    assert loss.item() == pytest.approx(expected.item(), rel=rel)
+    for got, want in zip(grads, torch.autograd.grad(expected, (weight, bias)), strict=True):
+        torch.testing.assert_close(got, want, rtol=rel, atol=rel * want.abs().max().item())
 
 
 def test_padded_actions_change_nothing():
@@ -159,72 +214,6 @@ def test_bad_batch_names_the_field():
         objective.loss(net, net, actions, acr_window=(3, 6))
     with pytest.raises(ValueError, match="noise"):
         objective.loss(net, net, actions, noise=torch.zeros(2, 4, 2))
-
-
-# --- The "paper" rule keeps the values of main at 1d84bf0 (recorded there with this very function).
-def _reference_case(dtype, kwargs, seed, pad, give_noise, window):
-    generator = torch.Generator().manual_seed(seed)
-    batch, horizon, dim = 8, 4, 3
-    actions = torch.randn(batch, horizon, dim, generator=generator, dtype=dtype)
-    noise = torch.randn(batch, horizon, dim, generator=generator, dtype=dtype) if give_noise else None
-    weight = torch.randn(dim, dim, generator=generator, dtype=dtype).requires_grad_(True)
-    bias = torch.randn(horizon, 1, generator=generator, dtype=dtype).requires_grad_(True)
-    mixing = torch.randn(dim, dim, generator=generator, dtype=dtype)
-    is_pad = None
-    if pad:
-        is_pad = torch.zeros(batch, horizon, dtype=torch.bool)
-        is_pad[0, 3] = is_pad[2, 2:] = is_pad[5, :1] = True
-    online = lambda a, t: torch.tanh(a @ weight) + bias * torch.sin(3 * t)[:, None, None]  # noqa: E731
-    target = lambda a, t: 0.5 * a.cumsum(dim=1) @ mixing - t[:, None, None] ** 2  # noqa: E731
-    torch.manual_seed(seed + 100)
-    loss, logs = ConsistencyFlowMatching(**kwargs).loss(online, target, actions, is_pad, window, noise=noise)
-    loss.backward()
-    return loss.item(), logs, weight.grad.flatten().tolist(), bias.grad.flatten().tolist()
-
-
-PAPER_RULE_REFERENCES = [
-    (
-        (torch.float32, {}, 0, False, True, (1, 4)),
-        "0x1.d119580000000p+0",
-        ["0x1.3fed580000000p-3", "0x1.3fe4260000000p-3", "0x1.c0f2800000000p+0", "0x1.a91bac0000000p+0"],
-        ["-0x1.8a17be0000000p-5", "0x1.1271140000000p-6", "-0x1.4a3a160000000p-7", "-0x1.6c337c0000000p-6",
-         "0x1.10550e0000000p-4", "0x1.cf0c600000000p-6", "-0x1.7b75da0000000p-5", "-0x1.2a1eae0000000p-7",
-         "0x1.0b2f420000000p-7"],
-        ["0x1.7268d40000000p-6", "-0x1.c867360000000p-2", "0x1.52654a0000000p-4", "-0x1.50a1860000000p-4"],
-    ),
-    (
-        (torch.float64, dict(num_segments=3, segment_weights=[0.2, 0.3, 0.5], delta_t=0.02, eps=0.05,
-                             velocity_weight=0.3, acr_weight=0.5), 1, True, False, (0, 3)),
-        "0x1.39080c6653688p+0",
-        ["0x1.13b9f4bc864d7p-1", "0x1.6b2fc5ed934f2p-5", "0x1.a5b6489c207e2p+0", "0x1.5e56241020839p+0"],
-        ["-0x1.0e4342091be79p-7", "0x1.95809492bf71dp-6", "0x1.d8aa6a317a229p-5", "-0x1.62d99b47df936p-5",
-         "0x1.e03ad59aa37ffp-5", "-0x1.59e2bec75c6f3p-6", "-0x1.71a85777e14f9p-7", "-0x1.62ea509c2bc6bp-5",
-         "0x1.42ffbf4cc97cfp-4"],
-        ["-0x1.b90e79feae3dep-3", "-0x1.3efdf42f3f24ap-3", "0x1.327e37084daccp-5", "0x1.6f12b353d631cp-4"],
-    ),
-    (
-        (torch.float32, dict(num_segments=2, velocity_weight=1.0), 2, True, True, None),
-        "0x1.6642f20000000p+1",
-        ["0x1.fac6740000000p+0", "0x1.5eb8000000000p-3", "0x1.ceef740000000p+0", "0x1.a37ede0000000p-1"],
-        ["-0x1.0b01120000000p-4", "-0x1.9b5eea0000000p-3", "-0x1.ece4b60000000p-3", "0x1.340b920000000p-4",
-         "0x1.d73fae0000000p-4", "-0x1.4dfde40000000p-3", "-0x1.fef6a40000000p-5", "-0x1.48d17e0000000p-2",
-         "-0x1.18a5f00000000p-2"],
-        ["0x1.e3d07c0000000p-7", "-0x1.3935080000000p-3", "0x1.1166a40000000p-2", "-0x1.a0ee4c0000000p-3"],
-    ),
-]
-
-
-@pytest.mark.parametrize(
-    "case, loss_hex, logs_hex, weight_grad_hex, bias_grad_hex",
-    PAPER_RULE_REFERENCES,
-    ids=["float32", "float64-padded-K3-noise-drawn", "float32-padded-whole-chunk"],
-)
-def test_paper_rule_keeps_the_recorded_values_bit_for_bit(case, loss_hex, logs_hex, weight_grad_hex, bias_grad_hex):
-    loss, logs, weight_grad, bias_grad = _reference_case(*case)
-    assert loss.hex() == loss_hex
-    assert [logs[k].hex() for k in ("cfm_loss", "endpoint_loss", "velocity_loss", "acr_loss")] == logs_hex
-    assert [g.hex() for g in weight_grad] == weight_grad_hex
-    assert [g.hex() for g in bias_grad] == bias_grad_hex
 
 
 # --- The "flowpolicy" rule against FlowPolicy's own loss.
