@@ -162,9 +162,11 @@ class KANWeFlowPolicy(PreTrainedPolicy):
         # The online network, trained by the optimizer.
         self.model = KANWeFlowModel(config)
         # theta^- of Eq. 17-18: an EMA copy of the whole model (encoders included) with the fixed decay
-        # `target_ema_decay`; it only provides regression targets. With consistency_target="online"
-        # nothing reads it (the online model is its own target).
-        self.target_model = copy.deepcopy(self.model).requires_grad_(False)
+        # `target_ema_decay`; it only provides regression targets. None with consistency_target="online"
+        # (FlowPolicy's: the online model is its own target).
+        self.target_model = (
+            copy.deepcopy(self.model).requires_grad_(False) if config.consistency_target == "ema" else None
+        )
         # The weights the policy acts with and saves (DP3/FlowPolicy's `ema_model`), or None to act
         # with the online weights (`ema.enable=false`).
         self.ema_model = copy.deepcopy(self.model).requires_grad_(False) if config.ema.enable else None
@@ -200,19 +202,19 @@ class KANWeFlowPolicy(PreTrainedPolicy):
     def train(self, mode: bool = True):
         # The averages are never trained: keep them deterministic (no dropout/drop-path).
         super().train(mode)
-        self.target_model.eval()
-        if self.ema_model is not None:
-            self.ema_model.eval()
+        for average in (self.target_model, self.ema_model):
+            if average is not None:
+                average.eval()
         return self
 
     @torch.no_grad()
     def update(self) -> None:
         """Move the weight averages towards the online weights; `lerobot-train` calls it after each optimizer step.
 
-        The consistency target moves with its fixed decay (unless `consistency_target="online"`, where
-        the loss never reads it); the acting EMA with its warm-up schedule (`WeightEMAConfig.decay`).
+        The consistency target moves with its fixed decay, the acting EMA with its warm-up schedule
+        (`WeightEMAConfig.decay`).
         """
-        if self.config.consistency_target == "ema":
+        if self.target_model is not None:
             update_ema_(self.target_model, self.model, self.config.target_ema_decay)
         if self.ema_model is not None:
             updates = getattr(self, EMA_UPDATES_KEY)
@@ -235,7 +237,7 @@ class KANWeFlowPolicy(PreTrainedPolicy):
         if actions.ndim != 3 or tuple(actions.shape[1:]) != expected:
             raise ValueError(f"`{ACTION}` must have shape (B, {expected[0]}, {expected[1]}), got {tuple(actions.shape)}.")
         condition = self.model.encode(observations)
-        if self.config.consistency_target == "online":
+        if self.target_model is None:
             target_velocity = None  # the objective differentiates the online model through both branches
         else:
             with torch.no_grad():
@@ -268,7 +270,9 @@ class KANWeFlowPolicy(PreTrainedPolicy):
 
         Loads on the CPU (`map_location` is not used); `from_pretrained` then moves the policy to its device.
         """
-        state = load_policy_weights(model_file, with_ema=model.ema_model is not None)
+        state = load_policy_weights(
+            model_file, with_target=model.target_model is not None, with_ema=model.ema_model is not None
+        )
         missing, unexpected = model.load_state_dict(state, strict=strict)
         if missing or unexpected:
             logging.warning(f"Loading {model_file}: missing keys {missing}, unexpected keys {unexpected}.")

@@ -1,8 +1,9 @@
 """Which weights a KAN-We-Flow checkpoint keeps where.
 
-The policy holds three copies of the network: the online weights the optimizer trains (`model.`),
-the consistency target theta^- (`target_model.`) and, with `ema.enable`, the EMA of the weights it acts
-with (`ema_model.`, plus its update count `ema_updates`). A checkpoint's `model.safetensors` holds the
+The policy holds up to three copies of the network: the online weights the optimizer trains
+(`model.`), the consistency target theta^- (`target_model.`, unless the online network is its own
+target) and, with `ema.enable`, the EMA of the weights it acts with (`ema_model.`, plus its update
+count `ema_updates`). A checkpoint's `model.safetensors` holds the
 acting weights only, under `model.` (the EMA when on, else the online weights): what acting needs, and
 what a Hub push uploads. The rest is training state and goes into the `training_state/` directory
 LeRobot writes beside `pretrained_model/` (with its optimizer and RNG state), where `--resume=true`
@@ -62,7 +63,9 @@ def save_policy_weights(state: dict[str, Tensor], save_directory: str | Path) ->
     online = _with_prefix(state, ONLINE_PREFIX)
     acting = _renamed(state, EMA_PREFIX, ONLINE_PREFIX) if has_ema else online
     _save_one_file(acting, save_directory / SAFETENSORS_SINGLE_FILE)
-    training_files = {TARGET_STATE_FILE: _with_prefix(state, TARGET_PREFIX)}
+    training_files = {}
+    if any(k.startswith(TARGET_PREFIX) for k in state):
+        training_files[TARGET_STATE_FILE] = _with_prefix(state, TARGET_PREFIX)
     if has_ema:
         training_files[ONLINE_STATE_FILE] = {**online, EMA_UPDATES_KEY: state[EMA_UPDATES_KEY]}
     for filename, part in training_files.items():
@@ -72,8 +75,9 @@ def save_policy_weights(state: dict[str, Tensor], save_directory: str | Path) ->
             _save_one_file(part, path)
 
 
-def load_policy_weights(model_file: str | Path, with_ema: bool) -> dict[str, Tensor]:
-    """The full state dict of a policy (with an acting EMA when `with_ema`) from a saved `model.safetensors`.
+def load_policy_weights(model_file: str | Path, with_target: bool, with_ema: bool) -> dict[str, Tensor]:
+    """The full state dict of a policy, with a consistency target and an acting EMA when asked, from a
+    saved `model.safetensors`.
 
     Online weights: from the training state if the checkpoint has one, else the acting weights. Target:
     from `model.safetensors` itself (where older checkpoints keep it), else from the
@@ -86,14 +90,16 @@ def load_policy_weights(model_file: str | Path, with_ema: bool) -> dict[str, Ten
     online_path = training_state_path(directory, ONLINE_STATE_FILE)
     training_online = load_file(str(online_path)) if online_path is not None and online_path.is_file() else {}
     online = _with_prefix(training_online, ONLINE_PREFIX) or acting
-    target = _with_prefix(saved, TARGET_PREFIX)
-    if not target:
-        target_path = training_state_path(directory, TARGET_STATE_FILE)
-        if target_path is not None and target_path.is_file():
-            target = load_file(str(target_path))
-        else:
-            target = _renamed(online, ONLINE_PREFIX, TARGET_PREFIX)
-    state = {**online, **target}
+    state = dict(online)
+    if with_target:
+        target = _with_prefix(saved, TARGET_PREFIX)
+        if not target:
+            target_path = training_state_path(directory, TARGET_STATE_FILE)
+            if target_path is not None and target_path.is_file():
+                target = load_file(str(target_path))
+            else:
+                target = _renamed(online, ONLINE_PREFIX, TARGET_PREFIX)
+        state.update(target)
     if with_ema:
         state.update(_renamed(acting, ONLINE_PREFIX, EMA_PREFIX))
         state[EMA_UPDATES_KEY] = training_online.get(EMA_UPDATES_KEY, torch.zeros((), dtype=torch.long))

@@ -33,6 +33,8 @@ def record_velocity_calls(policy):
     """(module name, time input, output) of every velocity-network call of the online and target models."""
     calls = []
     for name, model in (("online", policy.model), ("target", policy.target_model)):
+        if model is None:
+            continue
         model.velocity_net.register_forward_hook(
             lambda module, inputs, output, name=name: calls.append((name, inputs[1].detach().clone(), output))
         )
@@ -84,17 +86,25 @@ def test_ema_target_runs_the_target_model_without_gradients():
     assert calls[0][2].requires_grad and not calls[1][2].requires_grad
 
 
-def test_update_leaves_the_unused_target_alone_with_the_online_target():
+def test_the_online_target_keeps_no_target_copy_and_its_checkpoint_none_either(tmp_path):
+    from lerobot_kanweflow import KANWeFlowPolicy
+
     policy = make_policy(consistency_target="online")
+    assert policy.target_model is None
+    assert not any(k.startswith("target_model.") for k in policy.state_dict())
     with torch.no_grad():
         for p in policy.model.parameters():
             p.add_(1.0)
     before = {k: v.clone() for k, v in policy.state_dict().items()}
     policy.update()
-    after = policy.state_dict()
-    # Only the acting EMA moves (its first update copies the online weights); target and online stay.
-    moved = {k for k, v in after.items() if not torch.equal(v, before[k])}
+    # Only the acting EMA moves (its first update copies the online weights).
+    moved = {k for k, v in policy.state_dict().items() if not torch.equal(v, before[k])}
     assert moved and all(k.startswith("ema_model.") or k == "ema_updates" for k in moved)
+    directory = tmp_path / "pretrained_model"
+    policy.save_pretrained(directory)
+    assert not (tmp_path / "training_state" / "kanweflow_ema_target.safetensors").exists()
+    loaded = KANWeFlowPolicy.from_pretrained(directory)
+    assert loaded.target_model is None and loaded.state_dict().keys() == policy.state_dict().keys()
 
 
 def test_paper_reduction_scales_each_term_by_the_elements_its_norm_sums():
