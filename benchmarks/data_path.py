@@ -5,8 +5,7 @@ dataset (a `TrainPipelineConfig` with our policy config, so the delta timestamps
 through a `DataLoader` configured as `lerobot-train` configures it (map-style: LeRobot's
 `EpisodeAwareSampler` with shuffling; `--dataset.streaming=true`: the iterable dataset itself).
 
-- `write_pointcloud_dataset`: a LeRobotDataset with `kanweflow-record`'s features (9-d state, (N, 3)
-  cloud, 4-d action) and random content, for timing without an environment.
+- a dataset to time without an environment: `synthetic_dataset.write_synthetic_dataset`.
 - `loader_throughput`: samples/s of the loader in this process.
 - `order_statistics`: per-batch episode diversity and index gaps of a sample order, to compare the
   streaming reader's shuffle buffer with the map-style sampler's full permutation.
@@ -24,36 +23,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-STATE_DIM, ACTION_DIM = 9, 4
 BIN = Path(sys.executable).parent
-
-
-def write_pointcloud_dataset(
-    root: str | Path, num_episodes: int, episode_length: int, num_points: int, fps: int = 10, seed: int = 0
-) -> Path:
-    """Write a LeRobotDataset v3 at `root` with `kanweflow-record`'s features and uniform random values."""
-    from lerobot.datasets.lerobot_dataset import LeRobotDataset
-
-    features = {
-        "observation.state": {"dtype": "float32", "shape": (STATE_DIM,), "names": None},
-        "observation.pointcloud": {"dtype": "float32", "shape": (num_points, 3), "names": None},
-        "action": {"dtype": "float32", "shape": (ACTION_DIM,), "names": None},
-    }
-    dataset = LeRobotDataset.create(
-        repo_id=f"local/{Path(root).name}", fps=fps, features=features, root=root, use_videos=False
-    )
-    rng = np.random.default_rng(seed)
-    for _ in range(num_episodes):
-        for _ in range(episode_length):
-            dataset.add_frame({
-                "observation.state": rng.uniform(-1, 1, STATE_DIM).astype(np.float32),
-                "observation.pointcloud": rng.uniform(-1, 1, (num_points, 3)).astype(np.float32),
-                "action": rng.uniform(-1, 1, ACTION_DIM).astype(np.float32),
-                "task": "reach",
-            })
-        dataset.save_episode()
-    dataset.finalize()
-    return Path(root)
 
 
 def training_dataset(root: str | Path, policy_config, streaming: bool = False, num_workers: int = 0):

@@ -439,12 +439,14 @@ def train_figures(arm_name: str, batch_sizes: tuple[int, ...], device: str, args
 def data_figures(device: str, args) -> dict:
     """Loader samples/s per process (map-style and streaming) and a short lerobot-train run."""
     from . import data_path
+    from .synthetic_dataset import write_synthetic_dataset
 
     config = build_policy("kanweflow", "cpu", quick=True).config  # only its delta indices matter here
     episodes, length = (2, 20) if args.quick else (10, 100)
     out: dict = {}
     with tempfile.TemporaryDirectory() as tmp:
-        root = data_path.write_pointcloud_dataset(Path(tmp) / "clouds", episodes, length, NUM_POINTS)
+        root = write_synthetic_dataset(Path(tmp) / "clouds", num_episodes=episodes, episode_length=length,
+                                       num_points=NUM_POINTS)
         out["dataset"] = {"episodes": episodes, "frames": episodes * length, "points": NUM_POINTS}
         for streaming in (False, True):
             # Streaming in LeRobot 0.6.1 shards over min(files, num_workers): 0 workers would serve nothing.

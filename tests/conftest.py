@@ -6,44 +6,24 @@ os.environ.setdefault("HF_HUB_OFFLINE", "1")
 os.environ.setdefault("MUJOCO_GL", "egl")
 os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
 
-import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 import torch  # noqa: E402
+
+from benchmarks.synthetic_dataset import ACTION_DIM, STATE_DIM, write_synthetic_dataset  # noqa: E402
 
 torch.set_num_threads(2)
 
 TINY_POINTS = 64
-TINY_STATE_DIM = 9
-TINY_ACTION_DIM = 4
+TINY_STATE_DIM = STATE_DIM
+TINY_ACTION_DIM = ACTION_DIM
 
 
 def make_tiny_pointcloud_dataset(root, repo_id="local/tiny_pointcloud", num_episodes=3, episode_length=24, seed=0):
-    """Write a small LeRobotDataset v3 with `observation.state` (9,), `observation.pointcloud` (64, 3) and
-    `action` (4,). The expert is a known linear map of the state, so a policy can learn it.
-    """
+    """A small LeRobotDataset with `observation.state` (9,), `observation.pointcloud` (64, 3) and `action` (4,)
+    whose expert is a known map of the state, so a policy can learn it (`benchmarks.synthetic_dataset`)."""
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
-    features = {
-        "observation.state": {"dtype": "float32", "shape": (TINY_STATE_DIM,), "names": None},
-        "observation.pointcloud": {"dtype": "float32", "shape": (TINY_POINTS, 3), "names": None},
-        "action": {"dtype": "float32", "shape": (TINY_ACTION_DIM,), "names": None},
-    }
-    dataset = LeRobotDataset.create(repo_id=repo_id, fps=10, features=features, root=root, use_videos=False)
-    rng = np.random.default_rng(seed)
-    for _ in range(num_episodes):
-        state = rng.uniform(-1, 1, TINY_STATE_DIM).astype(np.float32)
-        for _ in range(episode_length):
-            cloud = (rng.normal(size=(TINY_POINTS, 3)) * 0.1 + state[:3]).astype(np.float32)
-            action = np.tanh(state[:TINY_ACTION_DIM] * 2).astype(np.float32)
-            dataset.add_frame({
-                "observation.state": state,
-                "observation.pointcloud": cloud,
-                "action": action,
-                "task": "reach the point",
-            })
-            state = (state + 0.05 * np.pad(action, (0, TINY_STATE_DIM - TINY_ACTION_DIM))).astype(np.float32)
-        dataset.save_episode()
-    dataset.finalize()
+    write_synthetic_dataset(root, repo_id, num_episodes, episode_length, num_points=TINY_POINTS, seed=seed)
     return LeRobotDataset(repo_id, root=root)
 
 

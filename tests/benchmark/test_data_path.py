@@ -6,7 +6,10 @@ import pytest
 import torch
 from conftest import TINY_POLICY_KWARGS, make_tiny_pointcloud_dataset
 
+from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
 from benchmarks import data_path
+from benchmarks.synthetic_dataset import write_synthetic_dataset
 from lerobot_kanweflow import KANWeFlowConfig
 
 
@@ -60,8 +63,8 @@ def test_order_statistics_against_hand_counted_orders():
     assert interleaved["median_gap"] == 4.0
 
 
-def test_written_dataset_has_the_recorder_features_and_loads_as_lerobot_train_loads_it(tmp_path):
-    root = data_path.write_pointcloud_dataset(tmp_path / "clouds", num_episodes=2, episode_length=5, num_points=16)
+def test_synthetic_dataset_has_the_recorder_features_and_loads_as_lerobot_train_loads_it(tmp_path):
+    root = write_synthetic_dataset(tmp_path / "clouds", num_episodes=2, episode_length=5, num_points=16)
     dataset = data_path.training_dataset(root, KANWeFlowConfig(**TINY_POLICY_KWARGS))
     item = dataset[0]
     assert item["observation.pointcloud"].shape == (2, 16, 3)  # n_obs_steps frames of (N, 3)
@@ -70,3 +73,20 @@ def test_written_dataset_has_the_recorder_features_and_loads_as_lerobot_train_lo
     assert item["observation.state_is_pad"].tolist() == [True, False]  # frame 0 has no previous frame
     loader = data_path.training_loader(dataset, batch_size=4)
     assert sorted(data_path.served_order(loader, 10).tolist()) == list(range(10))
+    # The documented task: action = tanh(2 state[:4]), the next state = state + 0.05 action, a cloud around state[:3].
+    frames = LeRobotDataset("local/clouds", root=root)
+    for index in range(4):
+        state, action = frames[index]["observation.state"], frames[index]["action"]
+        torch.testing.assert_close(action, torch.tanh(2 * state[:4]))
+        torch.testing.assert_close(frames[index + 1]["observation.state"][:4], state[:4] + 0.05 * action)
+        assert (frames[index]["observation.pointcloud"].mean(0) - state[:3]).abs().max() < 0.1
+
+
+def test_synthetic_dataset_with_a_named_camera_and_no_cloud(tmp_path):
+    root = write_synthetic_dataset(tmp_path / "images", num_episodes=1, episode_length=3, num_points=None,
+                                   image_key="observation.images.front", image_size=8, state_names=[f"s{i}" for i in range(9)])
+    meta = LeRobotDataset("local/images", root=root).meta
+    assert set(meta.features) >= {"observation.state", "observation.images.front", "action"}
+    assert "observation.pointcloud" not in meta.features
+    assert tuple(meta.features["observation.images.front"]["shape"]) == (8, 8, 3)
+    assert meta.features["observation.state"]["names"] == [f"s{i}" for i in range(9)]

@@ -15,10 +15,10 @@ import sys
 import tempfile
 from pathlib import Path
 
-import numpy as np
 from conftest import TINY_ACTION_DIM, TINY_POINTS, TINY_STATE_DIM, make_tiny_pointcloud_dataset
 from lerobot_cli import BIN, ENV, run, train_flags
 
+from benchmarks.synthetic_dataset import write_synthetic_dataset
 from lerobot_kanweflow.robots.metaworld_sim_robot import ACTION_NAMES, STATE_NAMES
 
 SIM_TASK = "reach-v3"
@@ -61,33 +61,16 @@ def sim_robot_flags(tmp_dir: Path) -> list[str]:
     ]
 
 
-def make_tiny_image_dataset(root: Path, repo_id="local/tiny_sim_images", num_episodes=2, episode_length=16, seed=0):
+def make_tiny_image_dataset(root: Path, repo_id="local/tiny_sim_images"):
     """A LeRobotDataset with the sim robot's features: `observation.state` (9,) named like the robot's
     state, `observation.images.corner2` (32, 32, 3) images and `action` (4,) named like its actions."""
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     assert len(STATE_NAMES) == TINY_STATE_DIM and len(ACTION_NAMES) == TINY_ACTION_DIM
-    image_key = f"observation.images.{SIM_CAMERA}"
-    features = {
-        "observation.state": {"dtype": "float32", "shape": (TINY_STATE_DIM,), "names": STATE_NAMES},
-        image_key: {
-            "dtype": "image",
-            "shape": (SIM_IMAGE_SIZE, SIM_IMAGE_SIZE, 3),
-            "names": ["height", "width", "channels"],
-        },
-        "action": {"dtype": "float32", "shape": (TINY_ACTION_DIM,), "names": ACTION_NAMES},
-    }
-    dataset = LeRobotDataset.create(repo_id=repo_id, fps=10, features=features, root=root, use_videos=False)
-    rng = np.random.default_rng(seed)
-    for _ in range(num_episodes):
-        state = rng.uniform(-1, 1, TINY_STATE_DIM).astype(np.float32)
-        for _ in range(episode_length):
-            action = np.tanh(state[:TINY_ACTION_DIM] * 2).astype(np.float32)
-            image = rng.integers(0, 256, (SIM_IMAGE_SIZE, SIM_IMAGE_SIZE, 3), dtype=np.uint8)
-            dataset.add_frame({"observation.state": state, image_key: image, "action": action, "task": "reach"})
-            state = (state + 0.05 * np.pad(action, (0, TINY_STATE_DIM - TINY_ACTION_DIM))).astype(np.float32)
-        dataset.save_episode()
-    dataset.finalize()
+    write_synthetic_dataset(
+        root, repo_id, num_episodes=2, episode_length=16, num_points=None, image_key=f"observation.images.{SIM_CAMERA}",
+        image_size=SIM_IMAGE_SIZE, state_names=STATE_NAMES, action_names=ACTION_NAMES, task="reach",
+    )
     return LeRobotDataset(repo_id, root=root)
 
 
