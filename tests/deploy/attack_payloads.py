@@ -57,13 +57,13 @@ def object_array_over_bytes():
 
 
 def offset_past_the_buffer():
-    """An array over an 8-byte buffer at an offset that overflows numpy's bounds check."""
-    return Reduce(np.ndarray, ((8,), np.dtype("u1"), b"A" * 8, 2**63 - 4))
+    """A float over an 8-byte buffer at an offset that overflows numpy's bounds check."""
+    return Reduce(np.ndarray, ((), np.dtype("f8"), b"A" * 8, 2**63 - 4))
 
 
 def negative_offset():
-    """An array that starts 64 bytes before its buffer: heap memory read into the array."""
-    return Reduce(np.ndarray, ((72,), np.dtype("u1"), b"A" * 8, -64))
+    """A float that starts 64 bytes before its buffer: heap memory read into the observation."""
+    return Reduce(np.ndarray, ((), np.dtype("f8"), b"A" * 8, -64))
 
 
 def hidden_object_field():

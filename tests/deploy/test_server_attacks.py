@@ -165,8 +165,13 @@ class ServerProcess:
     def log(self) -> str:
         return self.log_path.read_text(errors="replace")
 
+    def reset_peak_memory(self) -> int:
+        """Restart the count of the process's peak resident memory (Linux: "5" to clear_refs); the peak now."""
+        Path(f"/proc/{self.proc.pid}/clear_refs").write_text("5")
+        return self.peak_memory()
+
     def peak_memory(self) -> int:
-        """The process's peak resident memory so far (VmHWM), in bytes."""
+        """The process's peak resident memory since the last reset (VmHWM), in bytes."""
         for line in Path(f"/proc/{self.proc.pid}/status").read_text().splitlines():
             if line.startswith("VmHWM:"):
                 return int(line.split()[1]) * 1024
@@ -184,7 +189,7 @@ class ServerProcess:
                 self.normal.assert_served()
                 self.attacker.setup(str(self.root / "cloud"))
                 return
-            except (grpc.RpcError, AssertionError):
+            except Exception:  # noqa: BLE001 - any way the last attack left it broken: start afresh
                 pass
         self.stop()
         self.start()
@@ -220,11 +225,12 @@ def serving(server):
 
 
 # 1. Memory corruption through numpy's constructors.
+@pytest.mark.parametrize("key", [STATE_NAMES[0], "pointcloud"])
 @pytest.mark.parametrize("name", sorted(payloads.MEMORY_CORRUPTION))
-def test_numpy_memory_corruption_is_refused(server, name):
-    """Sent as one state value of an observation; plain pickle (and the server before the fix) builds the
-    array, and the object array or its offset then crashes the process (SIGSEGV) or leaks heap memory."""
-    hostile = payloads.observation_pickle({**normal_observation(), STATE_NAMES[0]: payloads.MEMORY_CORRUPTION[name]()})
+def test_numpy_memory_corruption_is_refused(server, name, key):
+    """Sent as a state value or as the cloud of an observation; the server before the fix built the array,
+    and reading it into the policy's frame crashed the process (SIGSEGV) or read heap memory."""
+    hostile = payloads.observation_pickle({**normal_observation(), key: payloads.MEMORY_CORRUPTION[name]()})
     refused = refusal(server.attacker.send_bytes, hostile)
     assert refused.code() == grpc.StatusCode.INVALID_ARGUMENT, refused
     server.assert_serving()
@@ -270,7 +276,7 @@ def test_allocation_from_a_small_message_is_refused(server, name):
     MemoryError) before the memory is taken."""
     hostile = ALLOCATIONS[name]()
     assert len(hostile) < MAX_MESSAGE_BYTES // 8
-    before = server.peak_memory()
+    before = server.reset_peak_memory()
     refused = refusal(server.attacker.send_bytes, hostile)
     assert refused.code() == grpc.StatusCode.INVALID_ARGUMENT, refused
     assert server.peak_memory() - before < MEMORY_SLACK_BYTES
@@ -287,7 +293,7 @@ def test_a_stream_without_transfer_end_stops_at_the_byte_limit(server):
         for _ in range(stream_bytes // len(chunk) - 1):
             yield services_pb2.Observation(transfer_state=TransferState.TRANSFER_MIDDLE, data=chunk)
 
-    before = server.peak_memory()
+    before = server.reset_peak_memory()
     refused = refusal(server.attacker.stub.SendObservations, chunks(), timeout=DEADLINE_S)
     assert refused.code() == grpc.StatusCode.RESOURCE_EXHAUSTED, refused
     assert server.peak_memory() - before < MAX_MESSAGE_BYTES + MEMORY_SLACK_BYTES
