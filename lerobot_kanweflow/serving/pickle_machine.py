@@ -152,9 +152,6 @@ class PickleMachine:
         self.budget = budget
         self.fielded_types = frozenset(fielded_types)
         self.persistent_load = persistent_load
-        self._handlers = {
-            name[len("_op_"):]: getattr(self, name) for name in dir(type(self)) if name.startswith("_op_")
-        }
 
     def nested(self, constructors: Mapping[tuple[str, str], Constructor], persistent_load: Callable | None = None):
         """A machine for a pickle embedded in this message's data, within this message's budget."""
@@ -170,7 +167,7 @@ class PickleMachine:
         if first is None or first[0].name != "PROTO":
             raise RefusedMessage("not a pickle of protocol 2 or higher (LeRobot's messages start with PROTO)")
         self._op_PROTO(first[1])
-        handlers = self._handlers
+        handlers = OPCODE_HANDLERS
         budget = self.budget
         for opcode, arg, _ in opcodes:
             budget.bytes += SLOT_BYTES
@@ -181,7 +178,7 @@ class PickleMachine:
             handler = handlers.get(opcode.name)
             if handler is None:
                 raise RefusedMessage(f"the pickle opcode {opcode.name} is not used by LeRobot's messages")
-            handler(arg)
+            handler(self, arg)
         raise RefusedMessage("the pickle ends before its STOP opcode")
 
     # Stack and memo.
@@ -465,3 +462,9 @@ class PickleMachine:
                         todo.append((child, False))
                 elif isinstance(child, Intermediate):
                     raise RefusedMessage(f"the message holds {describe(child)}, an unfinished object")
+
+
+# Opcode name -> the method performing it (e.g. "SETITEMS" -> PickleMachine._op_SETITEMS).
+OPCODE_HANDLERS = {
+    name[len("_op_"):]: getattr(PickleMachine, name) for name in dir(PickleMachine) if name.startswith("_op_")
+}
