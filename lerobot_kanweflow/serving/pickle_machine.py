@@ -30,7 +30,7 @@ from lerobot_kanweflow.serving.limits import DecodeLimits
 
 # Charged per opcode: the slot it may take on the stack or in a container.
 SLOT_BYTES = 8
-# Charged per dict or set insertion and per memo entry: a hash table entry and its share of growth.
+# Charged per dict or set insertion, memo entry and MARK: a hash table entry (or an empty list) and its growth.
 ENTRY_BYTES = 64
 INT64 = 1 << 63
 
@@ -170,7 +170,9 @@ class PickleMachine:
         handlers = OPCODE_HANDLERS
         budget = self.budget
         for opcode, arg, _ in opcodes:
-            budget.bytes += SLOT_BYTES
+            budget.bytes += SLOT_BYTES  # inline: this runs once per opcode
+            if budget.bytes > budget.max_bytes:
+                budget.charge(0, "the pickle's stack")
             if opcode.name == "STOP":
                 result = self.stack.pop()
                 self._check_structure(result)
@@ -196,6 +198,7 @@ class PickleMachine:
         pass  # frames only group opcodes for reading
 
     def _op_MARK(self, _):
+        self.budget.charge(ENTRY_BYTES, "a MARK's list")
         self.marks.append(self.stack)
         self.stack = []
 

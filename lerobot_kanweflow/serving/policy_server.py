@@ -165,7 +165,7 @@ def decode(data: bytes, expected: type, context, limits: DecodeLimits):
 class ClientSession(PolicyServer):
     """LeRobot's `PolicyServer` state for one client, with KAN-We-Flow's observation handling."""
 
-    def __init__(self, config: "KANWeFlowPolicyServerConfig", policies: PolicyCache, checkpoint_root: Path):
+    def __init__(self, config: KANWeFlowPolicyServerConfig, policies: PolicyCache, checkpoint_root: Path):
         super().__init__(config)
         self._policies = policies
         self._checkpoint_root = checkpoint_root

@@ -342,3 +342,10 @@ def test_array_data_must_fill_its_shape_exactly(monkeypatch):
         assert "beyond its 4 elements" in refused(pickle.dumps(beyond))
     inside = payloads.Reduce(torch._utils._rebuild_tensor_v2, (storage, 1, (3,), (1,), False, OrderedDict()))
     assert restricted_pickle.loads(pickle.dumps(inside)).tolist() == [1.0, 2.0, 3.0]
+
+
+def test_opcodes_that_only_grow_the_stack_are_charged_too():
+    """DUP (one byte, one stack slot) or MARK (one byte, one list) repeated: bounded like any object."""
+    for opcode in (b"2", b"("):
+        data = b"\x80\x02N" + opcode * 2_000_000 + b"."
+        assert "allocation" in refused(data)
