@@ -68,6 +68,7 @@ from lerobot_kanweflow.serving.chunked_receiver import StreamRefused, StreamTooL
 from lerobot_kanweflow.serving.limits import DecodeLimits, ServerLimits
 from lerobot_kanweflow.serving.policy_cache import LoadedPolicy, PolicyCache
 from lerobot_kanweflow.serving.sessions import SessionRegistry, SessionsExhausted
+from lerobot_kanweflow.serving.stream_deadlines import StreamDeadlines
 from lerobot_kanweflow.serving.transport_security import TokenInterceptor, read_token, server_credentials
 
 logger = logging.getLogger(__name__)
@@ -165,10 +166,13 @@ def decode(data: bytes, expected: type, context, limits: DecodeLimits):
 class ClientSession(PolicyServer):
     """LeRobot's `PolicyServer` state for one client, with KAN-We-Flow's observation handling."""
 
-    def __init__(self, config: KANWeFlowPolicyServerConfig, policies: PolicyCache, checkpoint_root: Path):
+    def __init__(
+        self, config: KANWeFlowPolicyServerConfig, policies: PolicyCache, checkpoint_root: Path, deadlines: StreamDeadlines
+    ):
         super().__init__(config)
         self._policies = policies
         self._checkpoint_root = checkpoint_root
+        self._deadlines = deadlines
         self._shared: LoadedPolicy | None = None
         self.history: ObservationHistory | None = None
 
@@ -244,20 +248,15 @@ class ClientSession(PolicyServer):
         """The stream's message within `--limits.max_message_bytes` and `--limits.stream_timeout_s`, None if
         the RPC was cancelled; a stream past a limit is answered with an error."""
         limits = self.config.limits
-        # A stalled client would hold this worker thread forever: cancelling the RPC ends the wait for chunks.
-        deadline = threading.Timer(limits.stream_timeout_s, context.cancel)
-        deadline.daemon = True
-        deadline.start()
         try:
-            return receive_message(request_iterator, limits.max_message_bytes)
+            with self._deadlines.limit(context, limits.stream_timeout_s):
+                return receive_message(request_iterator, limits.max_message_bytes)
         except grpc.RpcError:
             logger.warning("%s: observation stream cancelled (client gone or past --limits.stream_timeout_s=%s)",
                            context.peer(), limits.stream_timeout_s)
             return None
         except StreamRefused as error:
             refused = error
-        finally:
-            deadline.cancel()
         logger.warning("%s: refused an observation stream: %s", context.peer(), refused)
         too_large = isinstance(refused, StreamTooLarge)
         context.abort(grpc.StatusCode.RESOURCE_EXHAUSTED if too_large else grpc.StatusCode.INVALID_ARGUMENT, str(refused))
@@ -302,8 +301,9 @@ class KANWeFlowPolicyServer(services_pb2_grpc.AsyncInferenceServicer):
         self.config = config
         self.checkpoint_root = Path(config.checkpoint_root).resolve(strict=True)
         self.policies = PolicyCache(config.limits.max_cached_policies, load_policy)
+        deadlines = StreamDeadlines()
         self.sessions = SessionRegistry(
-            config.limits, lambda: ClientSession(config, self.policies, self.checkpoint_root)
+            config.limits, lambda: ClientSession(config, self.policies, self.checkpoint_root, deadlines)
         )
 
     def Ready(self, request, context):  # noqa: N802

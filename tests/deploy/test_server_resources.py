@@ -211,3 +211,27 @@ def test_devices_are_ones_the_machine_has():
     if torch.cuda.is_available():
         assert validated_device("cuda") == f"cuda:{torch.cuda.current_device()}"
         assert validated_device("cuda:0") == "cuda:0"
+
+
+def test_stream_deadlines_cancel_only_the_rpcs_still_open():
+    import time
+
+    from lerobot_kanweflow.serving.stream_deadlines import StreamDeadlines
+
+    class Context:
+        def __init__(self):
+            self.cancelled = threading.Event()
+
+        def cancel(self):
+            self.cancelled.set()
+
+    deadlines = StreamDeadlines()
+    quick, stalled = Context(), Context()
+    with deadlines.limit(quick, 0.2):
+        pass
+    started = time.monotonic()
+    with deadlines.limit(stalled, 0.2):
+        assert stalled.cancelled.wait(timeout=10)
+    assert time.monotonic() - started >= 0.2
+    time.sleep(0.3)
+    assert not quick.cancelled.is_set()
