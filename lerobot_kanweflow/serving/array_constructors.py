@@ -225,7 +225,7 @@ def _load_from_bytes(machine, args) -> TensorStorage:
         raise RefusedMessage("a tensor storage's data must be one storage")
     itemsize = torch.empty((), dtype=storage.dtype).element_size()
     numel = int.from_bytes(file.read(8), "little", signed=True)
-    raw = file.read()
+    raw = memoryview(data)[file.tell():]  # the elements, not copied before they are checked and charged
     if numel != storage.numel or len(raw) != numel * itemsize:
         raise RefusedMessage(
             f"a tensor storage of {storage.numel} {storage.dtype} elements: {numel} elements and {len(raw)} bytes of data"
