@@ -203,7 +203,11 @@ def time_async(robot, checkpoint: Path, ticks: int) -> dict[str, list[float]]:
     finally:
         os.chdir(cwd)
 
-    server, _, port = start_server(KANWeFlowPolicyServerConfig(inference_latency=0.0, obs_queue_timeout=2.0), port=0)
+    # The server serves only checkpoints under its checkpoint root; this one is in a temporary directory.
+    server_config = KANWeFlowPolicyServerConfig(
+        inference_latency=0.0, obs_queue_timeout=2.0, checkpoint_root=str(checkpoint.parent)
+    )
+    server, _, port = start_server(server_config, port=0)
     channel = grpc.insecure_channel(f"127.0.0.1:{port}", grpc_channel_options())
     stub = services_pb2_grpc.AsyncInferenceStub(channel)
     times = {"chunk": []}

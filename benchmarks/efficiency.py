@@ -37,6 +37,8 @@ def build_policy(arm: Arm, width_overrides: dict | None, device: str = "cpu"):
     """The arm's LeRobot policy for the Meta-World-like features; None widths = the paper's widths."""
     from lerobot.policies.factory import get_policy_class, make_policy_config
 
+    import lerobot_kanweflow  # noqa: F401  (registers `kanweflow` with LeRobot's policy factory)
+
     config = make_policy_config(
         arm.policy_type,
         input_features={key: METAWORLD_FEATURES[key] for key in arm.inputs},

@@ -192,6 +192,8 @@ def build_policy(arm_name: str, device: str, quick: bool):
     from lerobot.configs.types import FeatureType, PolicyFeature
     from lerobot.policies.factory import get_policy_class, make_policy_config
 
+    import lerobot_kanweflow  # noqa: F401  (registers `kanweflow` with LeRobot's policy factory)
+
     arm = ARMS[arm_name]
     features = {
         key: PolicyFeature(FeatureType.VISUAL if key == "observation.image" else FeatureType.STATE, FEATURE_SHAPES[key])
