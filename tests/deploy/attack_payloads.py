@@ -1,4 +1,4 @@
-"""Hostile messages for the policy server's tests: the attacks of issue 20 as the bytes a client would send.
+"""Hostile messages for the policy server's tests: known attacks on it, as the bytes a client would send.
 
 Most are built with `pickle` from objects whose `__reduce__` names the attack (`Reduce`); the ones
 `pickle` cannot write from live objects (BUILD applied to a global, a dict keyed by a structure that

@@ -1,5 +1,5 @@
 """The server's decoder: LeRobot's async-inference messages load as with `pickle`; nothing else runs, and
-hostile messages (issue 20) are refused before they build anything harmful."""
+hostile messages are refused before they build anything harmful."""
 
 import os
 import pickle
@@ -120,7 +120,7 @@ def test_classes_outside_the_protocol_are_refused():
         restricted_pickle.loads(pickle.dumps(WandBConfig()))
 
 
-# Hostile messages (issue 20): the decoder refuses each before it builds anything harmful.
+# Hostile messages: the decoder refuses each before it builds anything harmful.
 
 def limits(**overrides):
     from lerobot_kanweflow.serving.limits import DecodeLimits

@@ -1,4 +1,4 @@
-"""The attacks of issue 20 against `kanweflow-policy-server`, each through the real gRPC server.
+"""Known attacks on `kanweflow-policy-server`, each through the real gRPC server.
 
 The server runs as `python -m lerobot_kanweflow.serving.policy_server` in a subprocess on loopback,
 one per module (started again before a test if an attack killed or froze it), serving a tiny
@@ -228,8 +228,9 @@ def serving(server):
 @pytest.mark.parametrize("key", [STATE_NAMES[0], "pointcloud"])
 @pytest.mark.parametrize("name", sorted(payloads.MEMORY_CORRUPTION))
 def test_numpy_memory_corruption_is_refused(server, name, key):
-    """Sent as a state value or as the cloud of an observation; the server before the fix built the array,
-    and reading it into the policy's frame crashed the process (SIGSEGV) or read heap memory."""
+    """Sent as a state value or as the cloud of an observation. An unpickler that builds these arrays with
+    numpy's own constructors lets reading them into the policy's frame crash the process (SIGSEGV) or
+    read heap memory."""
     hostile = payloads.observation_pickle({**normal_observation(), key: payloads.MEMORY_CORRUPTION[name]()})
     refused = refusal(server.attacker.send_bytes, hostile)
     assert refused.code() == grpc.StatusCode.INVALID_ARGUMENT, refused
@@ -252,8 +253,8 @@ def test_a_dict_keyed_by_a_memo_shared_tuple_is_refused_at_once(server):
 # 3. BUILD on a class or function of the server process.
 @pytest.mark.parametrize("target", ["TimedObservation", "TimedAction", "_rebuild_tensor_v2"])
 def test_build_on_a_class_or_function_is_refused_and_changes_nothing(server, target):
-    """Before the fix the message was refused only after the BUILD had run: every later observation (or the
-    server's own action pickles, or every tensor) broke, for every client."""
+    """An unpickler that refuses the message only after its BUILD ran leaves the change in place: every
+    later observation (or the server's own action pickles, or every tensor) breaks, for every client."""
     refused = refusal(server.attacker.send_bytes, payloads.mutations_of_globals()[target])
     assert refused.code() == grpc.StatusCode.INVALID_ARGUMENT, refused
     # A normal observation, with a tensor in it, still decodes; the actions sent back still have their fields.
@@ -356,7 +357,8 @@ def test_a_dict_of_colliding_int_keys_is_refused_fast(server):
 
 # 6. The policy cache.
 def test_spellings_of_one_checkpoint_share_one_load(server, checkpoint_root):
-    """Paths that resolve to one directory load it once (before the fix: one cached copy per spelling)."""
+    """Paths that resolve to one directory load it once (a cache keyed by the path as sent holds a copy per
+    spelling)."""
     spellings = [
         str(checkpoint_root / "cloud"), "cloud", "./cloud", "cloud/", "cloud/../cloud", f"{checkpoint_root}/./cloud",
     ]
@@ -429,8 +431,8 @@ def test_mutated_observations_are_each_answered_and_the_server_keeps_serving(ser
 
 # Last in this module: the sessions it leaves may not be ended (--limits.session_idle_s).
 def test_ready_calls_do_not_evict_a_working_client(server):
-    """Fresh peers calling Ready: before the fix the eighth evicted the least recently used session, a
-    working client's included. Now they fill the free sessions and are then refused."""
+    """Fresh peers calling Ready fill the free sessions and are then refused; none ends a working client's
+    session (with least-recently-used eviction, the eighth would)."""
     server.assert_serving()
     newcomers = [Client(server.address) for _ in range(2 * MAX_SESSIONS)]
     codes = []
