@@ -11,23 +11,43 @@ import torch
 from benchmarks import data_path, speed
 from benchmarks.speed import count_ops, measure_latency
 
-# What a sleep may overrun by on a busy machine; far below the gaps between the statistics checked.
-SLACK_MS = 5.0
+class FakeClock:
+    """`time.perf_counter` / `time.process_time` stand-ins that only move when `sleep` is called: the
+    timing helpers are checked against known durations without measuring anything."""
+
+    def __init__(self):
+        self.wall_s = 1000.0
+
+    def perf_counter(self) -> float:
+        return self.wall_s
+
+    def process_time(self) -> float:
+        return 0.0  # a sleeping process uses no CPU time
+
+    def sleep(self, ms: float) -> None:
+        self.wall_s += ms / 1e3
 
 
-def sleeper(durations_ms: list[float]):
-    """A function that sleeps the next of `durations_ms` on each call."""
+@pytest.fixture
+def clock(monkeypatch) -> FakeClock:
+    fake = FakeClock()
+    monkeypatch.setattr(time, "perf_counter", fake.perf_counter)
+    monkeypatch.setattr(time, "process_time", fake.process_time)
+    return fake
+
+
+def sleeper(clock: FakeClock, durations_ms: list[float]):
+    """A function that takes the next of `durations_ms` on each call."""
     queue = list(durations_ms)
-    return lambda: time.sleep(queue.pop(0) / 1e3)
+    return lambda: clock.sleep(queue.pop(0))
 
 
-def test_latency_statistics_of_calls_that_sleep_known_times():
+def test_latency_statistics_of_calls_of_known_durations(clock):
     warmup = [30.0, 30.0]
     timed = [100.0, 5.0, 1.0, 9.0, 3.0, 7.0, 2.0, 8.0, 4.0, 6.0]
-    timing = measure_latency(sleeper(warmup + timed), repeats=len(timed), warmup=len(warmup))
+    timing = measure_latency(sleeper(clock, warmup + timed), repeats=len(timed), warmup=len(warmup))
     assert timing.repeats == len(timed)
-    # A sleep lasts at least its duration: each statistic lies in [reference, reference + slack], the
-    # reference being numpy's on the durations (its default percentile is the inclusive quantile).
+    # The reference: numpy's statistics of the durations (its default percentile is the inclusive quantile).
     expected = {
         "min_ms": min(timed),
         "p10_ms": np.percentile(timed, 10),
@@ -35,9 +55,9 @@ def test_latency_statistics_of_calls_that_sleep_known_times():
         "p90_ms": np.percentile(timed, 90),
     }
     for name, reference in expected.items():
-        assert reference <= getattr(timing, name) <= reference + SLACK_MS, (name, timing)
-    # Sleeping costs no CPU time: the CPU column is process time, not wall time.
-    assert timing.cpu_median_ms < 0.5 * timing.median_ms, timing
+        assert getattr(timing, name) == pytest.approx(reference), (name, timing)
+    # The CPU column is process time, not wall time.
+    assert timing.cpu_median_ms == 0.0, timing
 
 
 def test_op_count_of_known_expressions():
@@ -48,15 +68,16 @@ def test_op_count_of_known_expressions():
 
 
 class TimedLoader:
-    """Batches of `batch_size` indices; the first takes `first_ms` to produce (a shuffle buffer filling),
-    every later one `each_ms`. `dataset` is what `loader_throughput` inspects, as on a DataLoader."""
+    """Batches of `batch_size` indices; the first takes `first_ms` of `clock` to produce (a shuffle buffer
+    filling), every later one `each_ms`. `dataset` is what `loader_throughput` inspects, as on a DataLoader."""
 
-    def __init__(self, dataset, batch_size: int, first_ms: float, each_ms: float):
-        self.dataset, self.batch_size, self.first_ms, self.each_ms = dataset, batch_size, first_ms, each_ms
+    def __init__(self, clock: FakeClock, dataset, batch_size: int, first_ms: float, each_ms: float):
+        self.clock, self.dataset, self.batch_size = clock, dataset, batch_size
+        self.first_ms, self.each_ms = first_ms, each_ms
 
     def __iter__(self):
         for number in range(100):
-            time.sleep((self.first_ms if number == 0 else self.each_ms) / 1e3)
+            self.clock.sleep(self.first_ms if number == 0 else self.each_ms)
             yield {"index": torch.arange(self.batch_size)}
 
 
@@ -65,20 +86,14 @@ class Streaming(torch.utils.data.IterableDataset):
         return iter(())
 
 
-def test_loader_rate_of_a_loader_with_known_batch_times():
+def test_loader_rate_of_a_loader_with_known_batch_times(clock):
     batch, batches, first_ms, each_ms = 8, 5, 100.0, 10.0
-
-    def rate_bounds(elapsed_ms: float) -> tuple[float, float]:
-        return batch * batches / ((elapsed_ms + batches * SLACK_MS) / 1e3), batch * batches / (elapsed_ms / 1e3)
-
     # Map-style: the slow first batch is the untimed warm-up; five batches of 10 ms are timed.
-    rate = data_path.loader_throughput(TimedLoader([], batch, first_ms, each_ms), batches, warmup_batches=1)
-    low, high = rate_bounds(batches * each_ms)
-    assert low <= rate <= high, rate
+    rate = data_path.loader_throughput(TimedLoader(clock, [], batch, first_ms, each_ms), batches, warmup_batches=1)
+    assert rate == pytest.approx(batch * batches / (batches * each_ms / 1e3))
     # Streaming: a training run waits for the buffer to fill, so the first batch is timed too.
-    rate = data_path.loader_throughput(TimedLoader(Streaming(), batch, first_ms, each_ms), batches, warmup_batches=1)
-    low, high = rate_bounds(first_ms + (batches - 1) * each_ms)
-    assert low <= rate <= high, rate
+    rate = data_path.loader_throughput(TimedLoader(clock, Streaming(), batch, first_ms, each_ms), batches, warmup_batches=1)
+    assert rate == pytest.approx(batch * batches / ((first_ms + (batches - 1) * each_ms) / 1e3))
 
 
 def test_quick_run_reports_every_figure_and_the_backends_agree(tmp_path):
