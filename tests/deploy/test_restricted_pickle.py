@@ -180,9 +180,7 @@ def test_build_on_a_global_is_refused_and_changes_nothing(target):
 def test_keys_are_atomic_so_hashing_cannot_freeze():
     """The 761-byte freeze (a memo-shared tuple of 10**30 paths as a dict key) is refused before it is
     hashed, as is any key or set element that is not a str, 64-bit int, float, bool or None."""
-    started = time.perf_counter()
-    assert "dict key" in refused(payloads.dict_keyed_by_shared_tuple())
-    assert time.perf_counter() - started < 1.0
+    assert "dict key" in refused(payloads.dict_keyed_by_shared_tuple())  # refused before it is hashed
     for key in [(1, 2), frozenset({1}), 2**64, b"bytes", np.int64(3)]:
         assert "dict key" in refused(pickle.dumps({key: 0}))
         assert "set element" in refused(pickle.dumps({key}))
@@ -198,9 +196,7 @@ def test_dict_and_set_entries_are_bounded():
     many_small = pickle.dumps([dict.fromkeys(range(100)) for _ in range(50)])
     assert "--decode.max_entries" in refused(many_small, max_entries=2000)
     assert len(restricted_pickle.loads(many_small)) == 50
-    started = time.perf_counter()
-    refused(payloads.colliding_int_keys(20_000))
-    assert time.perf_counter() - started < 1.0
+    assert "dict key" in refused(payloads.colliding_int_keys(20_000))  # refused at the first key, none inserted
 
 
 def test_allocation_is_bounded_by_the_message_size():

@@ -343,15 +343,15 @@ def test_held_open_streams_neither_starve_ready_nor_stay_open(server):
     server.assert_serving()
 
 
-def test_a_dict_of_colliding_int_keys_is_refused_fast(server):
+def test_a_dict_of_colliding_int_keys_is_refused_before_it_is_built(server):
     """20,000 int keys that all hash to 0 take seconds of quadratic probing to insert, the GIL held
-    throughout; the server refuses the message in well under a second."""
+    throughout. Such keys (multiples of 2**61 - 1) are wider than 64 bits, which the key rule refuses
+    at the first one; an int key that fits is one of at most `max_entries_per_container` (the in-process
+    test), so no dict gets large enough for its probing to cost."""
     hostile = payloads.colliding_int_keys(20_000)
-    started = time.monotonic()
     refused = refusal(server.attacker.instructions, hostile, timeout=DEADLINE_S)
-    elapsed = time.monotonic() - started
     assert refused.code() == grpc.StatusCode.INVALID_ARGUMENT, refused
-    assert elapsed < 1.0, f"refused after {elapsed:.2f} s"
+    assert "dict key" in refused.details(), refused.details()
     server.assert_serving()
 
 
