@@ -120,6 +120,7 @@ OVERRIDES: dict[str, dict[str, str]] = {
                                    "--compile-backend": "eager"},
     "python -m benchmarks.deploy_latency": {"--ticks": "6"},
     "python -m benchmarks.depth_speed": {"--repeats": "1", "--batches": "1"},
+    "python -m benchmarks.server_decode": {"--repeats": "20"},
     # Beyond smoke, the benchmark's success stage runs for hours: these run its scale selection and the
     # efficiency stage (paper widths) for one arm; the success stage is the smoke test's.
     "python -m benchmarks": {"--skip_success": "", "--efficiency_arms": "kanweflow", "--device": "cpu"},
@@ -344,6 +345,7 @@ COMMANDS: dict[str, Run | Covered] = {
     '--env.include_pixels=true --env.include_pointcloud=false --dataset.repo_id=local/reach_depth '
     '--dataset.root=outputs/datasets/reach_depth --dataset.num_episodes=12 --resume=true': Run(
         overrides={"--dataset.num_episodes": "2"}),
+    'python -m benchmarks.server_decode': Run(expect=r"restricted_pickle\.loads +median"),
     # docs/speed.md
     'python -m benchmarks.speed --json outputs/speed/cpu.json': Run(),
     'python -m benchmarks.speed --sections=act --no-compile --onnx-profile': Run(),
