@@ -324,6 +324,11 @@ COMMANDS: dict[str, Run | Covered] = {
     'nohup python -m benchmarks --scale=objective --seeds=0,42,100 --output_dir=outputs/benchmark_objective &': Run(),
     'python -m benchmarks --scale=objective --arms=kanweflow,literal_reduction '
     '--output_dir=outputs/benchmark_objective_reduction': Run(),
+    # docs/objective.md and docs/benchmarks.md: the acting EMA against the online weights of the same runs.
+    'nohup python -m benchmarks --scale=objective --arms=kanweflow,kanweflow_online_weights '
+    '--skip_efficiency --output_dir=outputs/ema_study &': Run(),
+    'nohup python -m benchmarks --scale=objective --tasks=sweep-into-v3 --seeds=0,42 '
+    '--arms=kanweflow,kanweflow_online_weights --skip_efficiency --output_dir=outputs/ema_study &': Run(),
     # docs/recording.md
     'kanweflow-record --env.type=metaworld_pointcloud --env.task=reach-v3 --dataset.repo_id=local/reach_pc '
     '--dataset.root=outputs/datasets/reach_pc --dataset.num_episodes=10': Run(),
