@@ -15,6 +15,7 @@ import sys
 import tempfile
 from pathlib import Path
 
+import pytest
 from conftest import TINY_ACTION_DIM, TINY_POINTS, TINY_STATE_DIM, make_tiny_pointcloud_dataset
 from lerobot_cli import BIN, ENV, run, train_flags
 
@@ -92,6 +93,14 @@ def cloud_checkpoint() -> Path:
     """A tiny KAN-We-Flow checkpoint trained on `observation.state` + `observation.pointcloud` (64, 3)."""
     dataset = make_tiny_pointcloud_dataset(_WORKDIR / "cloud_data")
     return _train(dataset, "cloud_policy", [])
+
+
+@pytest.fixture(scope="module")
+def checkpoint_root(tmp_path_factory) -> Path:
+    """A policy server's --checkpoint_root holding a copy of the tiny cloud checkpoint as `cloud`."""
+    root = tmp_path_factory.mktemp("checkpoint_root")
+    shutil.copytree(cloud_checkpoint(), root / "cloud")
+    return root
 
 
 @functools.cache

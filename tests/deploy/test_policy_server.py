@@ -18,7 +18,7 @@ pytest.importorskip("grpc")
 pytest.importorskip("metaworld")
 
 import grpc  # noqa: E402
-from deploy_helpers import SIM_POINTS, cloud_checkpoint, sim_robot_config  # noqa: E402
+from deploy_helpers import SIM_POINTS, checkpoint_root, sim_robot_config  # noqa: E402,F401  (checkpoint_root: a fixture)
 
 from lerobot_kanweflow.robots.metaworld_sim_robot import ACTION_NAMES, STATE_NAMES  # noqa: E402
 
@@ -39,16 +39,6 @@ def lerobot_async(tmp_path_factory):
         os.chdir(cwd)
     return {"helpers": helpers, "robot_client": robot_client, "pb2": services_pb2, "grpc": services_pb2_grpc,
             "transport": utils, "server": policy_server}
-
-
-@pytest.fixture(scope="module")
-def checkpoint_root(tmp_path_factory):
-    """The server's --checkpoint_root, holding a copy of the tiny cloud checkpoint as `cloud`."""
-    import shutil
-
-    root = tmp_path_factory.mktemp("checkpoint_root")
-    shutil.copytree(cloud_checkpoint(), root / "cloud")
-    return root
 
 
 @pytest.fixture(scope="module")

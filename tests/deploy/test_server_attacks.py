@@ -25,7 +25,7 @@ pytest.importorskip("metaworld")
 
 import attack_payloads as payloads  # noqa: E402
 import grpc  # noqa: E402
-from deploy_helpers import SIM_POINTS, cloud_checkpoint  # noqa: E402
+from deploy_helpers import SIM_POINTS, checkpoint_root  # noqa: E402,F401  (checkpoint_root: a fixture)
 from lerobot.async_inference.helpers import RemotePolicyConfig  # noqa: E402
 from lerobot.transport import services_pb2, services_pb2_grpc  # noqa: E402
 from lerobot.transport.utils import MAX_MESSAGE_SIZE, TransferState, send_bytes_in_chunks  # noqa: E402
@@ -201,13 +201,6 @@ class ServerProcess:
                     client.close()
             self.proc.kill()
             self.proc.wait(timeout=30)
-
-
-@pytest.fixture(scope="module")
-def checkpoint_root(tmp_path_factory):
-    root = tmp_path_factory.mktemp("checkpoint_root")
-    shutil.copytree(cloud_checkpoint(), root / "cloud")
-    return root
 
 
 @pytest.fixture(scope="module")
