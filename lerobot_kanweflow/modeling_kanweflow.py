@@ -88,7 +88,7 @@ def build_velocity_net(config: KANWeFlowConfig, action_dim: int, global_cond_dim
         kan_spline_order=config.kan_spline_order,
         kan_hidden_ratio=config.kan_hidden_ratio,
         kan_layers=config.kan_layers,
-        cam_reduction=config.channel_affinity_reduction,
+        affinity_reduction=config.channel_affinity_reduction,
         drop_path=config.drop_path,
     )
 

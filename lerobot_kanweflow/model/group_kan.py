@@ -57,7 +57,7 @@ class ChannelAffinityModulation(nn.Module):
     def __init__(self, dim: int, reduction: int = 4):
         super().__init__()
         if reduction < 1 or dim // reduction < 1:
-            raise ValueError(f"cam_reduction: expected 1 <= reduction <= dim={dim}, got {reduction}")
+            raise ValueError(f"channel_affinity_reduction: expected 1 <= reduction <= dim={dim}, got {reduction}")
         self.squeeze = Linear(dim, dim // reduction)
         self.activation = nn.SiLU()
         self.expand = Linear(dim // reduction, dim)
@@ -74,10 +74,10 @@ class ResidualCalibration(nn.Module):
     `transform` maps (B, T, C) -> (B, T, C) token-wise.
     """
 
-    def __init__(self, dim: int, transform: nn.Module, cam_reduction: int | None, drop_path: float = 0.0):
+    def __init__(self, dim: int, transform: nn.Module, affinity_reduction: int | None, drop_path: float = 0.0):
         super().__init__()
         self.transform = transform
-        self.cam = ChannelAffinityModulation(dim, cam_reduction) if cam_reduction is not None else None
+        self.cam = ChannelAffinityModulation(dim, affinity_reduction) if affinity_reduction is not None else None
         self.norm = nn.LayerNorm(dim)
         self.drop_path = DropPath(drop_path)
 
@@ -96,7 +96,7 @@ class GroupKAN(ResidualCalibration):
         dim: channel count C, divisible by `groups`.
         groups: G (the paper uses 4).
         grid_size, spline_order: B-spline grid of every KAN layer (efficient-kan defaults 5 and 3).
-        cam_reduction: W1 maps C -> C / cam_reduction (squeeze-and-excitation's usual 4);
+        affinity_reduction: W1 maps C -> C / affinity_reduction (squeeze-and-excitation's usual 4);
             None removes CAM.
         drop_path: stochastic-depth rate on the calibration branch.
         hidden_ratio: hidden width of each group's KAN relative to C / G.
@@ -109,7 +109,7 @@ class GroupKAN(ResidualCalibration):
         groups: int = 4,
         grid_size: int = 5,
         spline_order: int = 3,
-        cam_reduction: int | None = 4,
+        affinity_reduction: int | None = 4,
         drop_path: float = 0.0,
         hidden_ratio: float = 1.0,
         num_layers: int = 1,
@@ -122,7 +122,7 @@ class GroupKAN(ResidualCalibration):
         hidden = max(1, int(round(hidden_ratio * group_dim)))
         widths = [group_dim] + [hidden] * (num_layers - 1) + [group_dim]
         kan = KAN(widths, grid_size=grid_size, spline_order=spline_order, groups=groups)
-        super().__init__(dim, kan, cam_reduction, drop_path)
+        super().__init__(dim, kan, affinity_reduction, drop_path)
         self.groups = groups
 
 
@@ -132,7 +132,7 @@ class MLPCalibration(ResidualCalibration):
     def __init__(self, dim: int, hidden_ratio: float = 1.0, drop_path: float = 0.0):
         hidden = max(1, int(round(hidden_ratio * dim)))
         mlp = nn.Sequential(Linear(dim, hidden), nn.SiLU(), Linear(hidden, dim))
-        super().__init__(dim, mlp, cam_reduction=None, drop_path=drop_path)
+        super().__init__(dim, mlp, affinity_reduction=None, drop_path=drop_path)
 
 
 def build_calibration(
@@ -141,14 +141,14 @@ def build_calibration(
     groups: int = 4,
     grid_size: int = 5,
     spline_order: int = 3,
-    cam_reduction: int = 4,
+    affinity_reduction: int = 4,
     drop_path: float = 0.0,
     hidden_ratio: float = 1.0,
     num_layers: int = 1,
 ) -> nn.Module:
     """The calibration module named by `kind` (see the module docstring); (B, T, C) -> (B, T, C)."""
     if kind == "group_kan":
-        return GroupKAN(dim, groups, grid_size, spline_order, cam_reduction, drop_path, hidden_ratio, num_layers)
+        return GroupKAN(dim, groups, grid_size, spline_order, affinity_reduction, drop_path, hidden_ratio, num_layers)
     if kind == "kan":
         return GroupKAN(dim, 1, grid_size, spline_order, None, drop_path, hidden_ratio, num_layers)
     if kind == "mlp":

@@ -77,7 +77,7 @@ class RWKVKANUNet(nn.Module):
         calibration: "group_kan" (paper), "kan", "mlp" or "none" (Tables IV-V).
         kan_groups, kan_grid_size, kan_spline_order, kan_hidden_ratio, kan_layers: GroupKAN
             (G = 4, efficient-kan grid 5 / order 3, one C/G -> C/G layer per group).
-        cam_reduction: CAM bottleneck C -> C / cam_reduction.
+        affinity_reduction: CAM bottleneck C -> C / affinity_reduction.
         drop_path: stochastic-depth rate of every calibration branch.
     """
 
@@ -100,7 +100,7 @@ class RWKVKANUNet(nn.Module):
         kan_spline_order: int = 3,
         kan_hidden_ratio: float = 1.0,
         kan_layers: int = 1,
-        cam_reduction: int = 4,
+        affinity_reduction: int = 4,
         drop_path: float = 0.0,
     ):
         super().__init__()
@@ -131,7 +131,7 @@ class RWKVKANUNet(nn.Module):
                     groups=kan_groups,
                     grid_size=kan_grid_size,
                     spline_order=kan_spline_order,
-                    cam_reduction=cam_reduction,
+                    affinity_reduction=affinity_reduction,
                     drop_path=drop_path,
                     hidden_ratio=kan_hidden_ratio,
                     num_layers=kan_layers,

@@ -27,7 +27,7 @@ def test_each_group_kan_is_shared_over_time():
 
 def test_output_is_eq_14():
     torch.manual_seed(0)
-    module = GroupKAN(8, groups=2, cam_reduction=2)
+    module = GroupKAN(8, groups=2, affinity_reduction=2)
     x = torch.randn(3, 4, 8)
     pooled = x.mean(dim=1)
     gate = torch.sigmoid(module.cam.expand(torch.nn.functional.silu(module.cam.squeeze(pooled))))  # Eq. 13
