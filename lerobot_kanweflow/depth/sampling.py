@@ -70,12 +70,10 @@ def _squared_distance(planes: Tensor, centre: Tensor) -> Tensor:
     """planes (3, *shape) coordinates, centre (3, ...) broadcastable -> (*shape) squared distance.
 
     One arithmetic for both FPS forms, ((dx^2 + dy^2) + dz^2) in float32, so that they agree to the bit.
+    Four whole-array operations: a single frame's FPS costs little more than their dispatch per step.
     """
-    squared = torch.sub(planes[0], centre[0]).square_()
-    difference = torch.sub(planes[1], centre[1])
-    squared.addcmul_(difference, difference)
-    torch.sub(planes[2], centre[2], out=difference)
-    return squared.addcmul_(difference, difference)
+    squared = torch.sub(planes, centre).square_()
+    return squared[0].add_(squared[1]).add_(squared[2])
 
 
 def _dense_farthest_point_indices(xyz: Tensor, counts: Tensor, num_samples: int) -> Tensor:
