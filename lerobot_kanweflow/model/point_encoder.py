@@ -12,6 +12,13 @@ which have measure zero, send the gradient to one point instead of splitting it)
 and F = 256 this cuts the encoder's training FLOPs from 3x to ~1.75x a forward pass and stores no
 activations for the full cloud, which matters because the encoder is the largest cost of a
 training step on the CPU.
+
+Passes without autograd (the winners above, the consistency target, acting) run the per-point MLP
+over a few clouds at a time, so that no activation is larger than `NO_GRAD_CHUNK_ELEMENTS`. A
+training batch's whole-batch activation (64 clouds x 1024 points x 256 channels, 64 MB) is above
+glibc's largest mmap threshold (32 MB), so every such tensor is fresh memory that the kernel faults
+in and zeroes page by page, several times per layer; chunks come from the reused heap and stay in
+cache. Each point's features are computed by the same operations either way.
 """
 
 from __future__ import annotations
@@ -20,6 +27,9 @@ from collections.abc import Sequence
 
 import torch
 from torch import Tensor, nn
+
+# The widest activation of one no-grad chunk, in elements (8 MB in float32).
+NO_GRAD_CHUNK_ELEMENTS = 2**21
 
 
 class PointCloudEncoder(nn.Module):
@@ -47,13 +57,29 @@ class PointCloudEncoder(nn.Module):
         needs_grad = torch.is_grad_enabled() and (
             points.requires_grad or any(p.requires_grad for p in self.point_mlp.parameters())
         )
-        if not needs_grad or num_points <= width:
+        if not needs_grad:
+            return self._reduce_over_points(points, lambda features: features.amax(dim=1))
+        if num_points <= width:
             return self.point_mlp(points).amax(dim=1)
         with torch.no_grad():
-            winners = self.point_mlp(points).argmax(dim=1)  # (B, F): index of the max point per channel
+            # (B, F): index of the max point per channel
+            winners = self._reduce_over_points(points, lambda features: features.argmax(dim=1))
         selected = points.gather(1, winners.unsqueeze(-1).expand(-1, -1, points.shape[-1]))  # (B, F, in)
         # Row c holds all channels of channel c's winner; its own channel c is the max.
         return self.point_mlp(selected).diagonal(dim1=1, dim2=2)  # (B, F)
+
+    def _reduce_over_points(self, points: Tensor, reduce) -> Tensor:
+        """`reduce` (B', N, F) -> (B', ...) of the per-point MLP, a few clouds at a time (no autograd).
+
+        points: (B, N, in_channels) -> (B, ...).
+        """
+        num_clouds, num_points = points.shape[:2]
+        widest = max(layer.out_features for layer in self.point_mlp if isinstance(layer, nn.Linear))
+        clouds_per_chunk = max(1, NO_GRAD_CHUNK_ELEMENTS // (num_points * widest))
+        # A traced graph (ONNX export, torch.compile) has a symbolic batch size to split by: one piece.
+        if torch.compiler.is_compiling() or clouds_per_chunk >= num_clouds:
+            return reduce(self.point_mlp(points))
+        return torch.cat([reduce(self.point_mlp(chunk)) for chunk in points.split(clouds_per_chunk)])
 
     def forward(self, points: Tensor) -> Tensor:
         """points: (B, N, in_channels) -> (B, out_dim)."""

@@ -41,3 +41,26 @@ def test_small_clouds_and_no_grad_use_the_plain_path():
     large = torch.randn(2, 400, 6)
     with torch.no_grad():
         torch.testing.assert_close(encoder(large), plain_forward(encoder, large))
+
+
+def test_no_grad_passes_in_chunks_equal_the_whole_cloud_max(monkeypatch):
+    """The no-grad max and the winners, a few clouds at a time, against one pass over every cloud."""
+    from lerobot_kanweflow.model import point_encoder
+
+    torch.manual_seed(2)
+    encoder = PointCloudEncoder(3, hidden_dims=(8, 16)).double()
+    points = torch.randn(7, 300, 3, dtype=torch.float64, requires_grad=True)
+    with torch.no_grad():
+        whole = encoder.point_mlp(points)  # (7, 300, 16), the plain loop's input
+    # Three clouds of 300 points x 16 channels per chunk: pieces of 3, 3 and 1 clouds.
+    monkeypatch.setattr(point_encoder, "NO_GRAD_CHUNK_ELEMENTS", 3 * 300 * 16)
+    calls = []
+    encoder.point_mlp.register_forward_hook(lambda module, args, out: calls.append(args[0].shape[0]))
+    with torch.no_grad():
+        pooled = encoder.pooled_features(points)
+    assert calls == [3, 3, 1]
+    torch.testing.assert_close(pooled, whole.amax(dim=1), rtol=0, atol=0)
+    calls.clear()
+    out = encoder(points)  # with autograd: winners in chunks, then the 16 winners of each cloud again
+    assert calls == [3, 3, 1, 7]
+    torch.testing.assert_close(out, encoder.projection(whole.amax(dim=1)), rtol=1e-12, atol=1e-12)

@@ -1,0 +1,180 @@
+"""The training step before and after each speed lever, side by side in one process (docs/speed.md):
+
+    python -m benchmarks.training_step                # demo and paper widths, 512 and 1024 points
+    python -m benchmarks.training_step --quick        # tiny widths: checks the plumbing
+
+For every (widths, cloud size) it builds the policy `lerobot-train` trains (Meta-World features,
+batch 32) and runs, for each lever setting, from the same seed:
+
+- the loss trajectory of `--trajectory_steps` update steps on seeded batches, noise and times (the
+  same for every setting), and the largest relative difference of each setting's losses from the
+  first setting's;
+- the update step's wall-clock time (forward, backward, clipping, fused AdamW, `update()`), in
+  interleaved rounds so that a change of machine load hits every setting alike.
+
+Lever settings ("before" is the step without any of them):
+- `no_grad_chunks`: the point encoder's passes without autograd run a few clouds at a time
+  (`model/point_encoder.py`, `NO_GRAD_CHUNK_ELEMENTS`); "before" runs them over the whole batch.
+
+`--json PATH` keeps every figure with the machine, its load and the commit.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import statistics
+import time
+from contextlib import contextmanager
+from pathlib import Path
+
+import torch
+
+from .report import source_revision
+from .speed import QUICK_WIDTHS, random_batch, update_step
+
+# examples/demo.py's SMALL_MODEL, and the config defaults (the paper's widths).
+WIDTHS = {
+    "demo": {"down_dims": (128, 256, 512), "blocks_per_stage": 1, "pointcloud_hidden_dims": (32, 64, 128)},
+    "paper": {},
+}
+SETTINGS = ("before", "no_grad_chunks")
+
+
+@contextmanager
+def lever_setting(name: str):
+    """The step as it runs with `name`'s levers (see the module docstring)."""
+    from lerobot_kanweflow.model import point_encoder
+
+    if name not in SETTINGS:
+        raise ValueError(f"setting: expected one of {SETTINGS}, got {name!r}")
+    saved = point_encoder.NO_GRAD_CHUNK_ELEMENTS
+    if name == "before":
+        point_encoder.NO_GRAD_CHUNK_ELEMENTS = 2**62  # one chunk: the whole batch
+    try:
+        yield
+    finally:
+        point_encoder.NO_GRAD_CHUNK_ELEMENTS = saved
+
+
+def build_policy(widths: dict, num_points: int, seed: int):
+    from lerobot.configs.types import FeatureType, PolicyFeature
+    from lerobot.policies.factory import get_policy_class, make_policy_config
+
+    import lerobot_kanweflow  # noqa: F401  (registers `kanweflow`)
+
+    features = {
+        "observation.state": PolicyFeature(FeatureType.STATE, (9,)),
+        "observation.pointcloud": PolicyFeature(FeatureType.STATE, (num_points, 3)),
+    }
+    torch.manual_seed(seed)
+    config = make_policy_config(
+        "kanweflow",
+        input_features=features,
+        output_features={"action": PolicyFeature(FeatureType.ACTION, (4,))},
+        device="cpu",
+        **widths,
+    )
+    return get_policy_class("kanweflow")(config)
+
+
+def loss_trajectory(widths: dict, num_points: int, batch_size: int, steps: int, setting: str) -> list[float]:
+    """Losses of `steps` update steps from seed 0: batch, noise and times seeded by the step index."""
+    policy = build_policy(widths, num_points, seed=0)
+    policy.train()
+    preset = policy.config.get_optimizer_preset()
+    optimizer = preset.build(policy.get_optim_params())
+    losses = []
+    with lever_setting(setting):
+        for index in range(steps):
+            batch = random_batch(policy, batch_size, "cpu", seed=index)
+            torch.manual_seed(10_000 + index)
+            loss, _ = policy.forward(batch)
+            optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            torch.nn.utils.clip_grad_norm_(policy.parameters(), preset.grad_clip_norm)
+            optimizer.step()
+            policy.update()
+            losses.append(loss.item())
+    return losses
+
+
+def step_times(widths: dict, num_points: int, batch_size: int, rounds: int, steps_per_round: int) -> dict:
+    """Median ms per update step of every setting, timed in `rounds` interleaved rounds on one policy."""
+    policy = build_policy(widths, num_points, seed=0)
+    step = update_step(policy, batch_size, "cpu")
+    samples: dict[str, list[float]] = {name: [] for name in SETTINGS}
+    for _ in range(rounds):
+        for name in SETTINGS:
+            with lever_setting(name):
+                step()  # warm-up: allocations of this setting's sizes
+                for _ in range(steps_per_round):
+                    start = time.perf_counter()
+                    step()
+                    samples[name].append((time.perf_counter() - start) * 1e3)
+    return {
+        name: {"median_ms": statistics.median(values), "min_ms": min(values), "steps": len(values),
+               "samples_per_s": batch_size / (statistics.median(values) / 1e3)}
+        for name, values in samples.items()
+    }
+
+
+def parse_args(argv: list[str] | None) -> argparse.Namespace:
+    parser = argparse.ArgumentParser(prog="python -m benchmarks.training_step", description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--quick", action="store_true", help="tiny widths, 64 points, a few steps")
+    parser.add_argument("--batch_size", type=int, default=32)
+    parser.add_argument("--trajectory_steps", type=int, default=50)
+    parser.add_argument("--rounds", type=int, default=3, help="interleaved timing rounds")
+    parser.add_argument("--steps_per_round", type=int, default=4)
+    parser.add_argument("--json", type=Path, help="write every figure here")
+    return parser.parse_args(argv)
+
+
+def main(argv: list[str] | None = None) -> dict:
+    args = parse_args(argv)
+    if args.quick:
+        quick = dict(QUICK_WIDTHS["rwkv_kan"])
+        configs = [("quick", quick, 64)]
+        args.trajectory_steps, args.rounds, args.steps_per_round = min(args.trajectory_steps, 3), 1, 1
+    else:
+        configs = [(name, widths, points) for name, widths in WIDTHS.items() for points in (512, 1024)]
+    figures = {
+        "machine": {"processor": platform.processor() or platform.machine(), "cpus": os.cpu_count(),
+                    "torch_threads": torch.get_num_threads(), "load_average_start": os.getloadavg()},
+        "commit": source_revision(),
+        "batch_size": args.batch_size,
+        "runs": {},
+    }
+    commit = figures["commit"]
+    print(f"commit {(commit['commit'] or 'unknown')[:7]}{' (uncommitted changes)' if commit['dirty'] else ''}, "
+          f"{figures['machine']['processor']}, {figures['machine']['cpus']} CPUs, "
+          f"load {figures['machine']['load_average_start'][0]:.2f}; batch {args.batch_size}")
+    for name, widths, points in configs:
+        trajectories = {s: loss_trajectory(widths, points, args.batch_size, args.trajectory_steps, s) for s in SETTINGS}
+        reference = trajectories[SETTINGS[0]]
+        deviation = {
+            s: max(abs(a - b) / max(abs(b), 1e-12) for a, b in zip(losses, reference, strict=True))
+            for s, losses in trajectories.items()
+        }
+        times = step_times(widths, points, args.batch_size, args.rounds, args.steps_per_round)
+        base = times[SETTINGS[0]]["samples_per_s"]
+        figures["runs"][f"{name}_{points}"] = {"times": times, "loss_max_relative_deviation": deviation,
+                                               "losses": trajectories}
+        for s in SETTINGS:
+            row = times[s]
+            print(f"  {name:5s} widths, {points:4d} points, {s:15s}: {row['median_ms']:7.1f} ms/step "
+                  f"(min {row['min_ms']:.1f}, {row['steps']} steps), {row['samples_per_s']:6.1f} samples/s, "
+                  f"x{row['samples_per_s'] / base:.2f}; {len(reference)}-step losses within "
+                  f"{deviation[s]:.1e} (relative) of before", flush=True)
+    figures["machine"]["load_average_end"] = os.getloadavg()
+    if args.json:
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        args.json.write_text(json.dumps(figures, indent=1))
+    return figures
+
+
+if __name__ == "__main__":
+    main()
