@@ -61,6 +61,12 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         "--skip_efficiency", action="store_true", help="do not measure Tables II/III"
     )
     parser.add_argument(
+        "--evaluate_saved",
+        action="store_true",
+        help="train nothing: evaluate the checkpoints the runs have saved so far (a long run's curve so "
+        "far, while it trains or between sessions)",
+    )
+    parser.add_argument(
         "--skip_success",
         action="store_true",
         help="do not train/evaluate (Tables I/IV/V)",
@@ -185,7 +191,7 @@ def main(argv: list[str] | None = None) -> None:
 
     benchmark = None
     if not args.skip_success:
-        benchmark = SuccessBenchmark(scale, out, args.device, ledger)
+        benchmark = SuccessBenchmark(scale, out, args.device, ledger, evaluate_saved=args.evaluate_saved)
         with tqdm(
             total=benchmark.num_runs(tasks, arms),
             desc="success (Tables I/IV/V): runs",

@@ -44,6 +44,7 @@ def train_command(
     seed: int,
     device: str,
     num_workers: int,
+    streaming: bool = False,
 ) -> tuple[str, ...]:
     return (
         str(BIN / "lerobot-train"),
@@ -56,6 +57,7 @@ def train_command(
         f"--log_freq={max(1, min(100, save_freq))}",
         "--env_eval_freq=0",  # checkpoints are evaluated by lerobot-eval, one run each
         f"--num_workers={num_workers}",
+        *(("--dataset.streaming=true",) if streaming else ()),
         f"--seed={seed}",
         f"--policy.device={device}",
         "--policy.push_to_hub=false",

@@ -94,6 +94,9 @@ class Ledger:
         return True
 
     def _save(self) -> None:
+        # Entries another process wrote meanwhile (`--evaluate_saved` beside a training) are kept.
+        if self.path.exists():
+            self.entries = {**json.loads(self.path.read_text()), **self.entries}
         self.path.parent.mkdir(parents=True, exist_ok=True)
         tmp = self.path.with_suffix(".tmp")
         tmp.write_text(json.dumps(self.entries, indent=1))

@@ -78,6 +78,13 @@ def checkpoint_steps(steps: int, save_freq: int) -> list[int]:
     return sorted({*range(save_freq, steps + 1, save_freq), steps})
 
 
+def training_logs(output_dir: Path, task: str, arm: str, seed: int) -> list[Path]:
+    """The first attempt's log path, then the logs of the resumed attempts that exist, in order."""
+    folder = Path(output_dir) / "logs" / "train" / task / arm
+    resumed = sorted(folder.glob(f"seed{seed}.resume*.log"), key=lambda p: int(p.stem.rsplit("resume", 1)[1]))
+    return [folder / f"seed{seed}.log", *resumed]
+
+
 def step_id(step: int, total_steps: int) -> str:
     """LeRobot's checkpoint dir name (`lerobot.common.train_utils.get_step_identifier`)."""
     from lerobot.common.train_utils import get_step_identifier
@@ -119,12 +126,15 @@ class SuccessBenchmark:
         device: str,
         ledger: Ledger,
         progress: Callable[[str], None] = lambda key: None,
+        evaluate_saved: bool = False,
     ):
         self.scale = scale
         self.out = Path(output_dir)
         self.device = device
         self.ledger = ledger
         self.progress = progress
+        # Train nothing; evaluate the checkpoints the runs have saved so far (a long run's curve so far).
+        self.evaluate_saved = evaluate_saved
         # Filled run by run, so an interrupted benchmark still reports what it finished.
         self.results: dict = {}
 
@@ -184,9 +194,10 @@ class SuccessBenchmark:
             seed,
             self.device,
             self.scale.num_workers,
+            self.scale.streaming,
         )
         key = f"train/{task.name}/{arm.name}/seed{seed}"
-        log = self.out / "logs" / "train" / task.name / arm.name / f"seed{seed}.log"
+        log = training_logs(self.out, task.name, arm.name, seed)[0]
         proof = (
             train_dir
             / "checkpoints"
@@ -204,15 +215,21 @@ class SuccessBenchmark:
         # An interrupted run with a checkpoint continues from it; one without is started over
         # (lerobot-train refuses to write into an existing output dir).
         resume = last.exists()
+        if resume:  # each attempt keeps its own log: together they time the whole run
+            log = log.with_name(f"seed{seed}.resume{len(training_logs(self.out, task.name, arm.name, seed))}.log")
         run = Run(key, resume_command(last) if resume else command, log, proof)
 
         def clear_partial():
             if not resume:
                 shutil.rmtree(train_dir, ignore_errors=True)
 
+        saved = checkpoint_steps(steps, save_freq)
+        if self.evaluate_saved:
+            saved = [s for s in saved if (train_dir / "checkpoints" / step_id(s, steps) / "pretrained_model").is_dir()]
+            return train_dir, saved, steps
         self.ledger.run(run, before=clear_partial)
         self.progress(run.key)
-        return train_dir, checkpoint_steps(steps, save_freq), steps
+        return train_dir, saved, steps
 
     def evaluate(
         self, task: Task, arm: Arm, seed: int, train_dir: Path, step: int, total: int

@@ -20,6 +20,14 @@
   almost every reset seed, a fixed goal with only the puck moving, and success rates away from both
   ends of the scale at this budget (docs/objective.md).
 
+- `curves`: issue #18's learning curves toward the paper's medium tier: two Meta-World medium tasks
+  (sweep-into-v3, push-wall-v3; coffee-push-v3 and door-open-v3 are kept for independent checks),
+  10 demos, the paper's 1024-point clouds, horizon 4 / n_obs 2 / n_action 3 (the config defaults),
+  KAN-We-Flow at demo widths for 20k steps at batch 32 with a checkpoint every 2k steps, each
+  evaluated on 20 episodes of at most 200 steps. One run takes hours on a CPU: it is resumed from its
+  last checkpoint when the same command is run again, and `--evaluate_saved` scores the checkpoints
+  a run has saved so far. LeRobot's streaming reader with one worker feeds it (docs/speed.md).
+
 Step budgets given in epochs are converted with the recorded dataset's frame count (`steps_for`).
 """
 
@@ -98,6 +106,8 @@ class Scale:
     # Data loader workers (default: lerobot-train's 0). LeRobot decodes every cloud frame from Python
     # lists, which bounds a CPU step; workers overlap that decoding with the step.
     num_workers: int = 0
+    # LeRobot's streaming reader (`--dataset.streaming=true`, needs num_workers >= 1; docs/speed.md).
+    streaming: bool = False
     latency_calls: int = 50
     latency_warmup: int = 5
     # The slowest arms (100-step diffusion on a CPU) stop after this many seconds of timed calls.
@@ -208,7 +218,27 @@ def get_scale(name: str) -> Scale:
             latency_calls=50,
             latency_budget_s=60.0,
         )
+    if name == "curves":
+        return Scale(
+            name="curves",
+            tasks=("sweep-into-v3", "push-wall-v3"),
+            seeds=(0,),
+            arms=("kanweflow",),
+            efficiency_arms=("kanweflow", "flowpolicy"),
+            num_demos=10,
+            batch_size=32,
+            steps=20_000,
+            save_every=2_000,
+            eval_episodes=20,
+            episode_length=200,
+            num_workers=1,
+            streaming=True,
+            width_overrides=DEMO_WIDTHS,
+            efficiency_widths=DEMO_WIDTHS,
+            latency_calls=50,
+            latency_budget_s=60.0,
+        )
     raise ValueError(f"--scale: expected one of {', '.join(SCALES)}; got {name!r}")
 
 
-SCALES = ("smoke", "cpu", "paper", "objective")
+SCALES = ("smoke", "cpu", "paper", "objective", "curves")

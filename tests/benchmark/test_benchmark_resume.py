@@ -5,6 +5,7 @@ runs unchanged; the tests count which commands are executed on a first run and o
 """
 
 import json
+import shutil
 from dataclasses import replace
 from pathlib import Path
 
@@ -182,6 +183,48 @@ def test_an_interrupted_training_resumes_from_its_last_checkpoint(scale, tmp_pat
     assert _flag(train_calls[0], "config_path").endswith(
         "checkpoints/last/pretrained_model/train_config.json"
     )
+    # The first attempt's log is kept; the resumed attempt writes its own, so together they time the run.
+    logs = sorted(p.name for p in (tmp_path / "logs" / "train" / "reach-v3" / "kanweflow").iterdir())
+    assert logs == ["seed0.log", "seed0.resume1.log"]
+
+
+def test_evaluate_saved_scores_the_checkpoints_saved_so_far_and_trains_nothing(scale, tmp_path):
+    _run(scale, tmp_path, FakeTools())
+    train_dir = tmp_path / "train" / "reach-v3" / "kanweflow" / "seed0"
+    # A run still training: only its first checkpoint is on disk, and no evaluation has been done.
+    for step in ("000020", "000025"):
+        shutil.rmtree(train_dir / "checkpoints" / step)
+    shutil.rmtree(tmp_path / "eval")
+    tools = FakeTools()
+    benchmark = SuccessBenchmark(
+        scale, tmp_path, "cpu", Ledger(tmp_path / "ledger.json", executor=tools), evaluate_saved=True
+    )
+    results = benchmark.run([parse_task("reach-v3")], resolve_arms(["kanweflow"]))
+    assert tools.tools() == ["lerobot-eval"]
+    assert Path(_flag(tools.calls[0], "policy.path")).parent.name == "000010"
+    assert [c["step"] for c in results["reach-v3"]["arms"]["kanweflow"]["0"]["checkpoints"]] == [10]
+
+
+def test_two_processes_sharing_a_ledger_keep_each_others_entries(tmp_path):
+    from benchmarks.ledger import Run
+
+    path = tmp_path / "ledger.json"
+    training, evaluating = (Ledger(path, executor=lambda command, log: 0) for _ in range(2))
+    for ledger, key in ((evaluating, "eval/a"), (training, "train/a")):
+        proof = tmp_path / f"{key.replace('/', '_')}.done"
+        proof.write_text("")
+        ledger.run(Run(key, ("tool",), tmp_path / "log", proof))
+    assert sorted(json.loads(path.read_text())) == ["eval/a", "train/a"]
+
+
+def test_the_curves_scale_trains_with_the_streaming_reader(tmp_path):
+    curves = replace(get_scale("curves"), steps=25, save_every=10, tasks=("reach-v3",))
+    tools = FakeTools()
+    SuccessBenchmark(curves, tmp_path, "cpu", Ledger(tmp_path / "ledger.json", executor=tools)).run(
+        [parse_task("reach-v3")], resolve_arms(["kanweflow"])
+    )
+    train = next(c for c in tools.calls if Path(c[0]).name == "lerobot-train")
+    assert "--dataset.streaming=true" in train and _flag(train, "num_workers") == "1"
 
 
 def test_given_demos_are_used_instead_of_recording(scale, tmp_path):
