@@ -61,6 +61,12 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         "--skip_efficiency", action="store_true", help="do not measure Tables II/III"
     )
     parser.add_argument(
+        "--threads",
+        type=int,
+        help="torch threads of every command it runs (OMP_NUM_THREADS); 1 lets two benchmarks share a "
+        "2-core machine, each about as fast as alone (a CPU step is bound by per-op overhead there)",
+    )
+    parser.add_argument(
         "--evaluate_saved",
         action="store_true",
         help="train nothing: evaluate the checkpoints the runs have saved so far (a long run's curve so "
@@ -105,6 +111,10 @@ def main(argv: list[str] | None = None) -> None:
 
     for key, value in CHILD_ENV.items():
         os.environ.setdefault(key, value)
+    if args.threads is not None:
+        if args.threads < 1:
+            raise SystemExit(f"--threads: expected a positive number of threads, got {args.threads}")
+        os.environ["OMP_NUM_THREADS"] = str(args.threads)
     check_device(args.device)
     scale = get_scale(args.scale).with_overrides(
         tasks=_list(args.tasks, "--tasks"),

@@ -2,6 +2,7 @@
 
     python -m benchmarks.training_step                # demo and paper widths, 512 and 1024 points
     python -m benchmarks.training_step --quick        # tiny widths: checks the plumbing
+    python -m benchmarks.training_step --device=cuda  # a GPU (batch 128 there, as the paper trains)
 
 For every (widths, cloud size) it builds the policy `lerobot-train` trains (Meta-World features,
 batch 32) and runs, for each lever setting, from the same seed:
@@ -59,7 +60,7 @@ def lever_setting(name: str):
         point_encoder.NO_GRAD_CHUNK_ELEMENTS = saved
 
 
-def build_policy(widths: dict, num_points: int, seed: int):
+def build_policy(widths: dict, num_points: int, seed: int, device: str):
     from lerobot.configs.types import FeatureType, PolicyFeature
     from lerobot.policies.factory import get_policy_class, make_policy_config
 
@@ -74,22 +75,24 @@ def build_policy(widths: dict, num_points: int, seed: int):
         "kanweflow",
         input_features=features,
         output_features={"action": PolicyFeature(FeatureType.ACTION, (4,))},
-        device="cpu",
+        device=device,
         **widths,
     )
-    return get_policy_class("kanweflow")(config)
+    return get_policy_class("kanweflow")(config).to(device)
 
 
-def loss_trajectory(widths: dict, num_points: int, batch_size: int, steps: int, setting: str) -> list[float]:
+def loss_trajectory(
+    widths: dict, num_points: int, batch_size: int, steps: int, setting: str, device: str
+) -> list[float]:
     """Losses of `steps` update steps from seed 0: batch, noise and times seeded by the step index."""
-    policy = build_policy(widths, num_points, seed=0)
+    policy = build_policy(widths, num_points, seed=0, device=device)
     policy.train()
     preset = policy.config.get_optimizer_preset()
     optimizer = preset.build(policy.get_optim_params())
     losses = []
     with lever_setting(setting):
         for index in range(steps):
-            batch = random_batch(policy, batch_size, "cpu", seed=index)
+            batch = random_batch(policy, batch_size, device, seed=index)
             torch.manual_seed(10_000 + index)
             loss, _ = policy.forward(batch)
             optimizer.zero_grad(set_to_none=True)
@@ -101,10 +104,13 @@ def loss_trajectory(widths: dict, num_points: int, batch_size: int, steps: int, 
     return losses
 
 
-def step_times(widths: dict, num_points: int, batch_size: int, rounds: int, steps_per_round: int) -> dict:
-    """Median ms per update step of every setting, timed in `rounds` interleaved rounds on one policy."""
-    policy = build_policy(widths, num_points, seed=0)
-    step = update_step(policy, batch_size, "cpu")
+def step_times(
+    widths: dict, num_points: int, batch_size: int, rounds: int, steps_per_round: int, device: str
+) -> dict:
+    """Median ms per update step of every setting, timed in `rounds` interleaved rounds on one policy
+    (each step ends with `loss.item()`, which waits for a GPU)."""
+    policy = build_policy(widths, num_points, seed=0, device=device)
+    step = update_step(policy, batch_size, device)
     samples: dict[str, list[float]] = {name: [] for name in SETTINGS}
     for _ in range(rounds):
         for name in SETTINGS:
@@ -125,7 +131,8 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     parser = argparse.ArgumentParser(prog="python -m benchmarks.training_step", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--quick", action="store_true", help="tiny widths, 64 points, a few steps")
-    parser.add_argument("--batch_size", type=int, default=32)
+    parser.add_argument("--device", default="cpu", help="torch device (cpu, cuda)")
+    parser.add_argument("--batch_size", type=int, help="default 32 on a CPU, 128 on a GPU")
     parser.add_argument("--trajectory_steps", type=int, default=50)
     parser.add_argument("--rounds", type=int, default=3, help="interleaved timing rounds")
     parser.add_argument("--steps_per_round", type=int, default=4)
@@ -135,6 +142,8 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
 
 def main(argv: list[str] | None = None) -> dict:
     args = parse_args(argv)
+    if args.batch_size is None:
+        args.batch_size = 32 if args.device == "cpu" else 128
     if args.quick:
         quick = dict(QUICK_WIDTHS["rwkv_kan"])
         configs = [("quick", quick, 64)]
@@ -142,6 +151,7 @@ def main(argv: list[str] | None = None) -> dict:
     else:
         configs = [(name, widths, points) for name, widths in WIDTHS.items() for points in (512, 1024)]
     figures = {
+        "device": args.device if args.device == "cpu" else torch.cuda.get_device_name(),
         "machine": {"processor": platform.processor() or platform.machine(), "cpus": os.cpu_count(),
                     "torch_threads": torch.get_num_threads(), "load_average_start": os.getloadavg()},
         "commit": source_revision(),
@@ -150,16 +160,18 @@ def main(argv: list[str] | None = None) -> dict:
     }
     commit = figures["commit"]
     print(f"commit {(commit['commit'] or 'unknown')[:7]}{' (uncommitted changes)' if commit['dirty'] else ''}, "
-          f"{figures['machine']['processor']}, {figures['machine']['cpus']} CPUs, "
+          f"{figures['machine']['processor']}, {figures['machine']['cpus']} CPUs, {figures['device']}, "
           f"load {figures['machine']['load_average_start'][0]:.2f}; batch {args.batch_size}")
     for name, widths, points in configs:
-        trajectories = {s: loss_trajectory(widths, points, args.batch_size, args.trajectory_steps, s) for s in SETTINGS}
+        trajectories = {
+            s: loss_trajectory(widths, points, args.batch_size, args.trajectory_steps, s, args.device) for s in SETTINGS
+        }
         reference = trajectories[SETTINGS[0]]
         deviation = {
             s: max(abs(a - b) / max(abs(b), 1e-12) for a, b in zip(losses, reference, strict=True))
             for s, losses in trajectories.items()
         }
-        times = step_times(widths, points, args.batch_size, args.rounds, args.steps_per_round)
+        times = step_times(widths, points, args.batch_size, args.rounds, args.steps_per_round, args.device)
         base = times[SETTINGS[0]]["samples_per_s"]
         figures["runs"][f"{name}_{points}"] = {"times": times, "loss_max_relative_deviation": deviation,
                                                "losses": trajectories}

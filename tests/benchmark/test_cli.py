@@ -20,6 +20,7 @@ REPO = Path(__file__).resolve().parents[2]
         (["--seeds=0,x"], "--seeds: expected a comma list of ints"),
         (["--tasks=,"], "--tasks: expected a comma-separated list"),
         (["--device=tpu"], "--device: expected cpu"),
+        (["--threads=0"], "--threads: expected a positive number of threads, got 0"),
     ],
 )
 def test_bad_flags_are_explained(flags, message, tmp_path):
@@ -38,6 +39,13 @@ def test_scales_do_not_mix_in_one_output_dir(tmp_path):
                 "--skip_efficiency",
             ]
         )
+
+
+def test_threads_reach_the_commands_it_runs(tmp_path, monkeypatch):
+    monkeypatch.delenv("OMP_NUM_THREADS", raising=False)
+    main(["--scale=smoke", f"--output_dir={tmp_path}", "--skip_success", "--skip_efficiency", "--threads=1"])
+    # `ledger.execute` starts every command with this process's environment.
+    assert os.environ["OMP_NUM_THREADS"] == "1"
 
 
 @pytest.mark.slow

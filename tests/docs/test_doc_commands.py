@@ -121,6 +121,7 @@ OVERRIDES: dict[str, dict[str, str]] = {
     "python -m benchmarks.deploy_latency": {"--ticks": "6"},
     "python -m benchmarks.depth_speed": {"--repeats": "1", "--batches": "1"},
     "python -m benchmarks.server_decode": {"--repeats": "20"},
+    "python -m benchmarks.training_step": {"--quick": ""},
     # Beyond smoke, the benchmark's success stage runs for hours: these run its scale selection and the
     # efficiency stage (paper widths) for one arm; the success stage is the smoke test's.
     "python -m benchmarks": {"--skip_success": "", "--efficiency_arms": "kanweflow", "--device": "cpu"},
@@ -380,6 +381,19 @@ COMMANDS: dict[str, Run | Covered] = {
         "needs a GPU; the test runs every section of the same command at --quick sizes on the CPU"),
     'python -m benchmarks.speed --quick --compile-backend=eager --json '
     'outputs/speed/quick.json': Run(),
+    'python -m benchmarks.training_step': Run(expect=r"no_grad_chunks"),
+    'python -m benchmarks.training_step --device=cuda': Covered(
+        "tests/benchmark/test_training_step.py::test_quick_run_times_every_setting_and_the_chunked_losses_equal_the_whole_batch_ones",
+        "needs a GPU; the test runs the same command at --quick sizes on the CPU"),
+    # docs/runs.md: hours each; run here for their scale selection only (the `python -m benchmarks` overrides).
+    'nohup python -m benchmarks --scale=curves --tasks=sweep-into-v3 --arms=kanweflow --skip_efficiency '
+    '--threads=1 --output_dir=outputs/curves/sweep-into-v3 &': Run(),
+    'nohup python -m benchmarks --scale=curves --tasks=push-wall-v3 --arms=kanweflow --skip_efficiency '
+    '--threads=1 --output_dir=outputs/curves/push-wall-v3 &': Run(),
+    'python -m benchmarks --scale=curves --tasks=sweep-into-v3 --arms=kanweflow --skip_efficiency --threads=1 '
+    '--evaluate_saved --output_dir=outputs/curves/sweep-into-v3': Run(),
+    'python -m benchmarks --scale=curves --tasks=push-wall-v3 --arms=kanweflow --skip_efficiency --threads=1 '
+    '--evaluate_saved --output_dir=outputs/curves/push-wall-v3': Run(),
 }
 
 
