@@ -15,7 +15,9 @@ Layout of the output dir:
 """
 
 import json
+import re
 import shutil
+from datetime import datetime
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -83,6 +85,35 @@ def training_logs(output_dir: Path, task: str, arm: str, seed: int) -> list[Path
     folder = Path(output_dir) / "logs" / "train" / task / arm
     resumed = sorted(folder.glob(f"seed{seed}.resume*.log"), key=lambda p: int(p.stem.rsplit("resume", 1)[1]))
     return [folder / f"seed{seed}.log", *resumed]
+
+
+_LOG_TIME = re.compile(r"INFO (\d{4}-\d\d-\d\d \d\d:\d\d:\d\d) ")
+_CHECKPOINT = re.compile(r"INFO (\d{4}-\d\d-\d\d \d\d:\d\d:\d\d) \S+ Checkpoint policy after step (\d+)")
+
+
+def checkpoint_seconds(logs: list[Path]) -> dict[int, float]:
+    """Training wall-clock up to each checkpoint of one run, from the attempts' `lerobot-train` logs.
+
+    An attempt counts from its first logged line (start-up included) to its last checkpoint; what it
+    did after that checkpoint was done again by the next attempt, so it is not counted. Logs that do
+    not exist are skipped. -> {step: seconds}.
+    """
+    seconds: dict[int, float] = {}
+    before = 0.0  # wall-clock of the earlier attempts, up to their last checkpoint
+    for log in logs:
+        if not log.exists():
+            continue
+        text = log.read_text(errors="replace")
+        first = _LOG_TIME.search(text)
+        if first is None:
+            continue
+        start = datetime.fromisoformat(first.group(1))
+        elapsed = 0.0
+        for stamp, step in _CHECKPOINT.findall(text):
+            elapsed = (datetime.fromisoformat(stamp) - start).total_seconds()
+            seconds[int(step)] = before + elapsed
+        before += elapsed
+    return seconds
 
 
 def step_id(step: int, total_steps: int) -> str:
@@ -309,8 +340,9 @@ class SuccessBenchmark:
                             task, base, seed, image if base.uses_images else cloud
                         )
                     train_dir, steps, total = trained[base.name]
+                    seconds = checkpoint_seconds(training_logs(self.out, task.name, base.name, seed))
                     checkpoints = [
-                        self.evaluate(task, arm, seed, train_dir, s, total)
+                        {**self.evaluate(task, arm, seed, train_dir, s, total), "train_s": seconds.get(s)}
                         for s in steps
                     ]
                     entry["arms"].setdefault(arm.name, {})[str(seed)] = {

@@ -153,6 +153,11 @@ def checkpoint_interval_tables(success: dict) -> list[str]:
         for arm, by_step in pooled.items():
             cells = [interval_cell(*by_step[step]) if step in by_step else "-" for step in steps]
             lines.append(f"| ours: {ARMS[arm].label} | " + " | ".join(cells) + " |")
+            for seed, run in entry["arms"][arm].items():
+                hours = {c["step"]: c["train_s"] / 3600 for c in run["checkpoints"] if c.get("train_s") is not None}
+                if hours:
+                    cells = [f"{hours[step]:.2f}" if step in hours else "-" for step in steps]
+                    lines.append(f"| training wall-clock (h), seed {seed} | " + " | ".join(cells) + " |")
         lines.append("")
     return lines
 
@@ -349,6 +354,8 @@ def efficiency_lines(efficiency: dict) -> list[str]:
 
 # --- plots.
 def plot_success(success: dict, path: Path) -> Path | None:
+    """Checkpoint success against training step and, where the runs' logs timed them, against training
+    hours (a second row)."""
     if not success:
         return None
     import matplotlib
@@ -357,48 +364,43 @@ def plot_success(success: dict, path: Path) -> Path | None:
     import matplotlib.pyplot as plt
 
     tasks = list(success)
+    timed = any(
+        c.get("train_s") is not None
+        for entry in success.values()
+        for seeds in entry["arms"].values()
+        for run in seeds.values()
+        for c in run["checkpoints"]
+    )
+    axes_by = [("step", "training step")] + ([("hours", "training wall-clock (hours)")] if timed else [])
     fig, axes = plt.subplots(
-        1, len(tasks), figsize=(max(8, 5 * len(tasks)), 4), squeeze=False
+        len(axes_by), len(tasks), figsize=(max(8, 5 * len(tasks)), 4 * len(axes_by)), squeeze=False
     )
     styles = [("o", "-"), ("s", "--"), ("^", ":"), ("D", "-."), ("v", "-"), ("P", "--")]
-    for ax, task in zip(axes[0], tasks, strict=True):
-        for i, (arm, seeds) in enumerate(success[task]["arms"].items()):
-            marker, linestyle = styles[
-                i % len(styles)
-            ]  # distinct even where curves coincide (e.g. all 0 %)
-            steps = [c["step"] for c in next(iter(seeds.values()))["checkpoints"]]
-            curves = [
-                [c["pc_success"] for c in run["checkpoints"]] for run in seeds.values()
-            ]
-            mean = [sum(v) / len(v) for v in zip(*curves, strict=True)]
-            (line,) = ax.plot(
-                steps,
-                mean,
-                marker=marker,
-                linestyle=linestyle,
-                markerfacecolor="none",
-                label=f"{ARMS[arm].label} ({len(curves)} seed(s))",
-            )
-            if len(curves) > 1:
-                ax.fill_between(
-                    steps,
-                    [min(v) for v in zip(*curves)],
-                    [max(v) for v in zip(*curves)],
-                    color=line.get_color(),
-                    alpha=0.2,
-                )
-        ax.set(
-            title=f"{task} ({success[task]['column']})",
-            xlabel="training step",
-            ylabel="success rate (%)",
-            ylim=(-5, 105),
-        )
-        ax.grid(alpha=0.3)
-        ax.legend(fontsize=7)
-    fig.suptitle(
-        "Ours: checkpoint success vs training step\n(mean over seeds, band = min/max over seeds)",
-        fontsize=10,
-    )
+    for row, (axis, xlabel) in enumerate(axes_by):
+        for ax, task in zip(axes[row], tasks, strict=True):
+            for i, (arm, seeds) in enumerate(success[task]["arms"].items()):
+                marker, linestyle = styles[i % len(styles)]  # distinct even where curves coincide (e.g. all 0 %)
+                for index, (seed, run) in enumerate(seeds.items()):
+                    points = [
+                        (c["step"] if axis == "step" else c["train_s"] / 3600, c["pc_success"])
+                        for c in run["checkpoints"]
+                        if axis == "step" or c.get("train_s") is not None
+                    ]
+                    if not points:
+                        continue
+                    ax.plot(
+                        *zip(*points, strict=True),
+                        marker=marker,
+                        linestyle=linestyle,
+                        markerfacecolor="none",
+                        color=f"C{i}",
+                        label=f"{ARMS[arm].label}" if index == 0 else None,
+                    )
+            ax.set(title=f"{task} ({success[task]['column']})", xlabel=xlabel, ylabel="success rate (%)",
+                   ylim=(-5, 105))
+            ax.grid(alpha=0.3)
+            ax.legend(fontsize=7)
+    fig.suptitle("Ours: checkpoint success (one line per seed)", fontsize=10)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)

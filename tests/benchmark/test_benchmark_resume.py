@@ -305,3 +305,21 @@ def test_a_variant_listed_alone_trains_its_base_arm_once_and_resumes(scale, tmp_
     _run(scale, tmp_path, tools)
     assert tools.tools() == ["lerobot-eval"] * 3
     assert not any("--policy.ema.enable=false" in c for c in tools.calls)
+
+
+def test_checkpoint_seconds_add_up_the_attempts_to_their_last_checkpoints(tmp_path):
+    from benchmarks.pipeline import checkpoint_seconds
+
+    first, resumed = tmp_path / "seed0.log", tmp_path / "seed0.resume1.log"
+    first.write_text(
+        "INFO 2026-12-16 10:00:00 ot_train.py:272 {'batch_size': 32}\n"
+        "Training:  10%|#  | 2000/20000 [09:55<1:30:00]INFO 2026-12-16 10:10:00 ot_train.py:687 Checkpoint policy after step 2000\n"
+        "INFO 2026-12-16 10:20:00 ot_train.py:687 Checkpoint policy after step 4000\n"
+        "INFO 2026-12-16 10:25:00 ot_train.py:641 step:5K smpl:160K\n"  # killed here: lost work
+    )
+    resumed.write_text(
+        "INFO 2026-12-16 11:00:00 ot_train.py:272 {'resume': True}\n"
+        "INFO 2026-12-16 11:10:30 ot_train.py:687 Checkpoint policy after step 6000\n"
+    )
+    missing = tmp_path / "seed0.resume2.log"
+    assert checkpoint_seconds([first, resumed, missing]) == {2000: 600.0, 4000: 1200.0, 6000: 1830.0}

@@ -187,3 +187,17 @@ def test_the_report_records_the_commit_and_dirty_state_of_the_code(tmp_path):
     report = json.loads(paths["json"].read_text())
     assert report["source"] == ours and len(ours["commit"]) == 40
     assert f"Code: commit `{ours['commit']}`" in paths["markdown"].read_text()
+
+
+def test_timed_checkpoints_get_a_wall_clock_row_and_plot(tmp_path):
+    from dataclasses import asdict
+
+    run = _run([20.0, 40.0, 60.0])
+    for checkpoint, seconds in zip(run["checkpoints"], (1800.0, 3600.0, None), strict=True):
+        checkpoint["train_s"] = seconds  # the last checkpoint's log is gone
+    success = {"sweep-into-v3": {"env_type": "metaworld_pointcloud", "column": "metaworld/medium",
+                                 "same_episodes": None, "arms": {"kanweflow": {"0": run}}}}
+    paths = write_report(tmp_path, asdict(get_scale("curves")), ["python", "-m", "benchmarks"], success, {}, {},
+                         "running")
+    assert "| training wall-clock (h), seed 0 | 0.50 | 1.00 | - |" in paths["markdown"].read_text()
+    assert paths["success"].stat().st_size > 0
