@@ -219,24 +219,18 @@ def get_scale(name: str) -> Scale:
             latency_budget_s=60.0,
         )
     if name == "curves":
-        return Scale(
+        # The objective study's demos, widths and evaluation, with the paper's 1024-point clouds and a
+        # 20x longer run.
+        return replace(
+            get_scale("objective"),
             name="curves",
             tasks=("sweep-into-v3", "push-wall-v3"),
-            seeds=(0,),
             arms=("kanweflow",),
-            efficiency_arms=("kanweflow", "flowpolicy"),
-            num_demos=10,
-            batch_size=32,
             steps=20_000,
             save_every=2_000,
-            eval_episodes=20,
-            episode_length=200,
+            num_points=None,
             num_workers=1,
             streaming=True,
-            width_overrides=DEMO_WIDTHS,
-            efficiency_widths=DEMO_WIDTHS,
-            latency_calls=50,
-            latency_budget_s=60.0,
         )
     raise ValueError(f"--scale: expected one of {', '.join(SCALES)}; got {name!r}")
 
