@@ -382,6 +382,10 @@ COMMANDS: dict[str, Run | Covered] = {
     'python -m benchmarks.speed --quick --compile-backend=eager --json '
     'outputs/speed/quick.json': Run(),
     'python -m benchmarks.training_step': Run(expect=r"no_grad_chunks"),
+    'make benchmark-gpu': Covered(
+        "tests/benchmark/test_speed.py::test_quick_run_reports_every_figure_and_the_backends_agree",
+        "needs a GPU; its two commands run at --quick sizes on the CPU there and in "
+        "tests/benchmark/test_training_step.py"),
     'python -m benchmarks.training_step --device=cuda': Covered(
         "tests/benchmark/test_training_step.py::test_quick_run_times_every_setting_and_the_chunked_losses_equal_the_whole_batch_ones",
         "needs a GPU; the test runs the same command at --quick sizes on the CPU"),
