@@ -17,9 +17,9 @@ Layout of the output dir:
 import json
 import re
 import shutil
-from datetime import datetime
 from collections.abc import Callable
 from dataclasses import dataclass
+from datetime import datetime
 from pathlib import Path
 
 from .arms import Arm, arm_overrides, policy_flags, training_arm
@@ -253,6 +253,8 @@ class SuccessBenchmark:
         def clear_partial():
             if not resume:
                 shutil.rmtree(train_dir, ignore_errors=True)
+                for stale in training_logs(self.out, task.name, arm.name, seed)[1:]:
+                    stale.unlink()  # a resumed attempt of a run that is started over
 
         saved = checkpoint_steps(steps, save_freq)
         if self.evaluate_saved:

@@ -186,6 +186,13 @@ def test_an_interrupted_training_resumes_from_its_last_checkpoint(scale, tmp_pat
     # The first attempt's log is kept; the resumed attempt writes its own, so together they time the run.
     logs = sorted(p.name for p in (tmp_path / "logs" / "train" / "reach-v3" / "kanweflow").iterdir())
     assert logs == ["seed0.log", "seed0.resume1.log"]
+    # Started over (its checkpoints gone), the run's old attempts' logs go with them.
+    shutil.rmtree(train_dir)
+    entries = {k: v for k, v in json.loads(ledger_path.read_text()).items() if k.startswith("record/")}
+    ledger_path.write_text(json.dumps(entries))
+    _run(scale, tmp_path, FakeTools())
+    logs = sorted(p.name for p in (tmp_path / "logs" / "train" / "reach-v3" / "kanweflow").iterdir())
+    assert logs == ["seed0.log"]
 
 
 def test_evaluate_saved_scores_the_checkpoints_saved_so_far_and_trains_nothing(scale, tmp_path):
