@@ -89,31 +89,39 @@ def training_logs(output_dir: Path, task: str, arm: str, seed: int) -> list[Path
 
 _LOG_TIME = re.compile(r"INFO (\d{4}-\d\d-\d\d \d\d:\d\d:\d\d) ")
 _CHECKPOINT = re.compile(r"INFO (\d{4}-\d\d-\d\d \d\d:\d\d:\d\d) \S+ Checkpoint policy after step (\d+)")
+# The training losses `lerobot-train` logs (the policy's terms: loss, log10_cfm_loss, log10_acr_loss, ...).
+_LOSS = re.compile(r"\b((?:log10_)?\w*loss):(-?[0-9.]+(?:e[-+]?\d+)?)")
 
 
-def checkpoint_seconds(logs: list[Path]) -> dict[int, float]:
-    """Training wall-clock up to each checkpoint of one run, from the attempts' `lerobot-train` logs.
+def checkpoint_records(logs: list[Path]) -> dict[int, dict[str, float]]:
+    """Training wall-clock and logged losses at each checkpoint of one run, from its attempts' logs.
 
-    An attempt counts from its first logged line (start-up included) to its last checkpoint; what it
-    did after that checkpoint was done again by the next attempt, so it is not counted. Logs that do
-    not exist are skipped. -> {step: seconds}.
+    -> {step: {"train_s": seconds, "loss": ..., "log10_acr_loss": ..., ...}}. The wall-clock counts
+    each attempt from its first logged line (start-up included) to its last checkpoint; what an
+    attempt did after that checkpoint was done again by the next one, so it is not counted. The
+    losses are those of the log line before the checkpoint, i.e. the mean over the log window ending
+    at that step (when the log frequency divides the save frequency, as in every scale). Logs that do
+    not exist are skipped.
     """
-    seconds: dict[int, float] = {}
+    records: dict[int, dict[str, float]] = {}
     before = 0.0  # wall-clock of the earlier attempts, up to their last checkpoint
     for log in logs:
         if not log.exists():
             continue
-        text = log.read_text(errors="replace")
-        first = _LOG_TIME.search(text)
-        if first is None:
+        lines = log.read_text(errors="replace").splitlines()
+        start = next((match for line in lines if (match := _LOG_TIME.search(line))), None)
+        if start is None:
             continue
-        start = datetime.fromisoformat(first.group(1))
-        elapsed = 0.0
-        for stamp, step in _CHECKPOINT.findall(text):
-            elapsed = (datetime.fromisoformat(stamp) - start).total_seconds()
-            seconds[int(step)] = before + elapsed
+        start = datetime.fromisoformat(start.group(1))
+        elapsed, losses = 0.0, {}
+        for line in lines:
+            if "updt_s:" in line:
+                losses = {name: float(value) for name, value in _LOSS.findall(line)}
+            elif checkpoint := _CHECKPOINT.search(line):
+                elapsed = (datetime.fromisoformat(checkpoint.group(1)) - start).total_seconds()
+                records[int(checkpoint.group(2))] = {"train_s": before + elapsed, **losses}
         before += elapsed
-    return seconds
+    return records
 
 
 def step_id(step: int, total_steps: int) -> str:
@@ -342,9 +350,9 @@ class SuccessBenchmark:
                             task, base, seed, image if base.uses_images else cloud
                         )
                     train_dir, steps, total = trained[base.name]
-                    seconds = checkpoint_seconds(training_logs(self.out, task.name, base.name, seed))
+                    logged = checkpoint_records(training_logs(self.out, task.name, base.name, seed))
                     checkpoints = [
-                        {**self.evaluate(task, arm, seed, train_dir, s, total), "train_s": seconds.get(s)}
+                        {**self.evaluate(task, arm, seed, train_dir, s, total), "train_s": None, **logged.get(s, {})}
                         for s in steps
                     ]
                     entry["arms"].setdefault(arm.name, {})[str(seed)] = {

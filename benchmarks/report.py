@@ -124,6 +124,15 @@ def interval_cell(k: int, n: int) -> str:
     return f"{k}/{n}: {100 * k / n:.1f} [{100 * low:.1f}, {100 * high:.1f}]"
 
 
+# Rows under an arm's checkpoint successes, from its training logs: (checkpoint key, label, cell).
+LOGGED_ROWS = (
+    ("train_s", "training wall-clock (h)", lambda seconds: f"{seconds / 3600:.2f}"),
+    ("loss", "training loss", lambda value: f"{value:.4f}"),
+    ("log10_cfm_loss", "log10 consistency flow matching loss", lambda value: f"{value:.2f}"),
+    ("log10_acr_loss", "log10 ACR loss", lambda value: f"{value:.2f}"),
+)
+
+
 def checkpoint_interval_tables(success: dict) -> list[str]:
     """Per task, one row per arm: every checkpoint's successes / episodes, pooled over seeds, with the
     Wilson 95% interval of that success rate."""
@@ -154,10 +163,12 @@ def checkpoint_interval_tables(success: dict) -> list[str]:
             cells = [interval_cell(*by_step[step]) if step in by_step else "-" for step in steps]
             lines.append(f"| ours: {ARMS[arm].label} | " + " | ".join(cells) + " |")
             for seed, run in entry["arms"][arm].items():
-                hours = {c["step"]: c["train_s"] / 3600 for c in run["checkpoints"] if c.get("train_s") is not None}
-                if hours:
-                    cells = [f"{hours[step]:.2f}" if step in hours else "-" for step in steps]
-                    lines.append(f"| training wall-clock (h), seed {seed} | " + " | ".join(cells) + " |")
+                # What the training logs say at each checkpoint: its wall-clock and the loss terms.
+                for key, label, value in LOGGED_ROWS:
+                    logged = {c["step"]: value(c[key]) for c in run["checkpoints"] if c.get(key) is not None}
+                    if logged:
+                        cells = [logged.get(step, "-") for step in steps]
+                        lines.append(f"| {label}, seed {seed} | " + " | ".join(cells) + " |")
         lines.append("")
     return lines
 

@@ -314,19 +314,26 @@ def test_a_variant_listed_alone_trains_its_base_arm_once_and_resumes(scale, tmp_
     assert not any("--policy.ema.enable=false" in c for c in tools.calls)
 
 
-def test_checkpoint_seconds_add_up_the_attempts_to_their_last_checkpoints(tmp_path):
-    from benchmarks.pipeline import checkpoint_seconds
+def test_checkpoint_records_add_up_the_attempts_to_their_last_checkpoints(tmp_path):
+    from benchmarks.pipeline import checkpoint_records
 
     first, resumed = tmp_path / "seed0.log", tmp_path / "seed0.resume1.log"
     first.write_text(
         "INFO 2026-12-16 10:00:00 ot_train.py:272 {'batch_size': 32}\n"
-        "Training:  10%|#  | 2000/20000 [09:55<1:30:00]INFO 2026-12-16 10:10:00 ot_train.py:687 Checkpoint policy after step 2000\n"
+        "Training:  10%|#  | 2000/20000 [09:55<1:30:00]INFO 2026-12-16 10:09:59 ot_train.py:641 step:2K "
+        "smpl:64K loss:0.031 grdn:0.5 lr:1.0e-04 updt_s:0.3 data_s:0.1 log10_acr_loss:-1.5\n"
+        "INFO 2026-12-16 10:10:00 ot_train.py:687 Checkpoint policy after step 2000\n"
+        "INFO 2026-12-16 10:19:59 ot_train.py:641 step:4K loss:2.5e-02 updt_s:0.3 log10_acr_loss:-1.75\n"
         "INFO 2026-12-16 10:20:00 ot_train.py:687 Checkpoint policy after step 4000\n"
-        "INFO 2026-12-16 10:25:00 ot_train.py:641 step:5K smpl:160K\n"  # killed here: lost work
+        "INFO 2026-12-16 10:25:00 ot_train.py:641 step:5K loss:0.02 updt_s:0.3\n"  # killed here: lost work
     )
     resumed.write_text(
         "INFO 2026-12-16 11:00:00 ot_train.py:272 {'resume': True}\n"
         "INFO 2026-12-16 11:10:30 ot_train.py:687 Checkpoint policy after step 6000\n"
     )
     missing = tmp_path / "seed0.resume2.log"
-    assert checkpoint_seconds([first, resumed, missing]) == {2000: 600.0, 4000: 1200.0, 6000: 1830.0}
+    assert checkpoint_records([first, resumed, missing]) == {
+        2000: {"train_s": 600.0, "loss": 0.031, "log10_acr_loss": -1.5},
+        4000: {"train_s": 1200.0, "loss": 0.025, "log10_acr_loss": -1.75},
+        6000: {"train_s": 1830.0},  # no loss line in that attempt before its checkpoint
+    }

@@ -195,9 +195,13 @@ def test_timed_checkpoints_get_a_wall_clock_row_and_plot(tmp_path):
     run = _run([20.0, 40.0, 60.0])
     for checkpoint, seconds in zip(run["checkpoints"], (1800.0, 3600.0, None), strict=True):
         checkpoint["train_s"] = seconds  # the last checkpoint's log is gone
+    run["checkpoints"][0]["log10_acr_loss"] = -1.234
     success = {"sweep-into-v3": {"env_type": "metaworld_pointcloud", "column": "metaworld/medium",
                                  "same_episodes": None, "arms": {"kanweflow": {"0": run}}}}
     paths = write_report(tmp_path, asdict(get_scale("curves")), ["python", "-m", "benchmarks"], success, {}, {},
                          "running")
-    assert "| training wall-clock (h), seed 0 | 0.50 | 1.00 | - |" in paths["markdown"].read_text()
+    md = paths["markdown"].read_text()
+    assert "| training wall-clock (h), seed 0 | 0.50 | 1.00 | - |" in md
+    assert "| log10 ACR loss, seed 0 | -1.23 | - | - |" in md
+    assert "training loss, seed 0" not in md  # no checkpoint logged it
     assert paths["success"].stat().st_size > 0
