@@ -6,6 +6,8 @@ Run from the repository root:
     nohup python -m benchmarks --scale=cpu --output_dir=outputs/benchmark_cpu &  # hours on a CPU
     nohup python -m benchmarks --scale=objective --output_dir=outputs/benchmark_objective &  # docs/objective.md
     python -m benchmarks --scale=paper --output_dir=outputs/benchmark_paper --device=cuda
+    nohup python -m benchmarks --scale=curves --tasks=sweep-into-v3 --threads=1 \
+        --output_dir=outputs/curves/sweep-into-v3 &                                        # docs/runs.md
 
 1. Efficiency (Tables II, III): every arm built in this process, parameters, FLOPs, memory and
    batch-1 latency per chunk (CPU, and CUDA when present). Cached in `efficiency.json`.
