@@ -49,6 +49,7 @@ class PointCloudEncoder(nn.Module):
             layers += [nn.Linear(width, hidden), nn.LayerNorm(hidden), nn.ReLU()]
             width = hidden
         self.point_mlp = nn.Sequential(*layers)
+        self.widest = max(hidden_dims)  # the largest per-point activation's channels (no-grad chunking)
         self.projection = nn.Sequential(nn.Linear(width, out_dim), nn.LayerNorm(out_dim))
 
     def pooled_features(self, points: Tensor) -> Tensor:
@@ -74,8 +75,7 @@ class PointCloudEncoder(nn.Module):
         points: (B, N, in_channels) -> (B, ...).
         """
         num_clouds, num_points = points.shape[:2]
-        widest = max(layer.out_features for layer in self.point_mlp if isinstance(layer, nn.Linear))
-        clouds_per_chunk = max(1, NO_GRAD_CHUNK_ELEMENTS // (num_points * widest))
+        clouds_per_chunk = max(1, NO_GRAD_CHUNK_ELEMENTS // (num_points * self.widest))
         # A traced graph (ONNX export, torch.compile) has a symbolic batch size to split by: one piece.
         if torch.compiler.is_compiling() or clouds_per_chunk >= num_clouds:
             return reduce(self.point_mlp(points))
