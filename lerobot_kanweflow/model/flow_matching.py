@@ -49,6 +49,7 @@ over time and would otherwise let padded values leak into the unpadded outputs.
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
+from dataclasses import dataclass
 
 import torch
 from torch import Tensor
@@ -74,6 +75,24 @@ def hold_nearest_unpadded(actions: Tensor, is_pad: Tensor) -> Tensor:
     first_valid = (~is_pad).to(torch.int64).argmax(dim=1, keepdim=True).expand_as(steps)
     source = torch.where(last_valid >= 0, last_valid, first_valid)
     return actions.gather(1, source.unsqueeze(-1).expand_as(actions))
+
+
+@dataclass(frozen=True)
+class TrainingPair:
+    """One batch's two points of the path, a_t at time t (online network) and a_r at r = t + dt (target).
+
+    target: the expert chunk a_1 with padded steps held at the nearest unpadded one, (B, T, D).
+    noise: a_0, (B, T, D). is_pad: (B, T) bool. segment: (B,) int64. t, r: (B,). a_t, a_r: (B, T, D).
+    """
+
+    target: Tensor
+    noise: Tensor
+    is_pad: Tensor
+    segment: Tensor
+    t: Tensor
+    r: Tensor
+    a_t: Tensor
+    a_r: Tensor
 
 
 class ConsistencyFlowMatching:
@@ -167,37 +186,26 @@ class ConsistencyFlowMatching:
             return torch.linspace(0, 1, self.num_segments + 1, device=segment.device)[segment + 1].to(dtype)
         return (segment + 1).to(dtype) / self.num_segments
 
-    def loss(
+    def training_pair(
         self,
-        velocity_fn: VelocityFn,
-        target_velocity_fn: VelocityFn | None,
         actions: Tensor,
         action_is_pad: Tensor | None = None,
-        acr_window: tuple[int, int] | None = None,
         noise: Tensor | None = None,
         times: Tensor | None = None,
-    ) -> tuple[Tensor, dict[str, float]]:
-        """L_MFM + acr_weight * L_ACR for one batch.
+    ) -> TrainingPair:
+        """Draw (unless given) the noise a_0 and times t of a batch and build the two path points the
+        online and the target network are evaluated at.
 
         Args:
-            velocity_fn: online network, (a_t (B, T, D), t (B,)) -> (B, T, D).
-            target_velocity_fn: target network, same signature, called under no_grad; None makes the
-                online network its own target with gradients through both branches (FlowPolicy).
             actions: expert chunk a_1, (B, T, D).
             action_is_pad: (B, T) bool, True where the step is padding; None means no padding.
-            acr_window: [start, stop) steps of the executed actions ([n_obs - 1, n_obs - 1 + n_action_steps));
-                None uses the whole chunk.
             noise: a_0, (B, T, D); drawn from N(0, I) when None (pass it to know the straight-line velocity).
             times: t, (B,) in [0, 1]; drawn by the time-sampling rule when None (pass them to evaluate the
                 loss at chosen times); their segments are then `segment_of(times)`.
-
-        Returns:
-            The scalar loss and float logs "loss", "cfm_loss", "endpoint_loss", "velocity_loss" (before
-            alpha), "acr_loss" (before lambda_ACR), each reduced as `loss_reduction` says.
         """
         if actions.ndim != 3:
             raise ValueError(f"actions: expected shape (B, T, D), got {tuple(actions.shape)}")
-        batch, horizon, action_dim = actions.shape
+        batch, horizon, _ = actions.shape
         if action_is_pad is None:
             action_is_pad = torch.zeros(batch, horizon, dtype=torch.bool, device=actions.device)
         if action_is_pad.shape != (batch, horizon) or action_is_pad.dtype != torch.bool:
@@ -205,9 +213,6 @@ class ConsistencyFlowMatching:
                 f"action_is_pad: expected a bool tensor of shape ({batch}, {horizon}), got "
                 f"{action_is_pad.dtype} {tuple(action_is_pad.shape)}"
             )
-        start, stop = (0, horizon) if acr_window is None else acr_window
-        if not 0 <= start < stop <= horizon:
-            raise ValueError(f"acr_window: expected 0 <= start < stop <= {horizon}, got {acr_window}")
         if noise is None:
             noise = torch.randn_like(actions)
         elif noise.shape != actions.shape:
@@ -222,34 +227,57 @@ class ConsistencyFlowMatching:
         else:
             segment, t = self.segment_of(times), times
 
-        flowpolicy = self.time_sampling == "flowpolicy"
         target = hold_nearest_unpadded(actions, action_is_pad)
         t = t.to(actions.dtype)
         r = t + self.delta_t
-        if flowpolicy:
+        if self.time_sampling == "flowpolicy":
             r = r.clamp(max=FLOWPOLICY_BOUNDARY)
-        segment_end = self.segment_end(segment, actions.dtype)[:, None, None]
         t3, r3 = t[:, None, None], r[:, None, None]
-        a_t = (1 - t3) * noise + t3 * target
-        a_r = (1 - r3) * noise + r3 * target
+        return TrainingPair(
+            target=target,
+            noise=noise,
+            is_pad=action_is_pad,
+            segment=segment,
+            t=t,
+            r=r,
+            a_t=(1 - t3) * noise + t3 * target,
+            a_r=(1 - r3) * noise + r3 * target,
+        )
 
-        v_t = velocity_fn(a_t, t)
-        if target_velocity_fn is None:
-            v_r = velocity_fn(a_r, r)
-        else:
-            with torch.no_grad():
-                v_r = target_velocity_fn(a_r, r)
-        f_t = a_t + (segment_end - t3) * v_t
-        f_r = a_r + (segment_end - r3) * v_r
+    def pair_loss(
+        self, pair: TrainingPair, v_t: Tensor, v_r: Tensor, acr_window: tuple[int, int] | None = None
+    ) -> tuple[Tensor, dict[str, float]]:
+        """L_MFM + acr_weight * L_ACR from the online velocity v_t = v^theta(a_t, t) and the target's
+        v_r = v^target(a_r, r) at `pair`'s points, both (B, T, D).
 
-        valid = (~action_is_pad).to(actions.dtype)[:, :, None]  # (B, T, 1)
+        acr_window: [start, stop) steps of the executed actions ([n_obs - 1, n_obs - 1 + n_action_steps));
+        None uses the whole chunk.
+
+        Returns:
+            The scalar loss and float logs "loss", "cfm_loss", "endpoint_loss", "velocity_loss" (before
+            alpha), "acr_loss" (before lambda_ACR), each reduced as `loss_reduction` says.
+        """
+        target, noise, t, r, segment = pair.target, pair.noise, pair.t, pair.r, pair.segment
+        _, horizon, action_dim = target.shape
+        start, stop = (0, horizon) if acr_window is None else acr_window
+        if not 0 <= start < stop <= horizon:
+            raise ValueError(f"acr_window: expected 0 <= start < stop <= {horizon}, got {acr_window}")
+        for name, value in (("v_t", v_t), ("v_r", v_r)):
+            if value.shape != target.shape:
+                raise ValueError(f"{name}: expected shape {tuple(target.shape)}, got {tuple(value.shape)}")
+        segment_end = self.segment_end(segment, target.dtype)[:, None, None]
+        t3, r3 = t[:, None, None], r[:, None, None]
+        f_t = pair.a_t + (segment_end - t3) * v_t
+        f_r = pair.a_r + (segment_end - r3) * v_r
+
+        valid = (~pair.is_pad).to(target.dtype)[:, :, None]  # (B, T, 1)
         velocity_valid = valid
-        if flowpolicy:
+        if self.time_sampling == "flowpolicy":
             path_at_end = (1 - segment_end) * noise + segment_end * target
             f_r = torch.where(r3 < FLOWPOLICY_BOUNDARY, f_r, path_at_end)
             far_from_end = (segment_end - t3) > FLOWPOLICY_VELOCITY_MARGIN * self.delta_t  # (B, 1, 1)
-            velocity_valid = valid * far_from_end.to(actions.dtype)
-        sample_weight = (self.num_segments * self._segment_weight_tensor(actions))[segment][:, None, None]
+            velocity_valid = valid * far_from_end.to(target.dtype)
+        sample_weight = (self.num_segments * self._segment_weight_tensor(target))[segment][:, None, None]
         # "paper": the chunk's squared norms (Eq. 21-22) and the per-step ones (Eq. 25) from the means.
         chunk_elements, step_elements = (horizon * action_dim, action_dim) if self.loss_reduction == "paper" else (1, 1)
         element_count = (valid.sum() * action_dim).clamp(min=1)
@@ -257,10 +285,10 @@ class ConsistencyFlowMatching:
         velocity = chunk_elements * (sample_weight * velocity_valid * (v_t - v_r).square()).sum() / element_count
         cfm = endpoint + self.velocity_weight * velocity
 
-        in_window = torch.zeros(horizon, dtype=actions.dtype, device=actions.device)
+        in_window = torch.zeros(horizon, dtype=target.dtype, device=target.device)
         in_window[start:stop] = 1
         window_valid = valid * in_window[None, :, None]
-        decoded = a_t + (1 - t3) * v_t  # Eq. 24: one Euler step from t to 1
+        decoded = pair.a_t + (1 - t3) * v_t  # Eq. 24: one Euler step from t to 1
         acr = (window_valid * (decoded - target).square()).sum() / (window_valid.sum() * action_dim).clamp(min=1)
         acr = step_elements * acr
 
@@ -269,6 +297,34 @@ class ConsistencyFlowMatching:
         # One device-to-host copy for all the logs (five `.item()` calls would wait on the device five times).
         values = torch.stack([term.detach() for term in terms.values()]).tolist()
         return loss, dict(zip(terms, values, strict=True))
+
+    def loss(
+        self,
+        velocity_fn: VelocityFn,
+        target_velocity_fn: VelocityFn | None,
+        actions: Tensor,
+        action_is_pad: Tensor | None = None,
+        acr_window: tuple[int, int] | None = None,
+        noise: Tensor | None = None,
+        times: Tensor | None = None,
+    ) -> tuple[Tensor, dict[str, float]]:
+        """L_MFM + acr_weight * L_ACR for one batch: `training_pair`, both networks, `pair_loss`.
+
+        Args:
+            velocity_fn: online network, (a_t (B, T, D), t (B,)) -> (B, T, D).
+            target_velocity_fn: target network, same signature, called under no_grad; None makes the
+                online network its own target with gradients through both branches (FlowPolicy).
+            actions, action_is_pad, noise, times: as `training_pair`.
+            acr_window: as `pair_loss`.
+        """
+        pair = self.training_pair(actions, action_is_pad, noise, times)
+        v_t = velocity_fn(pair.a_t, pair.t)
+        if target_velocity_fn is None:
+            v_r = velocity_fn(pair.a_r, pair.r)
+        else:
+            with torch.no_grad():
+                v_r = target_velocity_fn(pair.a_r, pair.r)
+        return self.pair_loss(pair, v_t, v_r, acr_window)
 
     @torch.no_grad()
     def sample(
