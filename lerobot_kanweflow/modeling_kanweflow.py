@@ -14,6 +14,7 @@ import copy
 import logging
 import math
 from collections import deque
+from concurrent.futures import wait
 from pathlib import Path
 
 import torch
@@ -34,6 +35,7 @@ from .policy import real_time_chunking
 from .policy.backends import make_chunk_backend
 from .policy.checkpoint import EMA_UPDATES_KEY, load_policy_weights, save_policy_weights
 from .policy.model_card import kanweflow_model_card
+from .policy.target_pass import one_core_each, submit_without_grad
 
 # Normalised observations are clamped to [-B, B]. Training data lie in [-1, 1] (min-max) or within a
 # few std (mean-std), so this changes nothing the network was trained on; it stops a raw value far
@@ -236,24 +238,31 @@ class KANWeFlowPolicy(PreTrainedPolicy):
         expected = (self.config.horizon, self.config.action_feature.shape[0])
         if actions.ndim != 3 or tuple(actions.shape[1:]) != expected:
             raise ValueError(f"`{ACTION}` must have shape (B, {expected[0]}, {expected[1]}), got {tuple(actions.shape)}.")
-        condition = self.model.encode(observations)
+        pair = self.objective.training_pair(actions, batch.get("action_is_pad"))
         if self.target_model is None:
-            target_velocity = None  # the objective differentiates the online model through both branches
+            # The objective differentiates the online model through both branches.
+            condition = self.model.encode(observations)
+            v_t = self.model.velocity(pair.a_t, pair.t, condition)
+            v_r = self.model.velocity(pair.a_r, pair.r, condition)
+        elif self.config.target_pass_thread and actions.device.type == "cpu":
+            with one_core_each():
+                pending = submit_without_grad(self._target_velocity, observations, pair.a_r, pair.r)
+                try:
+                    v_t = self.model.velocity(pair.a_t, pair.t, self.model.encode(observations))
+                except BaseException:
+                    wait([pending])  # the target pass reads the weights the caller may change next
+                    raise
+                v_r = pending.result()
         else:
+            v_t = self.model.velocity(pair.a_t, pair.t, self.model.encode(observations))
             with torch.no_grad():
-                target_condition = self.target_model.encode(observations)
-
-            def target_velocity(a, t):
-                return self.target_model.velocity(a, t, target_condition)
-
-        loss, logs = self.objective.loss(
-            velocity_fn=lambda a, t: self.model.velocity(a, t, condition),
-            target_velocity_fn=target_velocity,
-            actions=actions,
-            action_is_pad=batch.get("action_is_pad"),
-            acr_window=self.config.executed_window,
-        )
+                v_r = self._target_velocity(observations, pair.a_r, pair.r)
+        loss, logs = self.objective.pair_loss(pair, v_t, v_r, self.config.executed_window)
         return loss, loss_logs_for_lerobot(logs)
+
+    def _target_velocity(self, observations: dict[str, Tensor], actions: Tensor, time: Tensor) -> Tensor:
+        """v^target(a_r, r | obs) of theta^-: actions (B, T, A), time (B,) -> (B, T, A); call it without autograd."""
+        return self.target_model.velocity(actions, time, self.target_model.encode(observations))
 
     # --- Saving and loading (policy/checkpoint.py: acting weights apart from the training state).
     def _save_pretrained(self, save_directory: Path, state_dict: dict[str, Tensor] | None = None) -> None:

@@ -60,7 +60,7 @@ def test_the_time_sampling_rule_reaches_the_network(time_sampling):
     calls = record_velocity_calls(policy)
     torch.manual_seed(1)
     policy.forward(training_batch(batch=1024))
-    t = calls[0][1]
+    t = next(times for name, times, _ in calls if name == "online")
     # mu_i never draws t within dt of a segment end; FlowPolicy's U[eps, 1) does (about 2% of t).
     near_an_end = ((t > 0.49) & (t <= 0.5)) | (t > 0.99)
     assert near_an_end.any() == (time_sampling == "flowpolicy")
@@ -82,8 +82,10 @@ def test_ema_target_runs_the_target_model_without_gradients():
     policy = make_policy()
     calls = record_velocity_calls(policy)
     policy.forward(training_batch())
-    assert [name for name, _, _ in calls] == ["online", "target"]
-    assert calls[0][2].requires_grad and not calls[1][2].requires_grad
+    # The two passes may run at the same time (`target_pass_thread`), so in either order.
+    outputs = {name: output for name, _, output in calls}
+    assert sorted(name for name, _, _ in calls) == ["online", "target"]
+    assert outputs["online"].requires_grad and not outputs["target"].requires_grad
 
 
 def test_the_online_target_keeps_no_target_copy_and_its_checkpoint_none_either(tmp_path):
@@ -146,8 +148,8 @@ def test_lerobot_prints_the_small_consistency_terms_readably():
     policy = make_policy()
     sizes = {"loss": 0.0174, "cfm_loss": 4.04e-4, "endpoint_loss": 4.03e-4, "velocity_loss": 1.27e-3,
              "acr_loss": 0.0170}
-    objective_loss = policy.objective.loss
-    policy.objective.loss = lambda *args, **kwargs: (objective_loss(*args, **kwargs)[0], dict(sizes))
+    objective_loss = policy.objective.pair_loss
+    policy.objective.pair_loss = lambda *args, **kwargs: (objective_loss(*args, **kwargs)[0], dict(sizes))
     line = lerobot_training_step(policy, training_batch())
     for term in TERMS:
         assert 10 ** printed(line, f"log10_{term}") == pytest.approx(sizes[term], rel=2e-3), line
@@ -157,14 +159,14 @@ def test_lerobot_prints_the_small_consistency_terms_readably():
 def test_lerobot_prints_the_real_terms_of_a_training_step():
     policy = make_policy()
     raw = {}
-    objective_loss = policy.objective.loss
+    objective_loss = policy.objective.pair_loss
 
     def recording_loss(*args, **kwargs):
         loss, logs = objective_loss(*args, **kwargs)
         raw.update(logs)
         return loss, logs
 
-    policy.objective.loss = recording_loss
+    policy.objective.pair_loss = recording_loss
     line = lerobot_training_step(policy, training_batch())
     assert printed(line, "loss") == pytest.approx(raw["loss"], abs=5e-4)
     for term in TERMS:
