@@ -13,9 +13,13 @@ batch 32) and runs, for each lever setting, from the same seed:
 - the update step's wall-clock time (forward, backward, clipping, fused AdamW, `update()`), in
   interleaved rounds so that a change of machine load hits every setting alike.
 
-Lever settings ("before" is the step without any of them):
+Lever settings, each with the levers of the ones before it ("before" is the step without any):
 - `no_grad_chunks`: the point encoder's passes without autograd run a few clouds at a time
   (`model/point_encoder.py`, `NO_GRAD_CHUNK_ELEMENTS`); "before" runs them over the whole batch.
+- `target_thread`: the consistency target's pass on a second thread beside the online one
+  (`--policy.target_pass_thread`, `policy/target_pass.py`); before it, one after the other.
+- `one_thread`: the whole step with one intra-op thread (what `OMP_NUM_THREADS=1` gives
+  `lerobot-train`); the others run with torch's default.
 
 `--json PATH` keeps every figure with the machine, its load and the commit.
 """
@@ -41,23 +45,28 @@ WIDTHS = {
     "demo": {"down_dims": (128, 256, 512), "blocks_per_stage": 1, "pointcloud_hidden_dims": (32, 64, 128)},
     "paper": {},
 }
-SETTINGS = ("before", "no_grad_chunks")
+SETTINGS = ("before", "no_grad_chunks", "target_thread", "one_thread")
 
 
 @contextmanager
-def lever_setting(name: str):
-    """The step as it runs with `name`'s levers (see the module docstring)."""
+def lever_setting(name: str, policy):
+    """`policy`'s step as it runs with `name`'s levers and those of the settings before it."""
     from lerobot_kanweflow.model import point_encoder
 
     if name not in SETTINGS:
         raise ValueError(f"setting: expected one of {SETTINGS}, got {name!r}")
-    saved = point_encoder.NO_GRAD_CHUNK_ELEMENTS
-    if name == "before":
+    on = SETTINGS[1 : SETTINGS.index(name) + 1]
+    saved = point_encoder.NO_GRAD_CHUNK_ELEMENTS, policy.config.target_pass_thread, torch.get_num_threads()
+    if "no_grad_chunks" not in on:
         point_encoder.NO_GRAD_CHUNK_ELEMENTS = 2**62  # one chunk: the whole batch
+    policy.config.target_pass_thread = "target_thread" in on
+    if "one_thread" in on:
+        torch.set_num_threads(1)
     try:
         yield
     finally:
-        point_encoder.NO_GRAD_CHUNK_ELEMENTS = saved
+        point_encoder.NO_GRAD_CHUNK_ELEMENTS, policy.config.target_pass_thread = saved[:2]
+        torch.set_num_threads(saved[2])
 
 
 def build_policy(widths: dict, num_points: int, seed: int, device: str):
@@ -90,7 +99,7 @@ def loss_trajectory(
     preset = policy.config.get_optimizer_preset()
     optimizer = preset.build(policy.get_optim_params())
     losses = []
-    with lever_setting(setting):
+    with lever_setting(setting, policy):
         for index in range(steps):
             batch = random_batch(policy, batch_size, device, seed=index)
             torch.manual_seed(10_000 + index)
@@ -114,7 +123,7 @@ def step_times(
     samples: dict[str, list[float]] = {name: [] for name in SETTINGS}
     for _ in range(rounds):
         for name in SETTINGS:
-            with lever_setting(name):
+            with lever_setting(name, policy):
                 step()  # warm-up: allocations of this setting's sizes
                 for _ in range(steps_per_round):
                     start = time.perf_counter()
