@@ -184,7 +184,9 @@ class SuccessBenchmark:
             if self.scale.steps
             else (self.scale.epochs, self.scale.save_every_epochs)
         )
-        evaluations = len(arms) * len(checkpoint_steps(steps, save))
+        evaluations = sum(
+            len(checkpoint_steps(self.scale.steps_by_arm.get(training_arm(arm).name, steps), save)) for arm in arms
+        )
         trainings = len({training_arm(arm).name for arm in arms})
         records = sum(
             (1 + any(arm.uses_images for arm in arms)) * (task.demos is None)
@@ -218,7 +220,7 @@ class SuccessBenchmark:
         if arm.evaluates is not None:
             raise ValueError(f"arm {arm.name!r} trains nothing: train {arm.evaluates!r}, whose runs it evaluates")
         num_frames, shapes = dataset_features(dataset)
-        steps, save_freq = self.scale.steps_for(num_frames)
+        steps, save_freq = self.scale.steps_for(num_frames, arm.name)
         train_dir = self.out / "train" / task.name / arm.name / f"seed{seed}"
         flags = policy_flags(
             arm, arm_overrides(arm, self.scale.width_overrides), shapes

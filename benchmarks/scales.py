@@ -24,7 +24,8 @@
   (sweep-into-v3, push-wall-v3; coffee-push-v3 and door-open-v3 are kept for independent checks),
   10 demos, the paper's 1024-point clouds, horizon 4 / n_obs 2 / n_action 3 (the config defaults),
   KAN-We-Flow at demo widths for 20k steps at batch 32 with a checkpoint every 2k steps, each
-  evaluated on 20 episodes of at most 200 steps. One run takes hours on a CPU: it is resumed from its
+  evaluated on 20 episodes of at most 200 steps; the FlowPolicy arm for 10k steps, the same
+  wall-clock. One run takes hours on a CPU: it is resumed from its
   last checkpoint when the same command is run again, and `--evaluate_saved` scores the checkpoints
   a run has saved so far. LeRobot's streaming reader with one worker feeds it (docs/speed.md).
 
@@ -96,6 +97,9 @@ class Scale:
     save_every: int | None = None
     epochs: int | None = None
     save_every_epochs: int | None = None
+    # Arms trained for another number of steps than `steps` (same `save_every`), e.g. to match another
+    # arm's wall-clock.
+    steps_by_arm: dict[str, int] = field(default_factory=dict)
     eval_episodes: int = 20
     # None: the env type's default episode length / cloud size (Meta-World 1024, Adroit 512).
     episode_length: int | None = None
@@ -113,8 +117,10 @@ class Scale:
     # The slowest arms (100-step diffusion on a CPU) stop after this many seconds of timed calls.
     latency_budget_s: float = 60.0
 
-    def steps_for(self, num_frames: int) -> tuple[int, int]:
-        """(total steps, save frequency) for a dataset of `num_frames` frames."""
+    def steps_for(self, num_frames: int, arm: str | None = None) -> tuple[int, int]:
+        """(total steps, save frequency) of `arm`'s runs on a dataset of `num_frames` frames."""
+        if arm in self.steps_by_arm:
+            return self.steps_by_arm[arm], self.save_every
         if self.steps is not None:
             return self.steps, self.save_every
         per_epoch = math.ceil(num_frames / self.batch_size)
@@ -231,6 +237,10 @@ def get_scale(name: str) -> Scale:
             num_points=None,
             num_workers=1,
             streaming=True,
+            # FlowPolicy's `lerobot-train` step at these widths takes twice KAN-We-Flow's on the 2-core CPU
+            # (docs/benchmarks.md, "Learning curves"): 10,000 steps are KAN-We-Flow's 20,000 in wall-clock,
+            # with LeRobot's cosine schedule over its own 10,000.
+            steps_by_arm={"flowpolicy": 10_000},
         )
     raise ValueError(f"--scale: expected one of {', '.join(SCALES)}; got {name!r}")
 

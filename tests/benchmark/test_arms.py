@@ -93,6 +93,10 @@ def test_scales():
     )
     # 3000 epochs of a 1000-frame dataset at batch 128: 8 batches per epoch.
     assert paper.steps_for(1000) == (24000, 1600)
+    # The curves' FlowPolicy arm trains for its own number of steps; every other arm for the scale's.
+    curves = get_scale("curves")
+    assert curves.steps_for(500, "flowpolicy") == (10_000, 2_000)
+    assert curves.steps_for(500, "kanweflow") == curves.steps_for(500) == (20_000, 2_000)
     assert len(paper.tasks) == 50
     assert smoke.with_overrides(seeds=[1, 2]).seeds == (1, 2)
     with pytest.raises(ValueError, match="--scale"):
