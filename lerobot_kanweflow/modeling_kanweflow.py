@@ -35,7 +35,7 @@ from .policy import real_time_chunking
 from .policy.backends import make_chunk_backend
 from .policy.checkpoint import EMA_UPDATES_KEY, load_policy_weights, save_policy_weights
 from .policy.model_card import kanweflow_model_card
-from .policy.target_pass import one_core_each, submit_without_grad
+from .policy.target_pass import split_threads, submit_without_grad
 
 # Normalised observations are clamped to [-B, B]. Training data lie in [-1, 1] (min-max) or within a
 # few std (mean-std), so this changes nothing the network was trained on; it stops a raw value far
@@ -245,8 +245,10 @@ class KANWeFlowPolicy(PreTrainedPolicy):
             v_t = self.model.velocity(pair.a_t, pair.t, condition)
             v_r = self.model.velocity(pair.a_r, pair.r, condition)
         elif self.config.target_pass_thread and actions.device.type == "cpu":
-            with one_core_each():
-                pending = submit_without_grad(self._target_velocity, observations, pair.a_r, pair.r)
+            with split_threads() as worker_threads:
+                pending = submit_without_grad(
+                    self._target_velocity, observations, pair.a_r, pair.r, threads=worker_threads
+                )
                 try:
                     v_t = self.model.velocity(pair.a_t, pair.t, self.model.encode(observations))
                 except BaseException:

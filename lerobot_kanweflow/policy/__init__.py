@@ -5,4 +5,5 @@
 - `backends`: what computes a chunk when acting (eager/compiled PyTorch or ONNX Runtime), picked once.
 - `real_time_chunking`: where the flow of a Real-Time Chunking chunk starts.
 - `model_card`: the Hub model card section that names the paper and this plugin.
+- `target_pass`: the thread the consistency target's training pass runs on, beside the online one.
 """

@@ -29,38 +29,44 @@ _worker: ThreadPoolExecutor | None = None
 _AUTOCAST_DEVICES = ("cpu", "cuda")
 
 
-def _run_without_grad(function: Callable[..., Tensor], args: tuple, autocast: list[tuple[str, torch.dtype]]) -> Tensor:
-    # Grad mode and autocast are thread-local: the worker starts with the defaults, not the caller's.
+def _run_without_grad(
+    function: Callable[..., Tensor], args: tuple, autocast: list[tuple[str, torch.dtype]], threads: int
+) -> Tensor:
+    # Grad mode, autocast and the intra-op thread count are per thread: the worker starts with the
+    # defaults, not the caller's.
+    torch.set_num_threads(threads)
     with torch.no_grad(), ExitStack() as stack:
         for device_type, dtype in autocast:
             stack.enter_context(torch.autocast(device_type, dtype=dtype))
         return function(*args)
 
 
-def submit_without_grad(function: Callable[..., Tensor], *args) -> Future:
-    """Run `function(*args)` under no_grad, with the caller's autocast settings, on the worker thread.
+def submit_without_grad(function: Callable[..., Tensor], *args, threads: int = 1) -> Future:
+    """Run `function(*args)` under no_grad, with the caller's autocast settings and `threads` intra-op
+    threads, on the worker thread.
 
     The caller must wait for the result (`Future.result()`) before anything writes the tensors or the
     weights `function` reads.
     """
     global _worker
     if _worker is None:
-        _worker = ThreadPoolExecutor(
-            max_workers=1, thread_name_prefix="kanweflow-target", initializer=torch.set_num_threads, initargs=(1,)
-        )
+        _worker = ThreadPoolExecutor(max_workers=1, thread_name_prefix="kanweflow-target")
     autocast = [
         (device, torch.get_autocast_dtype(device)) for device in _AUTOCAST_DEVICES if torch.is_autocast_enabled(device)
     ]
-    return _worker.submit(_run_without_grad, function, args, autocast)
+    return _worker.submit(_run_without_grad, function, args, autocast, threads)
 
 
 @contextmanager
-def one_core_each():
-    """The caller's intra-op thread pool shrunk to one thread while the two passes overlap (the worker's
-    is one thread too), restored afterwards: two passes of two threads each would fight over two cores."""
+def split_threads():
+    """Halve the caller's intra-op threads while the two passes overlap; yields the worker's share.
+
+    Two passes that each used every thread would fight over the cores (on two cores: one thread each).
+    The caller's count is restored afterwards.
+    """
     threads = torch.get_num_threads()
-    torch.set_num_threads(1)
+    torch.set_num_threads(max(1, threads - threads // 2))
     try:
-        yield
+        yield max(1, threads // 2)
     finally:
         torch.set_num_threads(threads)

@@ -89,3 +89,21 @@ def test_a_failing_online_pass_waits_for_the_target_pass_and_raises():
     with pytest.raises(RuntimeError, match="online pass failed"):
         policy.forward(training_batch())
     assert target_done.is_set()
+
+
+def test_the_two_passes_split_the_intra_op_threads_and_the_callers_count_comes_back():
+    policy = make_policy()
+    counts = {}
+    for name, model in (("online", policy.model), ("target", policy.target_model)):
+        def record(*args, name=name):
+            counts[name] = torch.get_num_threads()
+
+        model.velocity_net.register_forward_hook(record)
+    before = torch.get_num_threads()
+    torch.set_num_threads(5)
+    try:
+        policy.forward(training_batch())
+        after = torch.get_num_threads()
+    finally:
+        torch.set_num_threads(before)
+    assert counts == {"online": 3, "target": 2} and after == 5
