@@ -394,13 +394,13 @@ COMMANDS: dict[str, Run | Covered] = {
     '--threads=1 --output_dir=outputs/curves/sweep-into-v3 &': Run(),
     'nohup python -m benchmarks --scale=curves --tasks=push-wall-v3 --arms=kanweflow --skip_efficiency '
     '--threads=1 --output_dir=outputs/curves/push-wall-v3 &': Run(),
-    'python -m benchmarks --scale=curves --tasks=sweep-into-v3 --arms=kanweflow --skip_efficiency --threads=1 '
-    '--evaluate_saved --output_dir=outputs/curves/sweep-into-v3': Run(),
-    'python -m benchmarks --scale=curves --tasks=push-wall-v3 --arms=kanweflow --skip_efficiency --threads=1 '
-    '--evaluate_saved --output_dir=outputs/curves/push-wall-v3': Run(),
-    'nohup python -m benchmarks --scale=curves --tasks=sweep-into-v3 --arms=kanweflow,flowpolicy --skip_efficiency '
+    'python -m benchmarks --scale=curves --tasks=sweep-into-v3 --arms=kanweflow,flowpolicy --skip_efficiency '
+    '--threads=1 --evaluate_saved --output_dir=outputs/curves/sweep-into-v3': Run(),
+    'python -m benchmarks --scale=curves --tasks=push-wall-v3 --arms=kanweflow,flowpolicy --skip_efficiency '
+    '--threads=1 --evaluate_saved --output_dir=outputs/curves/push-wall-v3': Run(),
+    'nohup python -m benchmarks --scale=curves --tasks=sweep-into-v3 --arms=flowpolicy --skip_efficiency '
     '--threads=1 --output_dir=outputs/curves/sweep-into-v3 &': Run(),
-    'nohup python -m benchmarks --scale=curves --tasks=push-wall-v3 --arms=kanweflow,flowpolicy --skip_efficiency '
+    'nohup python -m benchmarks --scale=curves --tasks=push-wall-v3 --arms=flowpolicy --skip_efficiency '
     '--threads=1 --output_dir=outputs/curves/push-wall-v3 &': Run(),
 }
 
