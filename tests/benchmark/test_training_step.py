@@ -33,6 +33,10 @@ def test_quick_run_times_every_setting_and_the_chunked_losses_equal_the_whole_ba
     before, chunked = run["losses"]["before"], run["losses"]["no_grad_chunks"]
     assert len(before) == 3 and len(set(before)) == 3  # a trajectory, not one repeated value
     assert max(abs(a - b) / abs(b) for a, b in zip(chunked, before)) < 1e-6
+    # The target pass on a second thread and one intra-op thread keep the trajectory too.
+    for setting in ("target_thread", "one_thread"):
+        losses = run["losses"][setting]
+        assert max(abs(a - b) / abs(b) for a, b in zip(losses, before, strict=True)) < 1e-5, setting
     # "before" is one pass over the whole batch, the lever's setting 13 pieces.
     assert {tuple(pieces) for budget, pieces in calls if budget == 2**62} == {(64,)}
     assert {tuple(pieces) for budget, pieces in calls if budget != 2**62} == {(5,) * 12 + (4,)}
