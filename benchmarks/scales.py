@@ -237,9 +237,9 @@ def get_scale(name: str) -> Scale:
             num_points=None,
             num_workers=1,
             streaming=True,
-            # FlowPolicy's `lerobot-train` step at these widths takes twice KAN-We-Flow's on the 2-core CPU
-            # (docs/benchmarks.md, "Learning curves"): 10,000 steps are KAN-We-Flow's 20,000 in wall-clock,
-            # with LeRobot's cosine schedule over its own 10,000.
+            # FlowPolicy's `lerobot-train` step at these widths is the slower one: 10,000 of its steps take
+            # KAN-We-Flow's 20,000 in wall-clock on the 2-core CPU (measured in docs/benchmarks.md,
+            # "Learning curves"), with LeRobot's cosine schedule over its own 10,000.
             steps_by_arm={"flowpolicy": 10_000},
         )
     raise ValueError(f"--scale: expected one of {', '.join(SCALES)}; got {name!r}")

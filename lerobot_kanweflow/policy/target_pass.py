@@ -17,7 +17,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from concurrent.futures import Future, ThreadPoolExecutor
-from contextlib import ExitStack, contextmanager
+from contextlib import contextmanager
 
 import torch
 from torch import Tensor
@@ -26,24 +26,19 @@ from torch import Tensor
 # starts no thread.
 _worker: ThreadPoolExecutor | None = None
 
-_AUTOCAST_DEVICES = ("cpu", "cuda")
-
-
 def _run_without_grad(
-    function: Callable[..., Tensor], args: tuple, autocast: list[tuple[str, torch.dtype]], threads: int
+    function: Callable[..., Tensor], args: tuple, autocast: torch.dtype | None, threads: int
 ) -> Tensor:
     # Grad mode, autocast and the intra-op thread count are per thread: the worker starts with the
     # defaults, not the caller's.
     torch.set_num_threads(threads)
-    with torch.no_grad(), ExitStack() as stack:
-        for device_type, dtype in autocast:
-            stack.enter_context(torch.autocast(device_type, dtype=dtype))
+    with torch.no_grad(), torch.autocast("cpu", dtype=autocast, enabled=autocast is not None):
         return function(*args)
 
 
 def submit_without_grad(function: Callable[..., Tensor], *args, threads: int = 1) -> Future:
-    """Run `function(*args)` under no_grad, with the caller's autocast settings and `threads` intra-op
-    threads, on the worker thread.
+    """Run `function(*args)` under no_grad, with the caller's CPU autocast setting and `threads` intra-op
+    threads, on the worker thread (the policy uses it for CPU training only).
 
     The caller must wait for the result (`Future.result()`) before anything writes the tensors or the
     weights `function` reads.
@@ -51,9 +46,7 @@ def submit_without_grad(function: Callable[..., Tensor], *args, threads: int = 1
     global _worker
     if _worker is None:
         _worker = ThreadPoolExecutor(max_workers=1, thread_name_prefix="kanweflow-target")
-    autocast = [
-        (device, torch.get_autocast_dtype(device)) for device in _AUTOCAST_DEVICES if torch.is_autocast_enabled(device)
-    ]
+    autocast = torch.get_autocast_dtype("cpu") if torch.is_autocast_enabled("cpu") else None
     return _worker.submit(_run_without_grad, function, args, autocast, threads)
 
 
