@@ -364,9 +364,21 @@ def efficiency_lines(efficiency: dict) -> list[str]:
 
 
 # --- plots.
-def plot_success(success: dict, path: Path) -> Path | None:
-    """Checkpoint success against training step and, where the runs' logs timed them, against training
-    hours (a second row)."""
+def logged_hours(checkpoint: dict) -> float | None:
+    """A checkpoint's training wall-clock from its run's logs, in hours (None where they did not time it)."""
+    seconds = checkpoint.get("train_s")
+    return None if seconds is None else seconds / 3600
+
+
+def plot_success(
+    success: dict,
+    path: Path,
+    hours=logged_hours,
+    hours_label: str = "training wall-clock (hours)",
+    title: str = "Ours: checkpoint success (one line per seed)",
+) -> Path | None:
+    """Checkpoint success, with its Wilson 95% interval, against training step and, where `hours` gives a
+    checkpoint's training hours (by default those its run's logs timed), against hours (a second row)."""
     if not success:
         return None
     import matplotlib
@@ -376,13 +388,13 @@ def plot_success(success: dict, path: Path) -> Path | None:
 
     tasks = list(success)
     timed = any(
-        c.get("train_s") is not None
+        hours(c) is not None
         for entry in success.values()
         for seeds in entry["arms"].values()
         for run in seeds.values()
         for c in run["checkpoints"]
     )
-    axes_by = [("step", "training step")] + ([("hours", "training wall-clock (hours)")] if timed else [])
+    axes_by = [("step", "training step")] + ([("hours", hours_label)] if timed else [])
     fig, axes = plt.subplots(
         len(axes_by), len(tasks), figsize=(max(8, 5 * len(tasks)), 4 * len(axes_by)), squeeze=False
     )
@@ -393,25 +405,35 @@ def plot_success(success: dict, path: Path) -> Path | None:
                 marker, linestyle = styles[i % len(styles)]  # distinct even where curves coincide (e.g. all 0 %)
                 for index, (seed, run) in enumerate(seeds.items()):
                     points = [
-                        (c["step"] if axis == "step" else c["train_s"] / 3600, c["pc_success"])
+                        (c["step"] if axis == "step" else hours(c), c["pc_success"], c["n_episodes"])
                         for c in run["checkpoints"]
-                        if axis == "step" or c.get("train_s") is not None
+                        if axis == "step" or hours(c) is not None
                     ]
                     if not points:
                         continue
-                    ax.plot(
-                        *zip(*points, strict=True),
+                    x, rate, episodes = zip(*points, strict=True)
+                    bounds = [wilson_interval(successes(r, n), n) for r, n in zip(rate, episodes, strict=True)]
+                    ax.errorbar(
+                        x,
+                        rate,
+                        yerr=[
+                            [r - 100 * low for r, (low, _) in zip(rate, bounds, strict=True)],
+                            [100 * high - r for r, (_, high) in zip(rate, bounds, strict=True)],
+                        ],
                         marker=marker,
                         linestyle=linestyle,
                         markerfacecolor="none",
                         color=f"C{i}",
-                        label=f"{ARMS[arm].label}" if index == 0 else None,
+                        alpha=1.0 if index == 0 else 0.6,
+                        capsize=2,
+                        elinewidth=0.7,
+                        label=f"{ARMS[arm].label}, seed {seed}",
                     )
             ax.set(title=f"{task} ({success[task]['column']})", xlabel=xlabel, ylabel="success rate (%)",
                    ylim=(-5, 105))
             ax.grid(alpha=0.3)
             ax.legend(fontsize=7)
-    fig.suptitle("Ours: checkpoint success (one line per seed)", fontsize=10)
+    fig.suptitle(f"{title}; bars: Wilson 95% intervals", fontsize=10)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
