@@ -352,6 +352,8 @@ class SuccessBenchmark:
                             task, base, seed, image if base.uses_images else cloud
                         )
                     train_dir, steps, total = trained[base.name]
+                    if not steps:  # `evaluate_saved` before the run's first checkpoint: nothing to score yet
+                        continue
                     logged = checkpoint_records(training_logs(self.out, task.name, base.name, seed))
                     checkpoints = [
                         {**self.evaluate(task, arm, seed, train_dir, s, total), "train_s": None, **logged.get(s, {})}

@@ -212,6 +212,20 @@ def test_evaluate_saved_scores_the_checkpoints_saved_so_far_and_trains_nothing(s
     assert [c["step"] for c in results["reach-v3"]["arms"]["kanweflow"]["0"]["checkpoints"]] == [10]
 
 
+def test_evaluate_saved_leaves_out_an_arm_without_a_checkpoint_yet(scale, tmp_path):
+    _run(scale, tmp_path, FakeTools())
+    # A second arm's run has started and saved nothing: the first arm's curve is reported all the same.
+    (tmp_path / "train" / "reach-v3" / "flowpolicy" / "seed0" / "checkpoints").mkdir(parents=True)
+    tools = FakeTools()
+    benchmark = SuccessBenchmark(
+        scale, tmp_path, "cpu", Ledger(tmp_path / "ledger.json", executor=tools), evaluate_saved=True
+    )
+    results = benchmark.run([parse_task("reach-v3")], resolve_arms(["kanweflow", "flowpolicy"]))
+    assert tools.calls == []  # the first arm's evaluations are in the ledger already
+    assert list(results["reach-v3"]["arms"]) == ["kanweflow"]
+    assert [c["step"] for c in results["reach-v3"]["arms"]["kanweflow"]["0"]["checkpoints"]] == [10, 20, 25]
+
+
 def test_two_processes_sharing_a_ledger_keep_each_others_entries(tmp_path):
     from benchmarks.ledger import Run
 
