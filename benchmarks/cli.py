@@ -55,6 +55,12 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         "--seeds", help="comma list of integer seeds; default: the scale's"
     )
     parser.add_argument(
+        "--num_points",
+        type=int,
+        help="points per cloud of the recorded demos and the evaluation env; default: the scale's "
+        "(the env's 1024 where the scale sets none)",
+    )
+    parser.add_argument(
         "--device",
         default="cpu",
         help="torch device for lerobot-train / lerobot-eval (cpu, cuda)",
@@ -118,11 +124,15 @@ def main(argv: list[str] | None = None) -> None:
             raise SystemExit(f"--threads: expected a positive number of threads, got {args.threads}")
         os.environ["OMP_NUM_THREADS"] = str(args.threads)
     check_device(args.device)
-    scale = get_scale(args.scale).with_overrides(
-        tasks=_list(args.tasks, "--tasks"),
-        seeds=_list(args.seeds, "--seeds", int),
-        arms=_list(args.arms, "--arms"),
-    )
+    try:
+        scale = get_scale(args.scale).with_overrides(
+            tasks=_list(args.tasks, "--tasks"),
+            seeds=_list(args.seeds, "--seeds", int),
+            arms=_list(args.arms, "--arms"),
+            num_points=args.num_points,
+        )
+    except ValueError as error:
+        raise SystemExit(str(error)) from None
     try:
         arms = resolve_arms(list(scale.arms))
         efficiency_names = (
@@ -149,10 +159,19 @@ def main(argv: list[str] | None = None) -> None:
     out.mkdir(parents=True, exist_ok=True)
     scale_file = out / "scale.json"
     scale_dict = asdict(scale)
-    if scale_file.exists() and json.loads(scale_file.read_text())["name"] != scale.name:
+    stored = json.loads(scale_file.read_text()) if scale_file.exists() else None
+    if stored is not None and stored["name"] != scale.name:
         raise SystemExit(
-            f"--output_dir={out} holds a `{json.loads(scale_file.read_text())['name']}` benchmark; "
+            f"--output_dir={out} holds a `{stored['name']}` benchmark; "
             f"use another --output_dir for --scale={scale.name} (runs of two scales must not mix)"
+        )
+    if stored is not None and stored.get("num_points", scale.num_points) != scale.num_points:
+        def clouds(num_points):
+            return f"{num_points} points per cloud" if num_points else "the env's default cloud size"
+
+        raise SystemExit(
+            f"--num_points: --output_dir={out} holds runs with {clouds(stored['num_points'])}, not "
+            f"{clouds(scale.num_points)}; use another --output_dir (its recorded demos would be reused)"
         )
     scale_file.write_text(json.dumps(scale_dict, indent=1, default=str))
     command = ["python", "-m", "benchmarks", *(argv if argv is not None else sys.argv[1:])]

@@ -126,13 +126,17 @@ class Scale:
         per_epoch = math.ceil(num_frames / self.batch_size)
         return self.epochs * per_epoch, self.save_every_epochs * per_epoch
 
-    def with_overrides(self, tasks=None, seeds=None, arms=None) -> "Scale":
-        """The same scale restricted/extended by --tasks, --seeds, --arms (None keeps the default)."""
+    def with_overrides(self, tasks=None, seeds=None, arms=None, num_points=None) -> "Scale":
+        """The same scale restricted/extended by --tasks, --seeds, --arms, --num_points (None keeps the default)."""
         changes = {
             k: tuple(v)
             for k, v in (("tasks", tasks), ("seeds", seeds), ("arms", arms))
             if v
         }
+        if num_points is not None:
+            if num_points < 1:
+                raise ValueError(f"--num_points: expected a positive number of points, got {num_points}")
+            changes["num_points"] = num_points
         return replace(self, **changes)
 
 

@@ -99,6 +99,9 @@ def test_scales():
     assert curves.steps_for(500, "kanweflow") == curves.steps_for(500) == (20_000, 2_000)
     assert len(paper.tasks) == 50
     assert smoke.with_overrides(seeds=[1, 2]).seeds == (1, 2)
+    assert curves.num_points is None and curves.with_overrides(num_points=4096).num_points == 4096
+    with pytest.raises(ValueError, match="--num_points"):
+        curves.with_overrides(num_points=0)
     with pytest.raises(ValueError, match="--scale"):
         get_scale("huge")
 

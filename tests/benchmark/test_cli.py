@@ -21,6 +21,7 @@ REPO = Path(__file__).resolve().parents[2]
         (["--tasks=,"], "--tasks: expected a comma-separated list"),
         (["--device=tpu"], "--device: expected cpu"),
         (["--threads=0"], "--threads: expected a positive number of threads, got 0"),
+        (["--num_points=0"], "--num_points: expected a positive number of points, got 0"),
     ],
 )
 def test_bad_flags_are_explained(flags, message, tmp_path):
@@ -46,6 +47,14 @@ def test_threads_reach_the_commands_it_runs(tmp_path, monkeypatch):
     main(["--scale=smoke", f"--output_dir={tmp_path}", "--skip_success", "--skip_efficiency", "--threads=1"])
     # `ledger.execute` starts every command with this process's environment.
     assert os.environ["OMP_NUM_THREADS"] == "1"
+
+
+def test_num_points_reach_the_scale_of_the_run(tmp_path):
+    main(["--scale=curves", f"--output_dir={tmp_path}", "--skip_success", "--skip_efficiency", "--num_points=4096"])
+    assert json.loads((tmp_path / "scale.json").read_text())["num_points"] == 4096
+    # The same output dir at another cloud size would train on the demos recorded at 4096 points.
+    with pytest.raises(SystemExit, match="--num_points: .* holds runs with 4096 points per cloud, not the env's default cloud size"):
+        main(["--scale=curves", f"--output_dir={tmp_path}", "--skip_success", "--skip_efficiency"])
 
 
 @pytest.mark.slow
