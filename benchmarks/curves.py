@@ -94,7 +94,8 @@ def _number(value, form: str) -> str:
 
 
 def table(record: dict) -> list[str]:
-    """Markdown: one row per checkpoint (task, arm, seed, step), then each run's SR1 / SR3 / SR5."""
+    """Markdown: one row per checkpoint (task, arm, seed, step), each run's SR1 / SR3 / SR5, then the two
+    arms at equal idle hours (`equal_hours`)."""
     lines = [
         "| task | arm | seed | step | success (Wilson 95%) | log wall-clock (h) | idle hours | loss "
         "| log10 CFM loss | log10 ACR loss | evaluation (s) |",
@@ -119,7 +120,36 @@ def table(record: dict) -> list[str]:
                     f"| {task} | {arm} | {seed} | {run.get('trained_at', '-')} "
                     f"| {' / '.join(f'{sr[k]:.1f}' for k in ('SR1', 'SR3', 'SR5'))} |"
                 )
-    return lines + summary
+    pairs = ["", "| task | seeds | KAN-We-Flow: step (idle hours): pooled success | FlowPolicy arm: the same |",
+             "|---|---|---|---|"]
+    for task in record["success"]:
+        pairs += equal_hours(record, task, "kanweflow", "flowpolicy")
+    return lines + summary + (pairs if len(pairs) > 3 else [])
+
+
+def equal_hours(record: dict, task: str, first: str, second: str) -> list[str]:
+    """Markdown rows: at each of `second`'s checkpoints, `first`'s checkpoint nearest in idle hours,
+    each arm's successes pooled over the seeds both arms ran at those checkpoints, Wilson 95%."""
+    runs = record["success"][task]["arms"]
+    seeds = sorted(set(runs.get(first, {})) & set(runs.get(second, {})), key=int)
+    rows = []
+    if not seeds:
+        return rows
+    by_step = {arm: {seed: {c["step"]: c for c in runs[arm][seed]["checkpoints"]} for seed in seeds} for arm in (first, second)}
+    first_steps = sorted(set.intersection(*(set(by_step[first][seed]) for seed in seeds)))
+    second_steps = sorted(set.intersection(*(set(by_step[second][seed]) for seed in seeds)))
+    for step in second_steps:
+        hours = idle_hours(record, second, step)
+        nearest = min(first_steps, key=lambda s: abs(idle_hours(record, first, s) - hours), default=None)
+        if nearest is None:
+            continue
+        cells = []
+        for arm, at in ((first, nearest), (second, step)):
+            checkpoints = [by_step[arm][seed][at] for seed in seeds]
+            k = sum(successes(c["pc_success"], c["n_episodes"]) for c in checkpoints)
+            cells.append(f"{at} ({idle_hours(record, arm, at):.2f} h): {interval_cell(k, sum(c['n_episodes'] for c in checkpoints))}")
+        rows.append(f"| {task} | {', '.join(seeds)} | {cells[0]} | {cells[1]} |")
+    return rows
 
 
 def plot(record: dict, path: Path) -> Path:

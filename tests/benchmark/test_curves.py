@@ -130,3 +130,20 @@ def test_the_committed_record_loads_and_draws(tmp_path):
     assert set(record["success"]) >= {"sweep-into-v3", "push-wall-v3"}
     assert not {"coffee-push-v3", "door-open-v3"} & set(record["success"])  # held out for independent checks
     assert curves.table(record)
+
+
+def test_equal_hours_pools_the_seeds_both_arms_ran_at_the_nearest_checkpoints():
+    def run(*pairs):
+        return {"checkpoints": [checkpoint(step, pc) for step, pc in pairs]}
+
+    record = record_with(
+        {
+            # KAN-We-Flow's 4,000 steps take 0.376 h at 0.338 s, the FlowPolicy arm's 2,000 0.385 h at 0.693 s.
+            "kanweflow": {"0": run((2000, 50.0), (4000, 50.0)), "1": run((2000, 0.0), (4000, 70.0)), "2": run((4000, 0.0))},
+            "flowpolicy": {"0": run((2000, 45.0)), "1": run((2000, 50.0), (4000, 100.0))},
+        }
+    )
+    # Seed 2 has no FlowPolicy run and seed 1's 4,000 has no seed-0 partner: neither enters.
+    assert curves.equal_hours(record, "push-wall-v3", "kanweflow", "flowpolicy") == [
+        "| push-wall-v3 | 0, 1 | 4000 (0.38 h): 24/40: 60.0 [44.6, 73.7] | 2000 (0.39 h): 19/40: 47.5 [32.9, 62.5] |"
+    ]
