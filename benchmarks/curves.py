@@ -111,7 +111,7 @@ def table(record: dict) -> list[str]:
                         f"| {task} | {arm} | {seed} | {c['step']} "
                         f"| {interval_cell(successes(c['pc_success'], c['n_episodes']), c['n_episodes'])} "
                         f"| {_number(None if train_s is None else train_s / 3600, '.2f')} "
-                        f"| {idle_hours(record, arm, c['step']):.2f} | {_number(c.get('loss'), '.3g')} "
+                        f"| {idle_hours(record, arm, c['step']):.2f} | {_number(c.get('loss'), '.3f')} "
                         f"| {_number(c.get('log10_cfm_loss'), '.2f')} | {_number(c.get('log10_acr_loss'), '.2f')} "
                         f"| {_number(c.get('eval_s'), '.0f')} |"
                     )

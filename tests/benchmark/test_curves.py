@@ -83,7 +83,7 @@ def test_table_rows_against_hand_computed_values():
     lines = curves.table(record)
     # Wilson 95% of 10/20: centre (0.5 + z^2/40) / (1 + z^2/20) = 0.5, half-width 0.2009 -> [29.9, 70.1];
     # of 20/20 the lower bound is n / (n + z^2) = 20 / 23.84 = 83.9. Idle hours: 2000 * 0.338 s = 0.19 h.
-    assert lines[2] == "| push-wall-v3 | kanweflow | 0 | 2000 | 10/20: 50.0 [29.9, 70.1] | 0.24 | 0.19 | 0.0571 | -2.83 | - | - |"
+    assert lines[2] == "| push-wall-v3 | kanweflow | 0 | 2000 | 10/20: 50.0 [29.9, 70.1] | 0.24 | 0.19 | 0.057 | -2.83 | - | - |"
     assert lines[3].startswith("| push-wall-v3 | kanweflow | 0 | 4000 | 20/20: 100.0 [83.9, 100.0] | - | 0.38 |")
     # SR1 the best checkpoint; SR3 and SR5 the mean of the best three (all there are).
     assert lines[-1] == "| push-wall-v3 | kanweflow | 0 | t0 | 100.0 / 75.0 / 75.0 |"
