@@ -122,6 +122,7 @@ OVERRIDES: dict[str, dict[str, str]] = {
     "python -m benchmarks.depth_speed": {"--repeats": "1", "--batches": "1"},
     "python -m benchmarks.server_decode": {"--repeats": "20"},
     "python -m benchmarks.training_step": {"--quick": ""},
+    "python -m benchmarks.object_points": {"--episodes": "1", "--episode_length": "2", "--points": "64"},
     # Beyond smoke, the benchmark's success stage runs for hours: these run its scale selection and the
     # efficiency stage (paper widths) for one arm; the success stage is the smoke test's.
     "python -m benchmarks": {"--skip_success": "", "--efficiency_arms": "kanweflow", "--device": "cpu"},
@@ -402,6 +403,23 @@ COMMANDS: dict[str, Run | Covered] = {
     '--threads=1 --output_dir=outputs/curves/sweep-into-v3 &': Run(),
     'nohup python -m benchmarks --scale=curves --tasks=push-wall-v3 --arms=flowpolicy --skip_efficiency '
     '--threads=1 --output_dir=outputs/curves/push-wall-v3 &': Run(),
+    'nohup python -m benchmarks --scale=curves --tasks=push-wall-v3 --arms=kanweflow --seeds=1 --skip_efficiency '
+    '--threads=1 --output_dir=outputs/curves/push-wall-v3 &': Run(),
+    'nohup python -m benchmarks --scale=curves --tasks=push-wall-v3 --arms=flowpolicy --seeds=1 --skip_efficiency '
+    '--threads=1 --output_dir=outputs/curves/push-wall-v3 &': Run(),
+    'python -m benchmarks --scale=curves --tasks=push-wall-v3 --arms=kanweflow,flowpolicy --seeds=1 '
+    '--skip_efficiency --threads=1 --evaluate_saved --output_dir=outputs/curves/push-wall-v3': Run(),
+    'nohup python -m benchmarks --scale=curves --tasks=sweep-into-v3 --arms=kanweflow --num_points=4096 '
+    '--skip_efficiency --threads=1 --output_dir=outputs/curves/sweep-into-v3-4096 &': Run(),
+    # docs/runs.md: the curves record in git (docs/data/curves.json).
+    'python -m benchmarks.curves collect --output_dir=outputs/curves/push-wall-v3 --trained_at=6fc3bb7': Covered(
+        "tests/benchmark/test_curves.py::test_cli_collect_round_trip_and_clear_errors",
+        "it writes the repository's record; the test merges a report into a scratch one"),
+    'python -m benchmarks.curves table': Run(expect=r"\| push-wall-v3 \| kanweflow \| 0 \| 20000 \| 20/20"),
+    'python -m benchmarks.curves plot': Run(overrides={"--out": "outputs/curves.png"}, creates=("outputs/curves.png",)),
+    # docs/benchmarks.md: the object's points in the cloud.
+    'python -m benchmarks.object_points --tasks=sweep-into-v3,push-wall-v3 --points=1024,2048': Run(
+        expect=r"\| sweep-into-v3 \| 64 \|"),
 }
 
 
