@@ -135,7 +135,10 @@ def equal_hours(record: dict, task: str, first: str, second: str) -> list[str]:
     rows = []
     if not seeds:
         return rows
-    by_step = {arm: {seed: {c["step"]: c for c in runs[arm][seed]["checkpoints"]} for seed in seeds} for arm in (first, second)}
+    by_step = {
+        arm: {seed: {c["step"]: c for c in runs[arm][seed]["checkpoints"]} for seed in seeds}
+        for arm in (first, second)
+    }
     first_steps = sorted(set.intersection(*(set(by_step[first][seed]) for seed in seeds)))
     second_steps = sorted(set.intersection(*(set(by_step[second][seed]) for seed in seeds)))
     for step in second_steps:
@@ -147,7 +150,8 @@ def equal_hours(record: dict, task: str, first: str, second: str) -> list[str]:
         for arm, at in ((first, nearest), (second, step)):
             checkpoints = [by_step[arm][seed][at] for seed in seeds]
             k = sum(successes(c["pc_success"], c["n_episodes"]) for c in checkpoints)
-            cells.append(f"{at} ({idle_hours(record, arm, at):.2f} h): {interval_cell(k, sum(c['n_episodes'] for c in checkpoints))}")
+            n = sum(c["n_episodes"] for c in checkpoints)
+            cells.append(f"{at} ({idle_hours(record, arm, at):.2f} h): {interval_cell(k, n)}")
         rows.append(f"| {task} | {', '.join(seeds)} | {cells[0]} | {cells[1]} |")
     return rows
 
