@@ -147,3 +147,10 @@ def test_equal_hours_pools_the_seeds_both_arms_ran_at_the_nearest_checkpoints():
     assert curves.equal_hours(record, "push-wall-v3", "kanweflow", "flowpolicy") == [
         "| push-wall-v3 | 0, 1 | 4000 (0.38 h): 24/40: 60.0 [44.6, 73.7] | 2000 (0.39 h): 19/40: 47.5 [32.9, 62.5] |"
     ]
+
+
+def test_the_docs_show_the_records_table():
+    # docs/benchmarks.md's learning-curve tables are `python -m benchmarks.curves table` pasted: they
+    # must change with the record.
+    docs = (curves.RECORD.parents[1] / "benchmarks.md").read_text()
+    assert "\n".join(curves.table(curves.load(curves.RECORD))) in docs
