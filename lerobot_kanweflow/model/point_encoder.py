@@ -17,8 +17,12 @@ Passes without autograd (the winners above, the consistency target, acting) run 
 over a few clouds at a time, so that no activation is larger than `NO_GRAD_CHUNK_ELEMENTS`. A
 training batch's whole-batch activation (64 clouds x 1024 points x 256 channels, 64 MB) is above
 glibc's largest mmap threshold (32 MB), so every such tensor is fresh memory that the kernel faults
-in and zeroes page by page, several times per layer; chunks come from the reused heap and stay in
-cache. Each point's features are computed by the same operations either way.
+in and zeroes page by page, several times per layer; a chunk of 2 MB comes from the reused heap and
+stays in a core's L2 cache from one layer to the next. Each point's features are computed by the
+same operations either way.
+
+The winners are `max(dim=1).indices`, which is `argmax(dim=1)` (the first maximal point on a tie)
+computed by the CPU's vectorised max kernel: `argmax` over a middle dimension runs element by element.
 """
 
 from __future__ import annotations
@@ -28,8 +32,8 @@ from collections.abc import Sequence
 import torch
 from torch import Tensor, nn
 
-# The widest activation of one no-grad chunk, in elements (8 MB in float32).
-NO_GRAD_CHUNK_ELEMENTS = 2**21
+# The widest activation of one no-grad chunk, in elements (2 MB in float32).
+NO_GRAD_CHUNK_ELEMENTS = 2**19
 
 
 class PointCloudEncoder(nn.Module):
@@ -64,7 +68,7 @@ class PointCloudEncoder(nn.Module):
             return self.point_mlp(points).amax(dim=1)
         with torch.no_grad():
             # (B, F): index of the max point per channel
-            winners = self._reduce_over_points(points, lambda features: features.argmax(dim=1))
+            winners = self._reduce_over_points(points, lambda features: features.max(dim=1).indices)
         selected = points.gather(1, winners.unsqueeze(-1).expand(-1, -1, points.shape[-1]))  # (B, F, in)
         # Row c holds all channels of channel c's winner; its own channel c is the max.
         return self.point_mlp(selected).diagonal(dim1=1, dim2=2)  # (B, F)

@@ -64,3 +64,22 @@ def test_no_grad_passes_in_chunks_equal_the_whole_cloud_max(monkeypatch):
     out = encoder(points)  # with autograd: winners in chunks, then the 16 winners of each cloud again
     assert calls == [3, 3, 1, 7]
     torch.testing.assert_close(out, encoder.projection(whole.amax(dim=1)), rtol=1e-12, atol=1e-12)
+
+
+def test_a_tie_sends_the_gradient_to_the_first_maximal_point_as_argmax_does():
+    """Every point appears twice: each channel's gradient goes to the first copy of its winner only."""
+    torch.manual_seed(3)
+    encoder = PointCloudEncoder(3, hidden_dims=(8, 16)).double()
+    cloud = torch.randn(2, 150, 3, dtype=torch.float64)
+    points = torch.cat([cloud, cloud], dim=1).requires_grad_(True)  # (2, 300, 3), N > F = 16
+    weight = torch.randn(2, 64, dtype=torch.float64)  # not a plain sum: the final LayerNorm's sum is constant
+    (encoder(points) * weight).sum().backward()
+    assert points.grad[:, :150].abs().max() > 0 and points.grad[:, 150:].abs().max() == 0
+    # The reference: argmax's winners of the plain per-point MLP, the gradient of their features.
+    with torch.no_grad():
+        winners = encoder.point_mlp(points).argmax(dim=1)  # (2, 16)
+    reference = cloud.clone().requires_grad_(True)
+    features = encoder.point_mlp(reference)  # (2, 150, 16)
+    pooled = features.gather(1, winners.unsqueeze(1)).squeeze(1)
+    (encoder.projection(pooled) * weight).sum().backward()
+    torch.testing.assert_close(points.grad[:, :150], reference.grad, rtol=1e-10, atol=1e-12)
