@@ -14,10 +14,13 @@ batch 32) and runs, for each lever setting, from the same seed:
   interleaved rounds so that a change of machine load hits every setting alike.
 
 Lever settings, each with the levers of the ones before it ("before" is the step without any):
-- `no_grad_chunks`: the point encoder's passes without autograd run a few clouds at a time
-  (`model/point_encoder.py`, `NO_GRAD_CHUNK_ELEMENTS`); "before" runs them over the whole batch.
+- `no_grad_chunks`: the point encoder's passes without autograd run a few clouds at a time, 2 MB of
+  activation per piece, and pick the winners with `max(dim=1).indices` (`model/point_encoder.py`);
+  "before" runs them over the whole batch and picks the winners with `argmax(dim=1)`.
 - `target_thread`: the consistency target's pass on a second thread beside the online one
-  (`--policy.target_pass_thread`, `policy/target_pass.py`); before it, one after the other.
+  (`--policy.no_grad_thread`, `policy/no_grad_thread.py`); before it, one after the other.
+- `averages_thread`: the weight averages' update after the optimizer step on that thread too (the
+  same switch), queued before the next target pass; before it, `update()` waits for it.
 - `one_thread`: the whole step with one intra-op thread (what `OMP_NUM_THREADS=1` gives
   `lerobot-train`); the others run with torch's default.
 
@@ -45,7 +48,7 @@ WIDTHS = {
     "demo": {"down_dims": (128, 256, 512), "blocks_per_stage": 1, "pointcloud_hidden_dims": (32, 64, 128)},
     "paper": {},
 }
-SETTINGS = ("before", "no_grad_chunks", "target_thread", "one_thread")
+SETTINGS = ("before", "no_grad_chunks", "target_thread", "averages_thread", "one_thread")
 
 
 @contextmanager
@@ -56,17 +59,26 @@ def lever_setting(name: str, policy):
     if name not in SETTINGS:
         raise ValueError(f"setting: expected one of {SETTINGS}, got {name!r}")
     on = SETTINGS[1 : SETTINGS.index(name) + 1]
-    saved = point_encoder.NO_GRAD_CHUNK_ELEMENTS, policy.config.target_pass_thread, torch.get_num_threads()
+    saved = (point_encoder.NO_GRAD_CHUNK_ELEMENTS, point_encoder.winning_points, policy.config.no_grad_thread,
+             torch.get_num_threads())
     if "no_grad_chunks" not in on:
         point_encoder.NO_GRAD_CHUNK_ELEMENTS = 2**62  # one chunk: the whole batch
-    policy.config.target_pass_thread = "target_thread" in on
+        point_encoder.winning_points = lambda features: features.argmax(dim=1)
+    policy.config.no_grad_thread = "target_thread" in on
+    if "target_thread" in on and "averages_thread" not in on:
+        def update_and_wait():
+            type(policy).update(policy)
+            policy.settle_averages()
+
+        policy.update = update_and_wait
     if "one_thread" in on:
         torch.set_num_threads(1)
     try:
         yield
     finally:
-        point_encoder.NO_GRAD_CHUNK_ELEMENTS, policy.config.target_pass_thread = saved[:2]
-        torch.set_num_threads(saved[2])
+        point_encoder.NO_GRAD_CHUNK_ELEMENTS, point_encoder.winning_points, policy.config.no_grad_thread = saved[:3]
+        policy.__dict__.pop("update", None)
+        torch.set_num_threads(saved[3])
 
 
 def build_policy(widths: dict, num_points: int, seed: int, device: str):

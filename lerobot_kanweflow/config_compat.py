@@ -1,7 +1,8 @@
-"""Loading configs saved with the flat field names the config had before its groups.
+"""Loading configs saved with field names the config no longer has: the flat names of before its
+groups, and renamed fields.
 
-Checkpoints written then have `"inference_backend": "torch"`, `"calibration": "group_kan"`, ... at the top
-level of `config.json` (and `train_config.json`). LeRobot parses a saved config with draccus, which
+Checkpoints written then have `"inference_backend": "torch"`, `"calibration": "group_kan"`,
+`"target_pass_thread": true`, ... at the top level of `config.json` (and `train_config.json`). LeRobot parses a saved config with draccus, which
 refuses unknown keys and does not allow a custom decoder for a policy config (a choice type). So the
 old names stay accepted as hidden fields: `init=False` keeps them off the command line and out of
 `--help`, draccus sets them after building the config, and `LegacyFlatFields.__setattr__` moves each
@@ -19,6 +20,7 @@ from draccus.parsers import encoding
 # Old flat name -> its place today: a new name, or (group, field).
 LEGACY_FIELDS: dict[str, tuple[str, ...]] = {
     "calibration": ("channel_calibration",),
+    "target_pass_thread": ("no_grad_thread",),
     "cam_reduction": ("channel_affinity_reduction",),
     "inference_backend": ("inference", "backend"),
     "onnx_path": ("inference", "onnx_path"),

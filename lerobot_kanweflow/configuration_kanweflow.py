@@ -229,10 +229,11 @@ class KANWeFlowConfig(PreTrainedConfig, LegacyFlatFields):
     loss_reduction: str = "mean"
     acr_weight: float = 1.0  # lambda_ACR of Eq. 26 (0 turns ACR off)
     target_ema_decay: float = 0.95  # the EMA target network theta^- (paper IV-C); unused with "online"
-    # On a CPU, run theta^-'s pass (its encoders and velocity, no gradient) on a second thread while the online
-    # network's runs, the intra-op threads split between the two: the same values, in less time on more than one
-    # core (policy/target_pass.py, docs/speed.md).
-    target_pass_thread: bool = True
+    # On a CPU, run the step's work without gradient on a second thread beside the online network's pass:
+    # theta^-'s pass (its encoders and velocity; the intra-op threads split between the two) and the updates of
+    # the weight averages after the optimizer step. The same values, in less time on more than one core
+    # (policy/no_grad_thread.py, docs/speed.md).
+    no_grad_thread: bool = True
     # One network evaluation per chunk (the paper's point); more Euler steps are allowed.
     num_inference_steps: int = 1
     # The projection Pi_a onto the action space (Section III-E, after Eq. 26): clip normalised actions to [-1, 1].

@@ -36,6 +36,11 @@ from torch import Tensor, nn
 NO_GRAD_CHUNK_ELEMENTS = 2**19
 
 
+def winning_points(features: Tensor) -> Tensor:
+    """(B, N, F) per-point features -> (B, F): the index of each channel's first maximal point (argmax's)."""
+    return features.max(dim=1).indices
+
+
 class PointCloudEncoder(nn.Module):
     """(B, N, in_channels) -> (B, out_dim); any N >= 1, order of points irrelevant."""
 
@@ -68,7 +73,7 @@ class PointCloudEncoder(nn.Module):
             return self.point_mlp(points).amax(dim=1)
         with torch.no_grad():
             # (B, F): index of the max point per channel
-            winners = self._reduce_over_points(points, lambda features: features.max(dim=1).indices)
+            winners = self._reduce_over_points(points, winning_points)
         selected = points.gather(1, winners.unsqueeze(-1).expand(-1, -1, points.shape[-1]))  # (B, F, in)
         # Row c holds all channels of channel c's winner; its own channel c is the max.
         return self.point_mlp(selected).diagonal(dim1=1, dim2=2)  # (B, F)

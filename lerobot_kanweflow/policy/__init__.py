@@ -5,5 +5,6 @@
 - `backends`: what computes a chunk when acting (eager/compiled PyTorch or ONNX Runtime), picked once.
 - `real_time_chunking`: where the flow of a Real-Time Chunking chunk starts.
 - `model_card`: the Hub model card section that names the paper and this plugin.
-- `target_pass`: the thread the consistency target's training pass runs on, beside the online one.
+- `no_grad_thread`: the thread the training step's work without autograd (the consistency target's
+  pass, the weight averages' updates) runs on, beside the online pass.
 """

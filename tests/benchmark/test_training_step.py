@@ -21,6 +21,7 @@ def test_quick_run_times_every_setting_and_the_chunked_losses_equal_the_whole_ba
             calls.append((point_encoder.NO_GRAD_CHUNK_ELEMENTS, pieces))
 
     monkeypatch.setattr(point_encoder.PointCloudEncoder, "_reduce_over_points", counting)
+    winning_points = point_encoder.winning_points
     # 5 clouds of 64 points x 64 channels per chunk: the batch's 64 clouds (32 x 2 steps) in 13 pieces.
     monkeypatch.setattr(point_encoder, "NO_GRAD_CHUNK_ELEMENTS", 5 * 64 * 64)
     out = tmp_path / "step.json"
@@ -33,8 +34,8 @@ def test_quick_run_times_every_setting_and_the_chunked_losses_equal_the_whole_ba
     before, chunked = run["losses"]["before"], run["losses"]["no_grad_chunks"]
     assert len(before) == 3 and len(set(before)) == 3  # a trajectory, not one repeated value
     assert max(abs(a - b) / abs(b) for a, b in zip(chunked, before)) < 1e-6
-    # The target pass on a second thread and one intra-op thread keep the trajectory too.
-    for setting in ("target_thread", "one_thread"):
+    # The target pass and the averages on a second thread and one intra-op thread keep the trajectory too.
+    for setting in ("target_thread", "averages_thread", "one_thread"):
         losses = run["losses"][setting]
         assert max(abs(a - b) / abs(b) for a, b in zip(losses, before, strict=True)) < 1e-5, setting
     # "before" is one pass over the whole batch, the lever's setting 13 pieces.
@@ -42,3 +43,4 @@ def test_quick_run_times_every_setting_and_the_chunked_losses_equal_the_whole_ba
     assert {tuple(pieces) for budget, pieces in calls if budget != 2**62} == {(5,) * 12 + (4,)}
     # The lever's setting is restored afterwards.
     assert point_encoder.NO_GRAD_CHUNK_ELEMENTS == 5 * 64 * 64
+    assert point_encoder.winning_points is winning_points

@@ -82,7 +82,7 @@ def test_ema_target_runs_the_target_model_without_gradients():
     policy = make_policy()
     calls = record_velocity_calls(policy)
     policy.forward(training_batch())
-    # The two passes may run at the same time (`target_pass_thread`), so in either order.
+    # The two passes may run at the same time (`no_grad_thread`), so in either order.
     outputs = {name: output for name, _, output in calls}
     assert sorted(name for name, _, _ in calls) == ["online", "target"]
     assert outputs["online"].requires_grad and not outputs["target"].requires_grad

@@ -66,14 +66,15 @@ def test_compat_checkpoint_restores_online_and_target_weights_exactly():
 
 def test_the_flat_names_of_old_configs_land_in_their_groups_and_are_not_saved_again(tmp_path):
     """The artifact's flat `calibration`/`cam_reduction`, plus the flat deployment names configs had
-    before the groups (as `config.json` of such a checkpoint lists them), load into their new places."""
+    before the groups and the renamed `target_pass_thread` (as `config.json` of such a checkpoint
+    lists them), load into their new places."""
     import json
 
     flat = json.loads((ARTIFACT / "config.json").read_text())
     assert {"calibration", "cam_reduction"} <= flat.keys()
     flat.update(inference_backend="onnxruntime", onnx_path="exported.onnx", onnx_threads=3, compile_model=True,
                 compile_mode="max-autotune", rtc_start_time=0.3, depth_calibration=None, depth_num_points=256,
-                depth_sampling="random", depth_max_empty_frames=5)
+                depth_sampling="random", depth_max_empty_frames=5, target_pass_thread=False)
     (tmp_path / "old").mkdir()
     (tmp_path / "old" / "config.json").write_text(json.dumps(flat))
     register_third_party_plugins()
@@ -86,10 +87,11 @@ def test_the_flat_names_of_old_configs_land_in_their_groups_and_are_not_saved_ag
     (tmp_path / "new").mkdir()
     depth = config.depth
     assert (depth.calibration, depth.num_points, depth.sampling, depth.max_empty_frames) == (None, 256, "random", 5)
+    assert config.no_grad_thread is False
     config._save_pretrained(tmp_path / "new")
     rewritten = json.loads((tmp_path / "new" / "config.json").read_text())
     assert not {"calibration", "cam_reduction", "inference_backend", "rtc_start_time", "compile_model",
-                "depth_num_points"} & rewritten.keys()
+                "depth_num_points", "target_pass_thread"} & rewritten.keys()
     assert rewritten["inference"]["rtc_start_time"] == 0.3 and rewritten["type"] == "kanweflow"
 
 
