@@ -122,6 +122,8 @@ OVERRIDES: dict[str, dict[str, str]] = {
     "python -m benchmarks.depth_speed": {"--repeats": "1", "--batches": "1"},
     "python -m benchmarks.server_decode": {"--repeats": "20"},
     "python -m benchmarks.training_step": {"--quick": ""},
+    # HEAD: a commit every checkout has (a shallow clone may lack the docs' baseline).
+    "python -m benchmarks.train_throughput": {"--quick": "", "--baseline": "HEAD"},
     "python -m benchmarks.object_points": {"--episodes": "1", "--episode_length": "2", "--points": "64"},
     # Beyond smoke, the benchmark's success stage runs for hours: these run its scale selection and the
     # efficiency stage (paper widths) for one arm; the success stage is the smoke test's.
@@ -383,6 +385,7 @@ COMMANDS: dict[str, Run | Covered] = {
     'python -m benchmarks.speed --quick --compile-backend=eager --json '
     'outputs/speed/quick.json': Run(),
     'python -m benchmarks.training_step': Run(expect=r"no_grad_chunks"),
+    'python -m benchmarks.train_throughput --baseline=f85cbf1': Run(expect=r"quick/current/1 +: .* the baseline's"),
     'make benchmark-gpu': Covered(
         "tests/benchmark/test_speed.py::test_quick_run_reports_every_figure_and_the_backends_agree",
         "needs a GPU; its two commands run at --quick sizes on the CPU there and in "

@@ -1,0 +1,164 @@
+"""`lerobot-train`'s samples/s with this checkout's plugin against an earlier commit's, side by side:
+
+    python -m benchmarks.train_throughput --baseline=f85cbf1
+    python -m benchmarks.train_throughput --baseline=f85cbf1 --quick   # tiny widths: checks the plumbing
+
+The baseline commit's package is unpacked into a temporary folder (`git archive`) and put first on
+`PYTHONPATH`, so LeRobot's plugin discovery imports it instead of the installed one; everything else
+(LeRobot, torch, the dataset, the flags) is shared. For each widths (the demo's and the paper's) it
+trains `--policy.type=kanweflow` on one synthetic dataset of Meta-World shapes (10 episodes of 52
+frames, 1024-point clouds, 9-d state, 4-d action: the size of the paper's 10 demos of one task) with
+the streaming reader and one worker (`make demo`'s reader), batch 32. Its rate is the wall-clock one:
+samples trained between the first and the last log line over the time between their arrival (read
+as lerobot-train prints them), so the start-up and the first log window are left out and data loading,
+the pre-processor and logging are in. Beside it, LeRobot's own parts, medians over the log windows
+after the first: `updt_s` (forward, backward, clipping, optimizer, `update()`) and `data_s` (the
+longest wait for a batch in the window: LeRobot's `MetricsTracker` keeps the max). Runs alternate
+between the versions over `--rounds` rounds, so that a change of machine load hits both alike.
+Each run is one row: its version, widths, `OMP_NUM_THREADS` and the figures. `--json PATH` keeps them
+all with the machine, its load and both commits.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import re
+import statistics
+import subprocess
+import sys
+import tarfile
+import tempfile
+import time
+from pathlib import Path
+
+from .report import source_revision
+from .synthetic_dataset import write_synthetic_dataset
+
+BIN = Path(sys.executable).parent
+REPOSITORY = Path(__file__).resolve().parent.parent
+WIDTHS = {
+    "demo": {"down_dims": "[128,256,512]", "blocks_per_stage": "1", "pointcloud_hidden_dims": "[32,64,128]"},
+    "paper": {},
+}
+# benchmarks.speed's tiny widths, as flags.
+QUICK_WIDTHS = {"quick": {"down_dims": "[32,64,128]", "blocks_per_stage": "1", "time_embed_dim": "32",
+                          "pointcloud_hidden_dims": "[16,32,64]"}}
+_LOG_FIELD = re.compile(r"\b(step|updt_s|data_s):([0-9.]+)")
+
+
+def unpack_commit(commit: str, into: Path) -> Path:
+    """The files of `commit` under `into` (a folder to put first on PYTHONPATH)."""
+    archive = subprocess.run(["git", "-C", str(REPOSITORY), "archive", "--format=tar", commit],
+                             capture_output=True, check=True).stdout
+    into.mkdir(parents=True, exist_ok=True)
+    archive_path = into.parent / f"{into.name}.tar"
+    archive_path.write_bytes(archive)
+    with tarfile.open(archive_path) as tar:
+        tar.extractall(into, filter="data")
+    archive_path.unlink()
+    return into
+
+
+def log_window(line: str) -> dict[str, float] | None:
+    """The step, `updt_s` and `data_s` of a lerobot-train log line, or None for another line."""
+    fields = dict(_LOG_FIELD.findall(line))
+    if not {"step", "updt_s", "data_s"} <= fields.keys():
+        return None
+    return {name: float(value) for name, value in fields.items()}
+
+
+def train_run(code_root: Path, dataset_root: Path, output_dir: Path, widths: dict, steps: int, log_freq: int,
+              threads: int | None, batch_size: int = 32, timeout_s: int = 1800) -> dict:
+    """One lerobot-train run with the plugin found first under `code_root`: its wall-clock samples/s, LeRobot's parts."""
+    command = [
+        str(BIN / "lerobot-train"), "--policy.type=kanweflow", f"--dataset.repo_id=local/{dataset_root.name}",
+        f"--dataset.root={dataset_root}", "--dataset.streaming=true", "--num_workers=1",
+        f"--batch_size={batch_size}", f"--steps={steps}", f"--log_freq={log_freq}", "--save_checkpoint=false",
+        "--env_eval_freq=0", "--policy.device=cpu", "--policy.push_to_hub=false", "--wandb.enable=false",
+        f"--output_dir={output_dir}", *(f"--policy.{name}={value}" for name, value in widths.items()),
+    ]
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(code_root), os.environ.get("PYTHONPATH", "")]))
+    env.pop("OMP_NUM_THREADS", None)
+    if threads is not None:
+        env["OMP_NUM_THREADS"] = str(threads)
+    windows, tail = [], []
+    with subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env) as proc:
+        for line in proc.stdout:  # LeRobot's logging writes each record at once: it arrives when logged
+            window = log_window(line)
+            if window is not None:
+                windows.append({**window, "arrived_s": time.perf_counter()})
+            tail = (tail + [line])[-200:]
+        returncode = proc.wait(timeout=timeout_s)
+    if returncode != 0:
+        raise RuntimeError(f"lerobot-train failed ({returncode}):\n{''.join(tail)[-4000:]}")
+    if len(windows) < 2:
+        raise RuntimeError(f"lerobot-train logged fewer than two timing lines:\n{''.join(tail)[-4000:]}")
+    first, last = windows[0], windows[-1]
+    rate = batch_size * (last["step"] - first["step"]) / (last["arrived_s"] - first["arrived_s"])
+    return {"samples_per_s": rate, "update_s": statistics.median(w["updt_s"] for w in windows[1:]),
+            "data_s": statistics.median(w["data_s"] for w in windows[1:]), "windows": windows}
+
+
+def parse_args(argv: list[str] | None) -> argparse.Namespace:
+    parser = argparse.ArgumentParser(prog="python -m benchmarks.train_throughput", description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--baseline", required=True, help="the commit to compare this checkout against")
+    parser.add_argument("--rounds", type=int, default=1)
+    parser.add_argument("--quick", action="store_true", help="tiny widths, 64 points, a few steps")
+    parser.add_argument("--json", type=Path, help="write every figure here")
+    return parser.parse_args(argv)
+
+
+def main(argv: list[str] | None = None) -> dict:
+    args = parse_args(argv)
+    if args.quick:
+        configs, points, steps, log_freq, rounds = QUICK_WIDTHS, 64, 6, 2, 1
+    else:
+        configs, points, steps, log_freq, rounds = WIDTHS, 1024, 70, 10, args.rounds
+    # (widths, version, OMP_NUM_THREADS): the baseline with torch's default, this checkout with it and,
+    # at the demo's widths, with one thread (what docs/speed.md recommends there on two cores).
+    runs = [(name, version, None) for name in configs for version in ("baseline", "current")]
+    runs += [(name, "current", 1) for name in configs if name in ("demo", "quick")]
+    baseline = subprocess.run(["git", "-C", str(REPOSITORY), "rev-parse", args.baseline],
+                              capture_output=True, text=True, check=True).stdout.strip()
+    figures = {
+        "machine": {"processor": platform.processor() or platform.machine(), "cpus": os.cpu_count(),
+                    "load_average_start": os.getloadavg()},
+        "commit": source_revision(), "baseline": baseline, "runs": {},
+    }
+    commit = figures["commit"]
+    print(f"commit {(commit['commit'] or 'unknown')[:7]}{' (uncommitted changes)' if commit['dirty'] else ''} "
+          f"against {baseline[:7]}, {figures['machine']['processor']}, {figures['machine']['cpus']} CPUs, "
+          f"load {figures['machine']['load_average_start'][0]:.2f}; batch 32, {points} points, {steps} steps")
+    with tempfile.TemporaryDirectory() as tmp:
+        tmp = Path(tmp)
+        roots = {"baseline": unpack_commit(baseline, tmp / "baseline"), "current": REPOSITORY}
+        dataset = write_synthetic_dataset(tmp / "clouds", num_episodes=10, episode_length=52, num_points=points)
+        samples: dict[str, list[dict]] = {}
+        for round_index in range(rounds):
+            for name, version, threads in runs:
+                key = f"{name}/{version}/{threads or 'default'}"
+                run = train_run(roots[version], dataset, tmp / f"train_{round_index}_{key.replace('/', '_')}",
+                                configs[name], steps, log_freq, threads)
+                samples.setdefault(key, []).append(run)
+                print(f"  round {round_index + 1}: {name:5s} widths, {version:8s}, OMP_NUM_THREADS={threads or 'default':7}: "
+                      f"updt_s {run['update_s']:.3f}, data_s {run['data_s']:.3f} -> {run['samples_per_s']:.1f} samples/s",
+                      flush=True)
+    for key, rounds_of_key in samples.items():
+        name = key.split("/")[0]
+        rate = statistics.median(r["samples_per_s"] for r in rounds_of_key)
+        base = statistics.median(r["samples_per_s"] for r in samples[f"{name}/baseline/default"])
+        figures["runs"][key] = {"rounds": rounds_of_key, "samples_per_s": rate, "over_baseline": rate / base}
+        print(f"{key:26s}: {rate:6.1f} samples/s (median of {len(rounds_of_key)} runs), x{rate / base:.2f} the baseline's")
+    figures["machine"]["load_average_end"] = os.getloadavg()
+    if args.json:
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        args.json.write_text(json.dumps(figures, indent=1))
+    return figures
+
+
+if __name__ == "__main__":
+    main()
