@@ -55,6 +55,16 @@ def hardware() -> dict:
     return info
 
 
+def write_figures(figures: dict, path: Path | None) -> None:
+    """Stamp the load average at the end on `figures["machine"]` and, given a path, write them there as JSON."""
+    import os
+
+    figures["machine"]["load_average_end"] = os.getloadavg()
+    if path is not None:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(json.dumps(figures, indent=1, default=str))
+
+
 def source_revision(directory: Path | None = None) -> dict:
     """The git commit of the code that produced the report and whether its checkout had uncommitted changes.
 

@@ -45,7 +45,7 @@ from torch.utils._python_dispatch import TorchDispatchMode
 from torch.utils.flop_counter import FlopCounterMode
 
 from .arms import ARMS, arm_overrides
-from .report import source_revision
+from .report import source_revision, write_figures
 
 NUM_POINTS = 1024
 SECTIONS = ("act", "unet", "train", "diffusion", "data", "bounds")
@@ -576,10 +576,8 @@ def main(argv: list[str] | None = None) -> dict:
     if "bounds" in args.sections and not device.startswith("cuda"):
         figures["bounds"] = bounds(policy, figures)
 
-    figures["machine"]["load_average_end"] = os.getloadavg()
+    write_figures(figures, args.json)
     if args.json is not None:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps(figures, indent=1, default=str))
         print(f"wrote {args.json}")
     return figures
 

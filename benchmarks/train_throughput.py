@@ -22,7 +22,6 @@ all with the machine, its load and both commits.
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import platform
 import re
@@ -34,7 +33,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from .report import source_revision
+from .report import source_revision, write_figures
 from .synthetic_dataset import write_synthetic_dataset
 
 BIN = Path(sys.executable).parent
@@ -153,10 +152,7 @@ def main(argv: list[str] | None = None) -> dict:
         base = statistics.median(r["samples_per_s"] for r in samples[f"{name}/baseline/default"])
         figures["runs"][key] = {"rounds": rounds_of_key, "samples_per_s": rate, "over_baseline": rate / base}
         print(f"{key:26s}: {rate:6.1f} samples/s (median of {len(rounds_of_key)} runs), x{rate / base:.2f} the baseline's")
-    figures["machine"]["load_average_end"] = os.getloadavg()
-    if args.json:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps(figures, indent=1))
+    write_figures(figures, args.json)
     return figures
 
 

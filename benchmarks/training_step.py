@@ -30,7 +30,6 @@ Lever settings, each with the levers of the ones before it ("before" is the step
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import platform
 import statistics
@@ -40,7 +39,7 @@ from pathlib import Path
 
 import torch
 
-from .report import source_revision
+from .report import source_revision, write_figures
 from .speed import QUICK_WIDTHS, random_batch, update_step
 
 # examples/demo.py's SMALL_MODEL, and the config defaults (the paper's widths).
@@ -202,10 +201,7 @@ def main(argv: list[str] | None = None) -> dict:
                   f"(min {row['min_ms']:.1f}, {row['steps']} steps), {row['samples_per_s']:6.1f} samples/s, "
                   f"x{row['samples_per_s'] / base:.2f}; {len(reference)}-step losses within "
                   f"{deviation[s]:.1e} (relative) of before", flush=True)
-    figures["machine"]["load_average_end"] = os.getloadavg()
-    if args.json:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps(figures, indent=1))
+    write_figures(figures, args.json)
     return figures
 
 
