@@ -162,7 +162,8 @@ def test_runtime_refuses_a_file_that_is_not_an_export(tmp_path):
         [helper.make_tensor_value_info("y", TensorProto.FLOAT, [1])],
     )
     path = tmp_path / "other.onnx"
-    onnx.save(helper.make_model(graph), path)
+    # An explicit released opset: onnx's default can be newer than the installed ONNX Runtime accepts.
+    onnx.save(helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)]), path)
     with pytest.raises(ValueError, match="not a kanweflow-export file"):
         OnnxRuntimeChunk(path)
 
