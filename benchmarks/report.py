@@ -6,6 +6,7 @@ values equal the SR1 of its Tables IV/V (Pen 68.0, Door 83.0).
 """
 
 import json
+import os
 import platform
 import shlex
 import subprocess
@@ -57,8 +58,6 @@ def hardware() -> dict:
 
 def write_figures(figures: dict, path: Path | None) -> None:
     """Stamp the load average at the end on `figures["machine"]` and, given a path, write them there as JSON."""
-    import os
-
     figures["machine"]["load_average_end"] = os.getloadavg()
     if path is not None:
         path.parent.mkdir(parents=True, exist_ok=True)
