@@ -45,6 +45,9 @@ class Arm:
     # `lerobot-eval` flags it adds. None: the arm trains its own runs.
     evaluates: str | None = None
     eval_flags: tuple[str, ...] = ()
+    # True: the paper's widths (the config defaults) whatever widths the scale sets, e.g. to compare
+    # the paper's model with the scale's reduced one at equal wall-clock.
+    paper_widths: bool = False
 
     @property
     def uses_images(self) -> bool:
@@ -86,6 +89,7 @@ _TRAINED_ARMS = {
     arm.name: arm
     for arm in (
         Arm("kanweflow", "KAN-We-Flow", "kanweflow"),
+        Arm("kanweflow_paper_widths", "KAN-We-Flow at the paper's widths", "kanweflow", paper_widths=True),
         Arm(
             "flowpolicy",
             "FlowPolicy (its CFM + DP3 UNet)",
@@ -217,7 +221,8 @@ def resolve_arms(names: list[str]) -> list[Arm]:
 
 def arm_overrides(arm: Arm, width_overrides: dict[str, dict]) -> dict:
     """The arm's config overrides with the scale's widths for its family (the arm's own keys win)."""
-    return {**width_overrides.get(arm.family, {}), **arm.overrides}
+    widths = {} if arm.paper_widths else width_overrides.get(arm.family, {})
+    return {**widths, **arm.overrides}
 
 
 def _flag_value(value) -> str:

@@ -65,10 +65,13 @@ DEMO_WIDTHS = {
     "rwkv_kan": {"down_dims": (128, 256, 512), "blocks_per_stage": 1, "pointcloud_hidden_dims": (32, 64, 128)},
     "unet": {"unet_down_dims": (128, 256, 512), "pointcloud_hidden_dims": (32, 64, 128)},
 }
-# The arms of the paper's tables (the objective study's extra arms train the same networks, and an
-# evaluation variant acts with its base arm's network).
+# The arms of the paper's tables (the objective study's extra arms train the same networks, an
+# evaluation variant acts with its base arm's network, and at the paper's widths a paper-widths arm is
+# its base arm).
 PAPER_ARMS = tuple(
-    name for name, arm in ARMS.items() if name not in TRAINING_ONLY_ARMS and arm.evaluates is None
+    name
+    for name, arm in ARMS.items()
+    if name not in TRAINING_ONLY_ARMS and arm.evaluates is None and not arm.paper_widths
 )
 OBJECTIVE_ARMS = (
     "kanweflow",
@@ -244,7 +247,9 @@ def get_scale(name: str) -> Scale:
             # FlowPolicy's `lerobot-train` step at these widths is the slower one: 10,000 of its steps take
             # KAN-We-Flow's 20,000 in wall-clock on the 2-core CPU (measured in docs/benchmarks.md,
             # "Learning curves"), with LeRobot's cosine schedule over its own 10,000.
-            steps_by_arm={"flowpolicy": 10_000},
+            # The paper's widths on the same budget of wall-clock: about 3x KAN-We-Flow's step at the demo's
+            # widths (docs/benchmarks.md, "The update step, lever by lever").
+            steps_by_arm={"flowpolicy": 10_000, "kanweflow_paper_widths": 6_000},
         )
     raise ValueError(f"--scale: expected one of {', '.join(SCALES)}; got {name!r}")
 
