@@ -247,9 +247,9 @@ def get_scale(name: str) -> Scale:
             # FlowPolicy's `lerobot-train` step at these widths is the slower one: 10,000 of its steps take
             # KAN-We-Flow's 20,000 in wall-clock on the 2-core CPU (measured in docs/benchmarks.md,
             # "Learning curves"), with LeRobot's cosine schedule over its own 10,000.
-            # The paper's widths on the same budget of wall-clock: about 3x KAN-We-Flow's step at the demo's
-            # widths (docs/benchmarks.md, "The update step, lever by lever").
-            steps_by_arm={"flowpolicy": 10_000, "kanweflow_paper_widths": 6_000},
+            # The paper's widths on about the same wall-clock: their `lerobot-train` step here is about 0.75 s
+            # with one thread, against the demo widths' 0.34 (docs/benchmarks.md, "Learning curves").
+            steps_by_arm={"flowpolicy": 10_000, "kanweflow_paper_widths": 8_000},
         )
     raise ValueError(f"--scale: expected one of {', '.join(SCALES)}; got {name!r}")
 

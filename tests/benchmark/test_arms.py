@@ -159,3 +159,29 @@ def test_the_online_weights_variant_is_kanweflow_acting_without_its_ema(tmp_path
     loaded = PreTrainedConfig.from_pretrained(tmp_path, cli_overrides=get_cli_overrides("policy", variant.eval_flags))
     assert loaded.ema.enable is False
     assert loaded.ema.power == saved.ema.power
+
+
+def test_the_paper_widths_arm_ignores_the_scales_widths():
+    from lerobot.policies.factory import make_policy_config
+
+    from benchmarks.scales import DEMO_WIDTHS, PAPER_ARMS
+
+    def config(name):
+        return make_policy_config(
+            "kanweflow",
+            input_features=dict(METAWORLD_FEATURES),
+            output_features=dict(ACTION_FEATURE),
+            **arm_overrides(ARMS[name], DEMO_WIDTHS),
+        )
+
+    defaults = make_policy_config(
+        "kanweflow", input_features=dict(METAWORLD_FEATURES), output_features=dict(ACTION_FEATURE)
+    )
+    paper, demo = config("kanweflow_paper_widths"), config("kanweflow")
+    for key, value in DEMO_WIDTHS["rwkv_kan"].items():
+        assert getattr(demo, key) == value
+        assert getattr(paper, key) == getattr(defaults, key) != value
+    # At the paper scale (no width overrides) it would train the kanweflow arm again.
+    assert "kanweflow_paper_widths" not in PAPER_ARMS
+    curves = get_scale("curves")
+    assert curves.steps_for(520, "kanweflow_paper_widths") == (8_000, 2_000)
