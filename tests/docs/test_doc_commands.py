@@ -414,6 +414,10 @@ COMMANDS: dict[str, Run | Covered] = {
     '--skip_efficiency --threads=1 --evaluate_saved --output_dir=outputs/curves/push-wall-v3': Run(),
     'nohup python -m benchmarks --scale=curves --tasks=sweep-into-v3 --arms=kanweflow --num_points=4096 '
     '--skip_efficiency --threads=1 --output_dir=outputs/curves/sweep-into-v3-4096 &': Run(),
+    'nohup python -m benchmarks --scale=curves --tasks=sweep-into-v3 --arms=kanweflow_paper_widths '
+    '--skip_efficiency --threads=1 --output_dir=outputs/curves/sweep-into-v3 &': Run(),
+    'python -m benchmarks --scale=curves --tasks=sweep-into-v3 --arms=kanweflow_paper_widths --skip_efficiency '
+    '--threads=1 --evaluate_saved --output_dir=outputs/curves/sweep-into-v3': Run(),
     # docs/runs.md: the curves record in git (docs/data/curves.json).
     'python -m benchmarks.curves collect --output_dir=outputs/curves/push-wall-v3 --trained_at=6fc3bb7': Covered(
         "tests/benchmark/test_curves.py::test_cli_collect_round_trip_and_clear_errors",
