@@ -9,21 +9,15 @@ through a `DataLoader` configured as `lerobot-train` configures it (map-style: L
 - `loader_throughput`: samples/s of the loader in this process.
 - `order_statistics`: per-batch episode diversity and index gaps of a sample order, to compare the
   streaming reader's shuffle buffer with the map-style sampler's full permutation.
-- `lerobot_train_throughput`: a short `lerobot-train` run; its own logged update and data times.
 """
 
 from __future__ import annotations
 
-import re
-import subprocess
-import sys
 import time
 from pathlib import Path
 
 import numpy as np
 import torch
-
-BIN = Path(sys.executable).parent
 
 
 def training_dataset(root: str | Path, policy_config, streaming: bool = False, num_workers: int = 0):
@@ -110,55 +104,3 @@ def served_order(loader, max_samples: int) -> np.ndarray:
         if len(served) >= max_samples:
             break
     return np.asarray(served[:max_samples])
-
-
-_LOG_FIELD = re.compile(r"(updt_s|data_s):([0-9.]+)")
-
-
-def lerobot_train_throughput(
-    dataset_root: str | Path,
-    output_dir: str | Path,
-    policy_flags: list[str],
-    batch_size: int,
-    steps: int,
-    num_workers: int,
-    device: str = "cpu",
-    streaming: bool = False,
-    timeout_s: int = 900,
-) -> dict[str, float]:
-    """Run `lerobot-train` for `steps` steps and read its own timing of the last log window.
-
-    Returns update_s (forward, backward, optimizer: the model-only step as LeRobot times it), data_s
-    (waiting for the loader plus the pre-processor) and samples_per_s = batch / (update_s + data_s).
-    """
-    dataset_root = Path(dataset_root)
-    log_freq = max(1, steps // 2)
-    command = [
-        str(BIN / "lerobot-train"),
-        "--policy.type=kanweflow",
-        f"--dataset.repo_id=local/{dataset_root.name}",
-        f"--dataset.root={dataset_root}",
-        f"--dataset.streaming={str(streaming).lower()}",
-        f"--output_dir={output_dir}",
-        f"--steps={steps}",
-        f"--batch_size={batch_size}",
-        f"--log_freq={log_freq}",
-        f"--save_freq={10 * steps}",
-        "--save_checkpoint=false",
-        "--env_eval_freq=0",
-        f"--num_workers={num_workers}",
-        f"--policy.device={device}",
-        "--policy.push_to_hub=false",
-        "--wandb.enable=false",
-        *policy_flags,
-    ]
-    proc = subprocess.run(command, capture_output=True, text=True, timeout=timeout_s)
-    log = proc.stdout + proc.stderr
-    if proc.returncode != 0:
-        raise RuntimeError(f"lerobot-train failed ({proc.returncode}):\n{log[-4000:]}")
-    last = [line for line in log.splitlines() if "updt_s:" in line]
-    if not last:
-        raise RuntimeError(f"lerobot-train logged no timing line:\n{log[-4000:]}")
-    fields = {name: float(value) for name, value in _LOG_FIELD.findall(last[-1])}
-    total = fields["updt_s"] + fields["data_s"]
-    return {"update_s": fields["updt_s"], "data_s": fields["data_s"], "samples_per_s": batch_size / total}

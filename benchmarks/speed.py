@@ -442,6 +442,7 @@ def data_figures(device: str, args) -> dict:
     """Loader samples/s per process (map-style and streaming) and a short lerobot-train run."""
     from . import data_path
     from .synthetic_dataset import write_synthetic_dataset
+    from .train_run import train_run
 
     config = build_policy("kanweflow", "cpu", quick=True).config  # only its delta indices matter here
     episodes, length = (2, 20) if args.quick else (10, 100)
@@ -463,15 +464,15 @@ def data_figures(device: str, args) -> dict:
             batch_size = args.e2e_batch or (128 if device.startswith("cuda") else 32)
             flags = [f"--policy.{k}={_flag(v)}" for k, v in (QUICK_WIDTHS["rwkv_kan"] if args.quick else {}).items()]
             for streaming, workers in ((False, args.e2e_workers), (True, max(1, args.e2e_workers))):
-                run = data_path.lerobot_train_throughput(
-                    root, Path(tmp) / f"train_{streaming}", flags, batch_size, args.e2e_steps, workers, device, streaming
-                )
+                run = train_run(root, Path(tmp) / f"train_{streaming}", flags, batch_size, args.e2e_steps,
+                                log_freq=max(1, args.e2e_steps // 2), num_workers=workers, streaming=streaming,
+                                device=device, timeout_s=900)
                 name = f"lerobot_train_{'streaming' if streaming else 'map_style'}_{workers}_workers"
-                ratio = run["update_s"] / (run["update_s"] + run["data_s"])
+                ratio = run["samples_per_s"] * run["update_s"] / batch_size
                 out[name] = {**run, "batch_size": batch_size, "end_to_end_over_model_only": ratio}
                 print(f"  lerobot-train, batch {batch_size}, {'streaming' if streaming else 'map-style'}, {workers} workers: "
                       f"updt_s {run['update_s']:.3f}, data_s {run['data_s']:.3f} -> {run['samples_per_s']:.1f} samples/s "
-                      f"end to end = {100 * ratio:.0f}% of the update step alone")
+                      f"(wall clock) = {100 * ratio:.0f}% of its updt_s's rate")
     return out
 
 

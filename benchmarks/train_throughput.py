@@ -8,14 +8,10 @@ The baseline commit's package is unpacked into a temporary folder (`git archive`
 (LeRobot, torch, the dataset, the flags) is shared. For each widths (the demo's and the paper's) it
 trains `--policy.type=kanweflow` on one synthetic dataset of Meta-World shapes (10 episodes of 52
 frames, 1024-point clouds, 9-d state, 4-d action: the size of the paper's 10 demos of one task) with
-the streaming reader and one worker (`make demo`'s reader), batch 32. Its rate is the wall-clock one:
-samples trained between the first and the last log line over the time between their arrival (read
-as lerobot-train prints them), so the start-up and the first log window are left out and data loading,
-the pre-processor and logging are in. Beside it, LeRobot's own parts, medians over the log windows
-after the first: `updt_s` (forward, backward, clipping, optimizer, `update()`) and `data_s` (the
-longest wait for a batch in the window: LeRobot's `MetricsTracker` keeps the max). Runs alternate
-between the versions over `--rounds` rounds, so that a change of machine load hits both alike.
-Each run is one row: its version, widths, `OMP_NUM_THREADS` and the figures. `--json PATH` keeps them
+the streaming reader and one worker (`make demo`'s reader), batch 32, timed by `train_run.train_run`:
+the wall-clock rate between the first and the last log line, and LeRobot's `updt_s` and `data_s`.
+Runs alternate between the versions over `--rounds` rounds, so that a change of machine load hits
+both alike. Each run is one row: its version, widths, `OMP_NUM_THREADS` and the figures. `--json PATH` keeps them
 all with the machine, its load and both commits.
 """
 
@@ -24,19 +20,16 @@ from __future__ import annotations
 import argparse
 import os
 import platform
-import re
 import statistics
 import subprocess
-import sys
 import tarfile
 import tempfile
-import time
 from pathlib import Path
 
 from .report import source_revision, write_figures
 from .synthetic_dataset import write_synthetic_dataset
+from .train_run import train_run
 
-BIN = Path(sys.executable).parent
 REPOSITORY = Path(__file__).resolve().parent.parent
 WIDTHS = {
     "demo": {"down_dims": "[128,256,512]", "blocks_per_stage": "1", "pointcloud_hidden_dims": "[32,64,128]"},
@@ -45,7 +38,6 @@ WIDTHS = {
 # benchmarks.speed's tiny widths, as flags.
 QUICK_WIDTHS = {"quick": {"down_dims": "[32,64,128]", "blocks_per_stage": "1", "time_embed_dim": "32",
                           "pointcloud_hidden_dims": "[16,32,64]"}}
-_LOG_FIELD = re.compile(r"\b(step|updt_s|data_s):([0-9.]+)")
 
 
 def unpack_commit(commit: str, into: Path) -> Path:
@@ -61,44 +53,16 @@ def unpack_commit(commit: str, into: Path) -> Path:
     return into
 
 
-def log_window(line: str) -> dict[str, float] | None:
-    """The step, `updt_s` and `data_s` of a lerobot-train log line, or None for another line."""
-    fields = dict(_LOG_FIELD.findall(line))
-    if not {"step", "updt_s", "data_s"} <= fields.keys():
-        return None
-    return {name: float(value) for name, value in fields.items()}
-
-
-def train_run(code_root: Path, dataset_root: Path, output_dir: Path, widths: dict, steps: int, log_freq: int,
-              threads: int | None, batch_size: int = 32, timeout_s: int = 1800) -> dict:
-    """One lerobot-train run with the plugin found first under `code_root`: its wall-clock samples/s, LeRobot's parts."""
-    command = [
-        str(BIN / "lerobot-train"), "--policy.type=kanweflow", f"--dataset.repo_id=local/{dataset_root.name}",
-        f"--dataset.root={dataset_root}", "--dataset.streaming=true", "--num_workers=1",
-        f"--batch_size={batch_size}", f"--steps={steps}", f"--log_freq={log_freq}", "--save_checkpoint=false",
-        "--env_eval_freq=0", "--policy.device=cpu", "--policy.push_to_hub=false", "--wandb.enable=false",
-        f"--output_dir={output_dir}", *(f"--policy.{name}={value}" for name, value in widths.items()),
-    ]
+def run_with_code(code_root: Path, dataset_root: Path, output_dir: Path, widths: dict, steps: int, log_freq: int,
+                 threads: int | None) -> dict:
+    """`train_run.train_run` at batch 32 with the plugin found first under `code_root`, `OMP_NUM_THREADS=threads`
+    (None: torch's default)."""
     env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(code_root), os.environ.get("PYTHONPATH", "")]))
     env.pop("OMP_NUM_THREADS", None)
     if threads is not None:
         env["OMP_NUM_THREADS"] = str(threads)
-    windows, tail = [], []
-    with subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env) as proc:
-        for line in proc.stdout:  # LeRobot's logging writes each record at once: it arrives when logged
-            window = log_window(line)
-            if window is not None:
-                windows.append({**window, "arrived_s": time.perf_counter()})
-            tail = (tail + [line])[-200:]
-        returncode = proc.wait(timeout=timeout_s)
-    if returncode != 0:
-        raise RuntimeError(f"lerobot-train failed ({returncode}):\n{''.join(tail)[-4000:]}")
-    if len(windows) < 2:
-        raise RuntimeError(f"lerobot-train logged fewer than two timing lines:\n{''.join(tail)[-4000:]}")
-    first, last = windows[0], windows[-1]
-    rate = batch_size * (last["step"] - first["step"]) / (last["arrived_s"] - first["arrived_s"])
-    return {"samples_per_s": rate, "update_s": statistics.median(w["updt_s"] for w in windows[1:]),
-            "data_s": statistics.median(w["data_s"] for w in windows[1:]), "windows": windows}
+    return train_run(dataset_root, output_dir, [f"--policy.{name}={value}" for name, value in widths.items()],
+                     batch_size=32, steps=steps, log_freq=log_freq, env=env)
 
 
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
@@ -140,7 +104,7 @@ def main(argv: list[str] | None = None) -> dict:
         for round_index in range(rounds):
             for name, version, threads in runs:
                 key = f"{name}/{version}/{threads or 'default'}"
-                run = train_run(roots[version], dataset, tmp / f"train_{round_index}_{key.replace('/', '_')}",
+                run = run_with_code(roots[version], dataset, tmp / f"train_{round_index}_{key.replace('/', '_')}",
                                 configs[name], steps, log_freq, threads)
                 samples.setdefault(key, []).append(run)
                 print(f"  round {round_index + 1}: {name:5s} widths, {version:8s}, OMP_NUM_THREADS={threads or 'default':7}: "

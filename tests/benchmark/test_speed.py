@@ -142,4 +142,4 @@ def test_quick_end_to_end_lerobot_train_runs(tmp_path):
     for name in ("lerobot_train_map_style_0_workers", "lerobot_train_streaming_1_workers"):
         row = data[name]
         assert row["update_s"] > 0 and row["data_s"] >= 0
-        assert row["samples_per_s"] == pytest.approx(row["batch_size"] / (row["update_s"] + row["data_s"]))
+        assert row["samples_per_s"] > 0 and len(row["windows"]) >= 2
