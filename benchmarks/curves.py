@@ -81,6 +81,10 @@ def collect(record: dict, report: dict, trained_at: str | None = None) -> list[s
     return merged
 
 
+# The arms set beside KAN-We-Flow at the demo's widths at equal idle hours.
+COMPARED_ARMS = ("flowpolicy", "kanweflow_paper_widths")
+
+
 def idle_hours(record: dict, arm: str, step: int) -> float:
     """Hours `step` steps of `arm` take at its idle `lerobot-train` step time."""
     try:
@@ -94,8 +98,8 @@ def _number(value, form: str) -> str:
 
 
 def table(record: dict) -> list[str]:
-    """Markdown: one row per checkpoint (task, arm, seed, step), each run's SR1 / SR3 / SR5, then the two
-    arms at equal idle hours (`equal_hours`)."""
+    """Markdown: one row per checkpoint (task, arm, seed, step), each run's SR1 / SR3 / SR5, then each of
+    `COMPARED_ARMS` beside `kanweflow` at equal idle hours (`equal_hours`)."""
     lines = [
         "| task | arm | seed | step | success (Wilson 95%) | log wall-clock (h) | idle hours | loss "
         "| log10 CFM loss | log10 ACR loss | evaluation (s) |",
@@ -120,16 +124,18 @@ def table(record: dict) -> list[str]:
                     f"| {task} | {arm} | {seed} | {run.get('trained_at', '-')} "
                     f"| {' / '.join(f'{sr[k]:.1f}' for k in ('SR1', 'SR3', 'SR5'))} |"
                 )
-    pairs = ["", "| task | seeds | KAN-We-Flow: step (idle hours): pooled success | FlowPolicy arm: the same |",
-             "|---|---|---|---|"]
+    pairs = ["", "| task | seeds | kanweflow: step (idle hours): pooled success | other arm | the other arm: the same |",
+             "|---|---|---|---|---|"]
     for task in record["success"]:
-        pairs += equal_hours(record, task, "kanweflow", "flowpolicy")
+        for other in COMPARED_ARMS:
+            pairs += equal_hours(record, task, "kanweflow", other)
     return lines + summary + (pairs if len(pairs) > 3 else [])
 
 
 def equal_hours(record: dict, task: str, first: str, second: str) -> list[str]:
-    """Markdown rows: at each of `second`'s checkpoints, `first`'s checkpoint nearest in idle hours,
-    each arm's successes pooled over the seeds both arms ran at those checkpoints, Wilson 95%."""
+    """Markdown rows (task, seeds, `first`'s cell, `second`'s name, its cell): at each of `second`'s
+    checkpoints, `first`'s checkpoint nearest in idle hours, each arm's successes pooled over the seeds
+    both arms ran at those checkpoints, Wilson 95%."""
     runs = record["success"][task]["arms"]
     seeds = sorted(set(runs.get(first, {})) & set(runs.get(second, {})), key=int)
     rows = []
@@ -152,7 +158,7 @@ def equal_hours(record: dict, task: str, first: str, second: str) -> list[str]:
             k = sum(successes(c["pc_success"], c["n_episodes"]) for c in checkpoints)
             n = sum(c["n_episodes"] for c in checkpoints)
             cells.append(f"{at} ({idle_hours(record, arm, at):.2f} h): {interval_cell(k, n)}")
-        rows.append(f"| {task} | {', '.join(seeds)} | {cells[0]} | {cells[1]} |")
+        rows.append(f"| {task} | {', '.join(seeds)} | {cells[0]} | {second} | {cells[1]} |")
     return rows
 
 

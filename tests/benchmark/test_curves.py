@@ -145,7 +145,7 @@ def test_equal_hours_pools_the_seeds_both_arms_ran_at_the_nearest_checkpoints():
     )
     # Seed 2 has no FlowPolicy run and seed 1's 4,000 has no seed-0 partner: neither enters.
     assert curves.equal_hours(record, "push-wall-v3", "kanweflow", "flowpolicy") == [
-        "| push-wall-v3 | 0, 1 | 4000 (0.38 h): 24/40: 60.0 [44.6, 73.7] | 2000 (0.39 h): 19/40: 47.5 [32.9, 62.5] |"
+        "| push-wall-v3 | 0, 1 | 4000 (0.38 h): 24/40: 60.0 [44.6, 73.7] | flowpolicy | 2000 (0.39 h): 19/40: 47.5 [32.9, 62.5] |"
     ]
 
 
