@@ -148,6 +148,8 @@ def test_the_averages_update_on_the_no_grad_thread_to_the_sequential_values(monk
         policy.config.no_grad_thread = threaded
         calls = record_update_threads(monkeypatch)
         train_steps(policy, 4)
+        # The last step's update may still be queued on the other thread: wait for it before counting.
+        policy.settle_averages()
         # Two averages per step: on the main thread, or all on the other one.
         assert [c for c in calls if c != "done"] == [not threaded] * 8
         results[threaded] = policy.state_dict()
