@@ -225,6 +225,11 @@ def arm_overrides(arm: Arm, width_overrides: dict[str, dict]) -> dict:
     return {**widths, **arm.overrides}
 
 
+def override_flags(overrides: dict) -> list[str]:
+    """`--policy.<key>=<value>` for each config override, its value written as draccus parses it."""
+    return [f"--policy.{key}={_flag_value(value)}" for key, value in overrides.items()]
+
+
 def _flag_value(value) -> str:
     if value is None:
         return "null"
@@ -257,6 +262,6 @@ def policy_flags(
     }
     return [
         f"--policy.type={arm.policy_type}",
-        *(f"--policy.{key}={_flag_value(value)}" for key, value in overrides.items()),
+        *override_flags(overrides),
         f"--policy.input_features={json.dumps(inputs)}",
     ]

@@ -44,7 +44,7 @@ from torch import Tensor, nn
 from torch.utils._python_dispatch import TorchDispatchMode
 from torch.utils.flop_counter import FlopCounterMode
 
-from .arms import ARMS, arm_overrides
+from .arms import ARMS, arm_overrides, override_flags
 from .report import source_revision, write_figures
 
 NUM_POINTS = 1024
@@ -462,7 +462,7 @@ def data_figures(device: str, args) -> dict:
             print(f"  LeRobot loader, {name}, 1 process: {rate:.0f} samples/s ({NUM_POINTS}-point clouds, batch 32)")
         if not args.no_lerobot_train:
             batch_size = args.e2e_batch or (128 if device.startswith("cuda") else 32)
-            flags = [f"--policy.{k}={_flag(v)}" for k, v in (QUICK_WIDTHS["rwkv_kan"] if args.quick else {}).items()]
+            flags = override_flags(QUICK_WIDTHS["rwkv_kan"] if args.quick else {})
             for streaming, workers in ((False, args.e2e_workers), (True, max(1, args.e2e_workers))):
                 run = train_run(root, Path(tmp) / f"train_{streaming}", flags, batch_size, args.e2e_steps,
                                 log_freq=max(1, args.e2e_steps // 2), num_workers=workers, streaming=streaming,
@@ -474,10 +474,6 @@ def data_figures(device: str, args) -> dict:
                       f"updt_s {run['update_s']:.3f}, data_s {run['data_s']:.3f} -> {run['samples_per_s']:.1f} samples/s "
                       f"(wall clock) = {100 * ratio:.0f}% of its updt_s's rate")
     return out
-
-
-def _flag(value) -> str:
-    return "[" + ",".join(map(str, value)) + "]" if isinstance(value, tuple) else str(value)
 
 
 def machine_description(device: str) -> dict:

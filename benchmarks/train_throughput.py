@@ -26,18 +26,17 @@ import tarfile
 import tempfile
 from pathlib import Path
 
+from .arms import override_flags
 from .report import source_revision, write_figures
+from .scales import DEMO_WIDTHS
+from .speed import QUICK_WIDTHS as SPEED_QUICK_WIDTHS
 from .synthetic_dataset import write_synthetic_dataset
 from .train_run import train_run
 
 REPOSITORY = Path(__file__).resolve().parent.parent
-WIDTHS = {
-    "demo": {"down_dims": "[128,256,512]", "blocks_per_stage": "1", "pointcloud_hidden_dims": "[32,64,128]"},
-    "paper": {},
-}
-# benchmarks.speed's tiny widths, as flags.
-QUICK_WIDTHS = {"quick": {"down_dims": "[32,64,128]", "blocks_per_stage": "1", "time_embed_dim": "32",
-                          "pointcloud_hidden_dims": "[16,32,64]"}}
+# examples/demo.py's widths and the config defaults (the paper's); for --quick, benchmarks.speed's.
+WIDTHS = {"demo": DEMO_WIDTHS["rwkv_kan"], "paper": {}}
+QUICK_WIDTHS = {"quick": SPEED_QUICK_WIDTHS["rwkv_kan"]}
 
 
 def unpack_commit(commit: str, into: Path) -> Path:
@@ -61,7 +60,7 @@ def run_with_code(code_root: Path, dataset_root: Path, output_dir: Path, widths:
     env.pop("OMP_NUM_THREADS", None)
     if threads is not None:
         env["OMP_NUM_THREADS"] = str(threads)
-    return train_run(dataset_root, output_dir, [f"--policy.{name}={value}" for name, value in widths.items()],
+    return train_run(dataset_root, output_dir, override_flags(widths),
                      batch_size=32, steps=steps, log_freq=log_freq, env=env)
 
 

@@ -40,13 +40,11 @@ from pathlib import Path
 import torch
 
 from .report import source_revision, write_figures
+from .scales import DEMO_WIDTHS
 from .speed import QUICK_WIDTHS, random_batch, update_step
 
 # examples/demo.py's SMALL_MODEL, and the config defaults (the paper's widths).
-WIDTHS = {
-    "demo": {"down_dims": (128, 256, 512), "blocks_per_stage": 1, "pointcloud_hidden_dims": (32, 64, 128)},
-    "paper": {},
-}
+WIDTHS = {"demo": DEMO_WIDTHS["rwkv_kan"], "paper": {}}
 SETTINGS = ("before", "no_grad_chunks", "target_thread", "averages_thread", "one_thread")
 
 
