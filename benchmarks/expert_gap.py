@@ -7,7 +7,10 @@ asked what it would do in that same state (it reads the simulator's 39-d state v
 policy never sees). Per episode: success, how close the hand came to the object (the state vector's
 entries 0-2 and 4-6), whether the object moved, and the gap between the two actions while the hand
 is far from the object (xy beyond `--near`) and near it, with the agreement on the gripper's
-command (the sign of action 3: open or close):
+command (the sign of action 3: open or close). Across the episodes, the correlation of the policy's
+first x and y actions with the expert's: the object's position is drawn per reset seed and the
+hand's start is fixed, so a policy that locates the object varies its first move with the expert's,
+and one that replays the demos' average motion does not:
 
     python -m benchmarks.expert_gap --checkpoint=outputs/.../checkpoints/010000/pretrained_model --task=push-wall-v3
 
@@ -30,16 +33,16 @@ MOVED_M = 0.02
 def follow(env, act: Callable[[dict], np.ndarray], expert: Callable, seed: int, near_m: float) -> dict:
     """One episode of `act` (observation -> (4,) action) from `reset(seed)`, the expert asked at every step.
 
-    Returns {"success", "steps", "closest_xy_m", "object_moved", "gap_far", "gap_near", "grip_agreement"}:
-    gaps are the mean over those steps of |policy - expert| over the 3 position actions (None where
-    no step was in that zone); `grip_agreement` the fraction of steps whose gripper command has the
-    expert's sign.
+    Returns {"success", "steps", "closest_xy_m", "object_moved", "gap_far", "gap_near", "grip_agreement",
+    "first_action", "first_wanted"}: gaps are the mean over those steps of |policy - expert| over the 3
+    position actions (None where no step was in that zone); `grip_agreement` the fraction of steps
+    whose gripper command has the expert's sign; the last two are the two (4,) actions at the reset state.
     """
     observation, _ = env.reset(seed=seed)
     start = env.raw_observation[4:7].copy()
     success, closest, moved = False, np.inf, False
     gaps: dict[bool, list[float]] = {False: [], True: []}
-    agree = []
+    agree, first = [], None
     for step in range(env._max_episode_steps):
         state = env.raw_observation
         distance_xy = float(np.linalg.norm(state[0:2] - state[4:6]))
@@ -47,6 +50,7 @@ def follow(env, act: Callable[[dict], np.ndarray], expert: Callable, seed: int, 
         moved = moved or float(np.linalg.norm(state[4:7] - start)) > MOVED_M
         wanted = np.clip(expert(env), -1.0, 1.0)
         action = np.asarray(act(observation), dtype=np.float32).reshape(-1)
+        first = first or (action.tolist(), wanted.tolist())
         gaps[distance_xy <= near_m].append(float(np.abs(action[:3] - wanted[:3]).mean()))
         agree.append(np.sign(action[3]) == np.sign(wanted[3]))
         observation, _, terminated, truncated, info = env.step(action)
@@ -61,6 +65,8 @@ def follow(env, act: Callable[[dict], np.ndarray], expert: Callable, seed: int, 
         "gap_far": float(np.mean(gaps[False])) if gaps[False] else None,
         "gap_near": float(np.mean(gaps[True])) if gaps[True] else None,
         "grip_agreement": float(np.mean(agree)),
+        "first_action": first[0],
+        "first_wanted": first[1],
     }
 
 
@@ -98,12 +104,23 @@ def _mean(values: list) -> str:
     return f"{np.mean(values):.3f}" if values else "-"
 
 
+def first_move_correlation(episodes: list[dict], axis: int) -> float | None:
+    """Pearson r across episodes of the first action's `axis` component with the expert's (None if either is constant)."""
+    ours = np.array([e["first_action"][axis] for e in episodes])
+    wanted = np.array([e["first_wanted"][axis] for e in episodes])
+    if len(episodes) < 2 or ours.std() == 0 or wanted.std() == 0:
+        return None
+    return float(np.corrcoef(ours, wanted)[0, 1])
+
+
 def summary_row(name: str, episodes: list[dict]) -> str:
     successes = sum(e["success"] for e in episodes)
+    r = [first_move_correlation(episodes, axis) for axis in (0, 1)]
     return (
         f"| {name} | {successes}/{len(episodes)} | {np.median([e['closest_xy_m'] for e in episodes]) * 100:.1f} "
         f"| {sum(e['object_moved'] for e in episodes)}/{len(episodes)} | {_mean([e['gap_far'] for e in episodes])} "
-        f"| {_mean([e['gap_near'] for e in episodes])} | {_mean([e['grip_agreement'] for e in episodes])} |"
+        f"| {_mean([e['gap_near'] for e in episodes])} | {_mean([e['grip_agreement'] for e in episodes])} "
+        f"| {' / '.join('-' if v is None else f'{v:.2f}' for v in r)} |"
     )
 
 
@@ -141,8 +158,8 @@ def main(argv: list[str] | None = None) -> dict:
     print(f"{args.task}, {args.checkpoint}, reset seeds {seeds.start}-{seeds.stop - 1}, near = xy within "
           f"{args.near * 100:.0f} cm; gaps: mean |policy - expert| of the 3 position actions (of [-1, 1])")
     print("| acting | success | closest hand-object xy (cm), median | object moved | gap, far | gap, near "
-          "| gripper command agrees |")
-    print("|---|---|---:|---|---:|---:|---:|")
+          "| gripper command agrees | first move's r with the expert's, x / y |")
+    print("|---|---|---:|---|---:|---:|---:|---|")
     for name, episodes in results.items():
         print(summary_row(name, episodes))
     return results

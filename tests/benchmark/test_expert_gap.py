@@ -99,3 +99,16 @@ def test_the_command_prints_the_expert_and_the_policy_and_refuses_a_wrong_checkp
     assert "| expert | 0/2 |" in out and "| policy | 0/2 |" in out
     with pytest.raises(SystemExit, match="--checkpoint: no config.json"):
         expert_gap.main([f"--checkpoint={tmp_path / 'missing'}", f"--task={TASK}"])
+
+
+def test_the_first_moves_correlation_is_pearsons_r_across_episodes():
+    wanted = [0.1, -0.5, 0.3, 0.9]
+
+    def episodes(ours):
+        return [{"first_action": [a, 0.0, 0, 0], "first_wanted": [w, 0.2, 0, 0]} for a, w in zip(ours, wanted)]
+
+    assert expert_gap.first_move_correlation(episodes([2 * w + 1 for w in wanted]), 0) == pytest.approx(1.0)
+    assert expert_gap.first_move_correlation(episodes([-w for w in wanted]), 0) == pytest.approx(-1.0)
+    assert expert_gap.first_move_correlation(episodes([1.0, 2.0, 1.0, 2.0]), 0) == pytest.approx(
+        np.corrcoef([1.0, 2.0, 1.0, 2.0], wanted)[0, 1])
+    assert expert_gap.first_move_correlation(episodes(wanted), 1) is None  # both constant on y
