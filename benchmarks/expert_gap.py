@@ -8,9 +8,9 @@ policy never sees). Per episode: success, how close the hand came to the object 
 entries 0-2 and 4-6), whether the object moved, and the gap between the two actions while the hand
 is far from the object (xy beyond `--near`) and near it, with the agreement on the gripper's
 command (the sign of action 3: open or close). Across the episodes, the correlation of the policy's
-first x and y actions with the expert's: the object's position is drawn per reset seed and the
-hand's start is fixed, so a policy that locates the object varies its first move with the expert's,
-and one that replays the demos' average motion does not:
+first x and y actions with the expert's (the object's position is drawn per reset seed and the
+hand's start is fixed, so a policy that heads for the object at once varies its first move with the
+expert's):
 
     python -m benchmarks.expert_gap --checkpoint=outputs/.../checkpoints/010000/pretrained_model --task=push-wall-v3
 

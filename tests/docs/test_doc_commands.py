@@ -427,6 +427,19 @@ COMMANDS: dict[str, Run | Covered] = {
     # docs/benchmarks.md: the object's points in the cloud.
     'python -m benchmarks.object_points --tasks=sweep-into-v3,push-wall-v3 --points=1024,2048': Run(
         expect=r"\| sweep-into-v3 \| 64 \|"),
+    # docs/benchmarks.md: where the curves' policies leave their expert.
+    'python -m benchmarks.expert_gap --checkpoint=outputs/curves/sweep-into-v3/train/sweep-into-v3/'
+    'kanweflow_paper_widths/seed0/checkpoints/008000/pretrained_model --task=sweep-into-v3': Covered(
+        "tests/benchmark/test_expert_gap.py::test_the_command_prints_the_expert_and_the_policy_and_refuses_a_wrong_checkpoint",
+        "it needs the curves' checkpoints; the test runs the command on a saved tiny policy"),
+    'python -m benchmarks.expert_gap --checkpoint=outputs/curves/sweep-into-v3/train/sweep-into-v3/'
+    'kanweflow_paper_widths/seed0/checkpoints/008000/pretrained_model --task=sweep-into-v3 --first_seed=0': Covered(
+        "tests/benchmark/test_expert_gap.py::test_the_command_prints_the_expert_and_the_policy_and_refuses_a_wrong_checkpoint",
+        "it needs the curves' checkpoints; the test runs the command on a saved tiny policy"),
+    'python -m benchmarks.expert_gap --checkpoint=outputs/curves/push-wall-v3/train/push-wall-v3/'
+    'flowpolicy/seed0/checkpoints/002000/pretrained_model --task=push-wall-v3': Covered(
+        "tests/benchmark/test_expert_gap.py::test_the_command_prints_the_expert_and_the_policy_and_refuses_a_wrong_checkpoint",
+        "it needs the curves' checkpoints; the test runs the command on a saved tiny policy"),
 }
 
 
