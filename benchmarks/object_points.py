@@ -8,30 +8,50 @@ vector, entries 4-6) are counted; distinct, because a crop with fewer points tha
 is filled by repeating points, which adds no information:
 
     python -m benchmarks.object_points --tasks=sweep-into-v3,push-wall-v3 --points=1024,2048
+
+With `--checkpoint` (a trained policy's pretrained_model directory, one task, its cloud size), also
+how many of its point encoder's max-pooled channels the object's points win on those frames: the
+encoder's feature of a cloud is, per channel, that of its winning point, so a channel won by a
+point on the object carries the object's position and one won elsewhere does not.
 """
 
 import argparse
+from collections.abc import Callable
+from pathlib import Path
 
 import numpy as np
 
 
-def object_point_counts(task: str, num_points: int, episodes: int, episode_length: int, radius: float) -> dict:
+def object_point_counts(
+    task: str,
+    num_points: int,
+    episodes: int,
+    episode_length: int,
+    radius: float,
+    channel_winners: Callable[[dict], np.ndarray] | None = None,
+) -> dict:
     """{"per_frame": [distinct points within `radius` of the object, every frame], "at_reset": [one per
-    episode], "distinct": [distinct points of the whole cloud, every frame]}."""
+    episode], "distinct": [distinct points of the whole cloud, every frame]}; with `channel_winners`
+    (observation -> (F,) index of each channel's winning point in its cloud) also "channels_won":
+    [channels whose winner lies within `radius` of the object, every frame]."""
     from lerobot_kanweflow.envs.metaworld_pointcloud import MetaworldPointCloudEnv, metaworld_expert
 
     env = MetaworldPointCloudEnv(task, episode_length=episode_length, num_points=num_points)
     expert = metaworld_expert(task)
-    per_frame, at_reset, distinct = [], [], []
+    per_frame, at_reset, distinct, channels_won = [], [], [], []
     try:
         for seed in range(episodes):
             observation, _ = env.reset(seed=seed)
             for step in range(episode_length):
                 centre = env.raw_observation[4:7]
-                points = np.unique(observation["pointcloud"][:, :3], axis=0)
+                cloud = observation["pointcloud"][:, :3]
+                points = np.unique(cloud, axis=0)
                 count = int((np.linalg.norm(points - centre, axis=1) < radius).sum())
                 per_frame.append(count)
                 distinct.append(len(points))
+                if channel_winners is not None:
+                    on_object = np.linalg.norm(cloud - centre, axis=1) < radius
+                    channels_won.append(int(on_object[channel_winners(observation)].sum()))
                 if step == 0:
                     at_reset.append(count)
                 action = np.clip(expert(env), -1.0, 1.0).astype(np.float32)
@@ -40,7 +60,33 @@ def object_point_counts(task: str, num_points: int, episodes: int, episode_lengt
                     break
     finally:
         env.close()
-    return {"per_frame": per_frame, "at_reset": at_reset, "distinct": distinct}
+    counts = {"per_frame": per_frame, "at_reset": at_reset, "distinct": distinct}
+    return counts if channel_winners is None else {**counts, "channels_won": channels_won}
+
+
+def encoder_channel_winners(checkpoint: Path) -> tuple[Callable[[dict], np.ndarray], int]:
+    """(winners, F) for a saved policy: `winners` maps one env observation to the (F,) index of the
+    point that wins each max-pooled channel of its acting network's point encoder, on the cloud as
+    the policy's preprocessor hands it over (normalised)."""
+    import torch
+    from lerobot.envs.utils import preprocess_observation
+    from lerobot.policies.factory import make_pre_post_processors
+
+    from lerobot_kanweflow import KANWeFlowPolicy
+
+    policy = KANWeFlowPolicy.from_pretrained(checkpoint).eval()
+    preprocessor, _ = make_pre_post_processors(policy.config, pretrained_path=str(checkpoint))
+    encoder = policy.acting_model.observation_encoder.pointcloud_encoder
+    if encoder is None:
+        raise SystemExit(f"--checkpoint: {checkpoint} has no point-cloud encoder")
+
+    def winners(observation: dict) -> np.ndarray:
+        batch = preprocessor(preprocess_observation({key: value[None] for key, value in observation.items()}))
+        with torch.inference_mode():
+            features = encoder.point_mlp(batch["observation.pointcloud"][0])  # (N, F)
+        return features.argmax(dim=0).cpu().numpy()
+
+    return winners, encoder.point_mlp[-3].out_features
 
 
 def main(argv: list[str] | None = None) -> list[dict]:
@@ -51,6 +97,7 @@ def main(argv: list[str] | None = None) -> list[dict]:
     parser.add_argument("--episodes", type=int, default=5, help="expert episodes per task (reset seeds 0, 1, ...)")
     parser.add_argument("--episode_length", type=int, default=200)
     parser.add_argument("--radius", type=float, default=0.03, help="metres from the object's centre")
+    parser.add_argument("--checkpoint", type=Path, help="a policy's pretrained_model directory (one task and size)")
     args = parser.parse_args(argv)
     try:
         sizes = [int(n) for n in args.points.split(",")]
@@ -58,13 +105,22 @@ def main(argv: list[str] | None = None) -> list[dict]:
         raise SystemExit(f"--points: expected a comma list of integers, got {args.points!r}") from None
     if args.episodes < 1 or args.episode_length < 1 or args.radius <= 0:
         raise SystemExit("--episodes, --episode_length and --radius must be positive")
+    tasks = [t.strip() for t in args.tasks.split(",") if t.strip()]
+    winners, channels = None, None
+    if args.checkpoint is not None:
+        if len(tasks) != 1 or len(sizes) != 1:
+            raise SystemExit("--checkpoint: give one task (--tasks) and its policy's cloud size (--points)")
+        if not (args.checkpoint / "config.json").is_file():
+            raise SystemExit(f"--checkpoint: no config.json in {args.checkpoint} (expected a pretrained_model directory)")
+        winners, channels = encoder_channel_winners(args.checkpoint)
     rows = []
+    won_header = f" | encoder channels won by the object (of {channels}): median | 10th percentile | frames with none won" if winners else ""
     print("| task | points | on the object, per frame: median | 10th percentile | frames with none | at reset "
-          "| distinct points in the cloud: median |")
-    print("|---|---:|---:|---:|---:|---|---:|")
-    for task in [t.strip() for t in args.tasks.split(",") if t.strip()]:
+          f"| distinct points in the cloud: median{won_header} |")
+    print("|---|---:|---:|---:|---:|---|---:|" + ("---:|---:|---:|" if winners else ""))
+    for task in tasks:
         for num_points in sizes:
-            counts = object_point_counts(task, num_points, args.episodes, args.episode_length, args.radius)
+            counts = object_point_counts(task, num_points, args.episodes, args.episode_length, args.radius, winners)
             frames = np.asarray(counts["per_frame"])
             row = {
                 "task": task,
@@ -75,9 +131,15 @@ def main(argv: list[str] | None = None) -> list[dict]:
                 "at_reset": counts["at_reset"],
                 "distinct": float(np.median(counts["distinct"])),
             }
+            line = (f"| {task} | {num_points} | {row['median']:.0f} | {row['p10']:.0f} | {100 * row['none']:.0f}% "
+                    f"| {', '.join(map(str, row['at_reset']))} | {row['distinct']:.0f} |")
+            if winners:
+                won = np.asarray(counts["channels_won"])
+                row.update(won_median=float(np.median(won)), won_p10=float(np.percentile(won, 10)),
+                           won_none=float((won == 0).mean()))
+                line += f" {row['won_median']:.0f} | {row['won_p10']:.0f} | {100 * row['won_none']:.0f}% |"
             rows.append(row)
-            print(f"| {task} | {num_points} | {row['median']:.0f} | {row['p10']:.0f} | {100 * row['none']:.0f}% "
-                  f"| {', '.join(map(str, row['at_reset']))} | {row['distinct']:.0f} |", flush=True)
+            print(line, flush=True)
     return rows
 
 

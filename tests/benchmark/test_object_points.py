@@ -44,3 +44,46 @@ def test_cli_prints_a_row_per_task_and_size(capsys):
     assert capsys.readouterr().out.count("| push-wall-v3 |") == 2
     with pytest.raises(SystemExit, match="--points"):
         object_points.main(["--points=many"])
+
+
+def _saved_tiny_policy(directory):
+    from tiny_policy import make_policy, stats
+
+    from lerobot_kanweflow.processor_kanweflow import make_kanweflow_pre_post_processors
+
+    policy = make_policy()
+    for artefact in (policy, *make_kanweflow_pre_post_processors(policy.config, stats())):
+        artefact.save_pretrained(directory)
+    return policy
+
+
+def test_the_encoders_winners_are_the_argmax_of_its_point_mlp_on_the_normalised_cloud(tmp_path):
+    from tiny_policy import POINTS
+
+    policy = _saved_tiny_policy(tmp_path)
+    winners, channels = object_points.encoder_channel_winners(tmp_path)
+    assert channels == policy.config.pointcloud_hidden_dims[-1]
+    cloud = np.random.default_rng(0).uniform(-0.5, 0.5, (POINTS, 3)).astype(np.float32)
+    observation = {"agent_pos": np.zeros(9, np.float32), "pointcloud": cloud}
+    # The reference: stats() normalise the cloud from [-0.5, 0.5] to [-1, 1], then a plain loop over channels.
+    import torch
+
+    with torch.no_grad():
+        features = policy.acting_model.observation_encoder.pointcloud_encoder.point_mlp(torch.from_numpy(2 * cloud))
+    expected = [max(range(POINTS), key=lambda i: features[i, c].item()) for c in range(channels)]
+    assert winners(observation).tolist() == expected
+
+
+def test_every_channel_is_won_on_the_object_when_the_object_holds_every_point(tmp_path):
+    from tiny_policy import POINTS
+
+    _saved_tiny_policy(tmp_path)
+    winners, channels = object_points.encoder_channel_winners(tmp_path)
+    everything = object_points.object_point_counts("push-wall-v3", POINTS, 1, 2, radius=100.0, channel_winners=winners)
+    nothing = object_points.object_point_counts("push-wall-v3", POINTS, 1, 2, radius=1e-9, channel_winners=winners)
+    assert everything["channels_won"] == [channels, channels] and nothing["channels_won"] == [0, 0]
+    rows = object_points.main(["--tasks=push-wall-v3", f"--points={POINTS}", "--episodes=1", "--episode_length=2",
+                               f"--checkpoint={tmp_path}", "--radius=100"])
+    assert rows[0]["won_median"] == channels and rows[0]["won_none"] == 0.0
+    with pytest.raises(SystemExit, match="one task"):
+        object_points.main(["--tasks=push-wall-v3,sweep-into-v3", f"--checkpoint={tmp_path}"])
