@@ -427,6 +427,19 @@ COMMANDS: dict[str, Run | Covered] = {
     # docs/benchmarks.md: the object's points in the cloud.
     'python -m benchmarks.object_points --tasks=sweep-into-v3,push-wall-v3 --points=1024,2048': Run(
         expect=r"\| sweep-into-v3 \| 64 \|"),
+    # docs/benchmarks.md: the encoder channels the object wins.
+    'python -m benchmarks.object_points --tasks=sweep-into-v3 --points=1024 --checkpoint=outputs/curves/sweep-into-v3/'
+    'train/sweep-into-v3/kanweflow_paper_widths/seed0/checkpoints/008000/pretrained_model': Covered(
+        "tests/benchmark/test_object_points.py::test_every_channel_is_won_on_the_object_when_the_object_holds_every_point",
+        "it needs the curves' checkpoints; the test runs the command on a saved tiny policy"),
+    'python -m benchmarks.object_points --tasks=sweep-into-v3 --points=4096 --checkpoint=outputs/curves/'
+    'sweep-into-v3-4096/train/sweep-into-v3/kanweflow/seed0/checkpoints/004000/pretrained_model': Covered(
+        "tests/benchmark/test_object_points.py::test_every_channel_is_won_on_the_object_when_the_object_holds_every_point",
+        "it needs the curves' checkpoints; the test runs the command on a saved tiny policy"),
+    'python -m benchmarks.object_points --tasks=push-wall-v3 --points=1024 --checkpoint=outputs/curves/push-wall-v3/'
+    'train/push-wall-v3/flowpolicy/seed0/checkpoints/002000/pretrained_model': Covered(
+        "tests/benchmark/test_object_points.py::test_every_channel_is_won_on_the_object_when_the_object_holds_every_point",
+        "it needs the curves' checkpoints; the test runs the command on a saved tiny policy"),
     # docs/benchmarks.md: where the curves' policies leave their expert.
     'python -m benchmarks.expert_gap --checkpoint=outputs/curves/sweep-into-v3/train/sweep-into-v3/'
     'kanweflow_paper_widths/seed0/checkpoints/008000/pretrained_model --task=sweep-into-v3': Covered(
