@@ -418,6 +418,26 @@ COMMANDS: dict[str, Run | Covered] = {
     '--skip_efficiency --threads=1 --output_dir=outputs/curves/sweep-into-v3 &': Run(),
     'python -m benchmarks --scale=curves --tasks=sweep-into-v3 --arms=kanweflow_paper_widths --skip_efficiency '
     '--threads=1 --evaluate_saved --output_dir=outputs/curves/sweep-into-v3': Run(),
+    # docs/runs.md: sweep-into-v3 with colour (the eval reads the 2-step run's last checkpoint).
+    'kanweflow-record --env.type=metaworld_pointcloud --env.task=sweep-into-v3 --env.use_rgb=true '
+    '--dataset.repo_id=local/sweep-into-v3_rgb '
+    '--dataset.root=outputs/curves/sweep-into-v3-rgb/datasets/sweep-into-v3_rgb '
+    '--dataset.num_episodes=10 --dataset.seed=0': Run(),
+    'nohup lerobot-train --dataset.repo_id=local/sweep-into-v3_rgb '
+    '--dataset.root=outputs/curves/sweep-into-v3-rgb/datasets/sweep-into-v3_rgb '
+    '--output_dir=outputs/curves/sweep-into-v3-rgb/train/seed0 --steps=20000 --batch_size=32 '
+    '--save_freq=2000 --log_freq=100 --env_eval_freq=0 --num_workers=1 --dataset.streaming=true '
+    '--seed=0 --policy.device=cpu --policy.push_to_hub=false --wandb.enable=false '
+    '--policy.type=kanweflow --policy.down_dims=[128,256,512] --policy.blocks_per_stage=1 '
+    '--policy.pointcloud_hidden_dims=[32,64,128] \'--policy.input_features={"observation.state": '
+    '{"type": "STATE", "shape": [9]}, "observation.pointcloud": {"type": "STATE", "shape": [1024, '
+    "6]}}' &": Run(overrides={"--dataset.streaming": "false"}),  # the map-style reader for a 1-episode dataset
+    'lerobot-eval '
+    '--policy.path=outputs/curves/sweep-into-v3-rgb/train/seed0/checkpoints/002000/pretrained_model '
+    '--env.type=metaworld_pointcloud --env.task=sweep-into-v3 --env.use_rgb=true '
+    '--eval.n_episodes=20 --eval.batch_size=1 --policy.device=cpu --seed=1000 '
+    '--env.episode_length=200 --output_dir=outputs/curves/sweep-into-v3-rgb/eval/step002000': Run(
+        overrides={"--policy.path": "outputs/curves/sweep-into-v3-rgb/train/seed0/checkpoints/last/pretrained_model"}),
     # docs/runs.md: the curves record in git (docs/data/curves.json).
     'python -m benchmarks.curves collect --output_dir=outputs/curves/push-wall-v3 --trained_at=6fc3bb7': Covered(
         "tests/benchmark/test_curves.py::test_cli_collect_round_trip_and_clear_errors",
