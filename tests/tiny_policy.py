@@ -57,3 +57,13 @@ def stats(state_low=-1.0, state_high=1.0, action_low=-2.0, action_high=3.0, clou
         "observation.pointcloud": minmax((POINTS, 3), cloud_low, cloud_high),
         "action": minmax((ACTION_DIM,), action_low, action_high),
     }
+
+
+def save_checkpoint(directory, seed: int = 0, **overrides) -> KANWeFlowPolicy:
+    """A tiny policy and its processors (normalised by `stats()`) saved as a pretrained_model directory."""
+    from lerobot_kanweflow.processor_kanweflow import make_kanweflow_pre_post_processors
+
+    policy = make_policy(seed, **overrides)
+    for artefact in (policy, *make_kanweflow_pre_post_processors(policy.config, stats())):
+        artefact.save_pretrained(directory)
+    return policy

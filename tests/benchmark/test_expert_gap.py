@@ -6,7 +6,7 @@ import torch
 
 pytest.importorskip("metaworld")
 
-from tiny_policy import POINTS, make_policy, stats  # noqa: E402
+from tiny_policy import POINTS, save_checkpoint  # noqa: E402
 
 from benchmarks import expert_gap  # noqa: E402
 from lerobot_kanweflow.envs.configs import MetaworldPointCloudEnvConfig  # noqa: E402
@@ -56,11 +56,8 @@ def test_the_checkpoint_acts_as_lerobot_eval_runs_it(tmp_path):
     from lerobot.scripts.lerobot_eval import rollout
 
     from lerobot_kanweflow import KANWeFlowPolicy
-    from lerobot_kanweflow.processor_kanweflow import make_kanweflow_pre_post_processors
 
-    policy = make_policy()
-    for artefact in (policy, *make_kanweflow_pre_post_processors(policy.config, stats())):
-        artefact.save_pretrained(tmp_path)
+    save_checkpoint(tmp_path)
     config, env, expert = small_env(episode_length=7)
     act, reset = expert_gap.checkpoint_actor(tmp_path, config)
     ours = []
@@ -86,11 +83,7 @@ def test_the_checkpoint_acts_as_lerobot_eval_runs_it(tmp_path):
 
 
 def test_the_command_prints_the_expert_and_the_policy_and_refuses_a_wrong_checkpoint(tmp_path, capsys):
-    from lerobot_kanweflow.processor_kanweflow import make_kanweflow_pre_post_processors
-
-    policy = make_policy()
-    for artefact in (policy, *make_kanweflow_pre_post_processors(policy.config, stats())):
-        artefact.save_pretrained(tmp_path)
+    save_checkpoint(tmp_path)
     results = expert_gap.main([f"--checkpoint={tmp_path}", f"--task={TASK}", "--episodes=2", "--episode_length=3",
                                f"--num_points={POINTS}"])
     assert [len(results[name]) for name in ("expert", "policy")] == [2, 2]

@@ -46,21 +46,10 @@ def test_cli_prints_a_row_per_task_and_size(capsys):
         object_points.main(["--points=many"])
 
 
-def _saved_tiny_policy(directory):
-    from tiny_policy import make_policy, stats
-
-    from lerobot_kanweflow.processor_kanweflow import make_kanweflow_pre_post_processors
-
-    policy = make_policy()
-    for artefact in (policy, *make_kanweflow_pre_post_processors(policy.config, stats())):
-        artefact.save_pretrained(directory)
-    return policy
-
-
 def test_the_encoders_winners_are_the_argmax_of_its_point_mlp_on_the_normalised_cloud(tmp_path):
-    from tiny_policy import POINTS
+    from tiny_policy import POINTS, save_checkpoint
 
-    policy = _saved_tiny_policy(tmp_path)
+    policy = save_checkpoint(tmp_path)
     winners, channels = object_points.encoder_channel_winners(tmp_path)
     assert channels == policy.config.pointcloud_hidden_dims[-1]
     cloud = np.random.default_rng(0).uniform(-0.5, 0.5, (POINTS, 3)).astype(np.float32)
@@ -75,9 +64,9 @@ def test_the_encoders_winners_are_the_argmax_of_its_point_mlp_on_the_normalised_
 
 
 def test_every_channel_is_won_on_the_object_when_the_object_holds_every_point(tmp_path):
-    from tiny_policy import POINTS
+    from tiny_policy import POINTS, save_checkpoint
 
-    _saved_tiny_policy(tmp_path)
+    save_checkpoint(tmp_path)
     winners, channels = object_points.encoder_channel_winners(tmp_path)
     everything = object_points.object_point_counts("push-wall-v3", POINTS, 1, 2, radius=100.0, channel_winners=winners)
     nothing = object_points.object_point_counts("push-wall-v3", POINTS, 1, 2, radius=1e-9, channel_winners=winners)
