@@ -29,14 +29,16 @@ def object_point_counts(
     episode_length: int,
     radius: float,
     channel_winners: Callable[[dict], np.ndarray] | None = None,
+    use_rgb: bool = False,
 ) -> dict:
     """{"per_frame": [distinct points within `radius` of the object, every frame], "at_reset": [one per
     episode], "distinct": [distinct points of the whole cloud, every frame]}; with `channel_winners`
     (observation -> (F,) index of each channel's winning point in its cloud) also "channels_won":
-    [channels whose winner lies within `radius` of the object, every frame]."""
+    [channels whose winner lies within `radius` of the object, every frame]. `use_rgb`: clouds with
+    each point's colour, (N, 6), for a policy trained on them (the counts use the positions)."""
     from lerobot_kanweflow.envs.metaworld_pointcloud import MetaworldPointCloudEnv, metaworld_expert
 
-    env = MetaworldPointCloudEnv(task, episode_length=episode_length, num_points=num_points)
+    env = MetaworldPointCloudEnv(task, episode_length=episode_length, num_points=num_points, use_rgb=use_rgb)
     expert = metaworld_expert(task)
     per_frame, at_reset, distinct, channels_won = [], [], [], []
     try:
@@ -98,6 +100,7 @@ def main(argv: list[str] | None = None) -> list[dict]:
     parser.add_argument("--episode_length", type=int, default=200)
     parser.add_argument("--radius", type=float, default=0.03, help="metres from the object's centre")
     parser.add_argument("--checkpoint", type=Path, help="a policy's pretrained_model directory (one task and size)")
+    parser.add_argument("--use_rgb", action="store_true", help="clouds with colour, for a --checkpoint trained on them")
     args = parser.parse_args(argv)
     try:
         sizes = [int(n) for n in args.points.split(",")]
@@ -120,7 +123,8 @@ def main(argv: list[str] | None = None) -> list[dict]:
     print("|---|---:|---:|---:|---:|---|---:|" + ("---:|---:|---:|" if winners else ""))
     for task in tasks:
         for num_points in sizes:
-            counts = object_point_counts(task, num_points, args.episodes, args.episode_length, args.radius, winners)
+            counts = object_point_counts(task, num_points, args.episodes, args.episode_length, args.radius, winners,
+                                         args.use_rgb)
             frames = np.asarray(counts["per_frame"])
             row = {
                 "task": task,

@@ -76,3 +76,25 @@ def test_every_channel_is_won_on_the_object_when_the_object_holds_every_point(tm
     assert rows[0]["won_median"] == channels and rows[0]["won_none"] == 0.0
     with pytest.raises(SystemExit, match="one task"):
         object_points.main(["--tasks=push-wall-v3,sweep-into-v3", f"--checkpoint={tmp_path}"])
+
+
+def test_a_colour_policy_reads_colour_clouds_and_counts_by_position(tmp_path):
+    import torch
+    from tiny_policy import POINTS, make_config, stats
+
+    from lerobot.configs.types import FeatureType, PolicyFeature
+
+    from lerobot_kanweflow import KANWeFlowPolicy
+    from lerobot_kanweflow.processor_kanweflow import make_kanweflow_pre_post_processors
+
+    config = make_config()
+    config.input_features["observation.pointcloud"] = PolicyFeature(FeatureType.STATE, (POINTS, 6))
+    colour_stats = stats()
+    colour_stats["observation.pointcloud"] = {k: torch.cat([v, v], dim=-1)
+                                              for k, v in colour_stats["observation.pointcloud"].items()}
+    for artefact in (KANWeFlowPolicy(config), *make_kanweflow_pre_post_processors(config, colour_stats)):
+        artefact.save_pretrained(tmp_path)
+    winners, channels = object_points.encoder_channel_winners(tmp_path)
+    counts = object_points.object_point_counts("push-wall-v3", POINTS, 1, 2, radius=100.0, channel_winners=winners,
+                                               use_rgb=True)
+    assert counts["channels_won"] == [channels, channels] and counts["per_frame"] == [POINTS, POINTS]
