@@ -35,6 +35,7 @@ from pathlib import Path
 import torch
 
 from .report import source_revision
+from .saved_policy import load_saved_policy
 
 # LeRobot's async-inference modules create ./logs when imported; keep it out of the caller's directory.
 LOG_DIR = Path(tempfile.gettempdir()) / "kanweflow_deploy_latency_logs"
@@ -95,16 +96,6 @@ def make_checkpoint(robot, directory: Path, size: str) -> Path:
     return directory
 
 
-def load(checkpoint: Path):
-    from lerobot.policies.factory import make_pre_post_processors
-
-    from lerobot_kanweflow import KANWeFlowPolicy
-
-    policy = KANWeFlowPolicy.from_pretrained(checkpoint).eval()
-    pre, post = make_pre_post_processors(policy.config, pretrained_path=str(checkpoint))
-    return policy, pre, post
-
-
 def robot_features(robot) -> tuple[dict, dict]:
     """(dataset features of observation + action, observation-only features), as `lerobot-rollout` builds them."""
     from lerobot.utils.feature_utils import hw_to_dataset_features
@@ -121,7 +112,7 @@ def time_sync(robot, checkpoint: Path, ticks: int) -> dict[str, list[float]]:
     from lerobot.rollout.inference import SyncInferenceEngine
     from lerobot.utils.feature_utils import build_dataset_frame
 
-    policy, pre, post = load(checkpoint)
+    policy, pre, post = load_saved_policy(checkpoint)
     features, _ = robot_features(robot)
     engine = SyncInferenceEngine(policy, pre, post, features, list(robot.action_features), "", "cpu", robot.name)
     engine.reset()
@@ -147,7 +138,7 @@ def time_rtc(robot, checkpoint: Path, ticks: int, fps: float) -> dict[str, list[
     from lerobot.rollout.robot_wrapper import ThreadSafeRobot
     from lerobot.utils.feature_utils import build_dataset_frame
 
-    policy, pre, post = load(checkpoint)
+    policy, pre, post = load_saved_policy(checkpoint)
     _, observation_features = robot_features(robot)
     times = {"tick": [], "chunk": [], "starved": []}
 

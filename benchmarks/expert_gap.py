@@ -26,6 +26,8 @@ from pathlib import Path
 
 import numpy as np
 
+from .saved_policy import load_saved_policy
+
 # The object counts as moved once its centre is this far (m) from where the episode started.
 MOVED_M = 0.02
 
@@ -76,12 +78,8 @@ def checkpoint_actor(checkpoint: Path, env_config) -> tuple[Callable[[dict], np.
     import torch
     from lerobot.envs.factory import make_env_pre_post_processors
     from lerobot.envs.utils import preprocess_observation
-    from lerobot.policies.factory import make_pre_post_processors
 
-    from lerobot_kanweflow import KANWeFlowPolicy
-
-    policy = KANWeFlowPolicy.from_pretrained(checkpoint).eval()
-    pre, post = make_pre_post_processors(policy.config, pretrained_path=str(checkpoint))
+    policy, pre, post = load_saved_policy(checkpoint)
     env_pre, env_post = make_env_pre_post_processors(env_cfg=env_config, policy_cfg=policy.config)
 
     def act(observation: dict) -> np.ndarray:

@@ -21,6 +21,8 @@ from pathlib import Path
 
 import numpy as np
 
+from .saved_policy import load_saved_policy
+
 
 def object_point_counts(
     task: str,
@@ -72,12 +74,8 @@ def encoder_channel_winners(checkpoint: Path) -> tuple[Callable[[dict], np.ndarr
     the policy's preprocessor hands it over (normalised)."""
     import torch
     from lerobot.envs.utils import preprocess_observation
-    from lerobot.policies.factory import make_pre_post_processors
 
-    from lerobot_kanweflow import KANWeFlowPolicy
-
-    policy = KANWeFlowPolicy.from_pretrained(checkpoint).eval()
-    preprocessor, _ = make_pre_post_processors(policy.config, pretrained_path=str(checkpoint))
+    policy, preprocessor, _ = load_saved_policy(checkpoint)
     encoder = policy.acting_model.observation_encoder.pointcloud_encoder
     if encoder is None:
         raise SystemExit(f"--checkpoint: {checkpoint} has no point-cloud encoder")

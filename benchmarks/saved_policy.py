@@ -1,0 +1,17 @@
+"""A saved KAN-We-Flow policy with the processors `lerobot-train` saved beside it."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+
+def load_saved_policy(checkpoint: Path):
+    """(policy in eval mode, preprocessor, postprocessor) from a pretrained_model directory, as
+    `lerobot-eval` loads them."""
+    from lerobot.policies.factory import make_pre_post_processors
+
+    from lerobot_kanweflow import KANWeFlowPolicy
+
+    policy = KANWeFlowPolicy.from_pretrained(checkpoint).eval()
+    pre, post = make_pre_post_processors(policy.config, pretrained_path=str(checkpoint))
+    return policy, pre, post
