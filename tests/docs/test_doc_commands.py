@@ -460,6 +460,10 @@ COMMANDS: dict[str, Run | Covered] = {
     'train/push-wall-v3/flowpolicy/seed0/checkpoints/002000/pretrained_model': Covered(
         "tests/benchmark/test_object_points.py::test_every_channel_is_won_on_the_object_when_the_object_holds_every_point",
         "it needs the curves' checkpoints; the test runs the command on a saved tiny policy"),
+    'python -m benchmarks.object_points --tasks=sweep-into-v3 --points=1024 --use_rgb --checkpoint=outputs/curves/'
+    'sweep-into-v3-rgb/train/seed0/checkpoints/004000/pretrained_model': Covered(
+        "tests/benchmark/test_object_points.py::test_a_colour_policy_reads_colour_clouds_and_counts_by_position",
+        "it needs the colour run's checkpoint; the test runs the same path on a saved tiny colour policy"),
     # docs/benchmarks.md: where the curves' policies leave their expert.
     'python -m benchmarks.expert_gap --checkpoint=outputs/curves/sweep-into-v3/train/sweep-into-v3/'
     'kanweflow_paper_widths/seed0/checkpoints/008000/pretrained_model --task=sweep-into-v3': Covered(
