@@ -75,6 +75,8 @@ def encoder_channel_winners(checkpoint: Path) -> tuple[Callable[[dict], np.ndarr
     import torch
     from lerobot.envs.utils import preprocess_observation
 
+    from lerobot_kanweflow.model.point_encoder import winning_points
+
     policy, preprocessor, _ = load_saved_policy(checkpoint)
     encoder = policy.acting_model.observation_encoder.pointcloud_encoder
     if encoder is None:
@@ -83,8 +85,8 @@ def encoder_channel_winners(checkpoint: Path) -> tuple[Callable[[dict], np.ndarr
     def winners(observation: dict) -> np.ndarray:
         batch = preprocessor(preprocess_observation({key: value[None] for key, value in observation.items()}))
         with torch.inference_mode():
-            features = encoder.point_mlp(batch["observation.pointcloud"][0])  # (N, F)
-        return features.argmax(dim=0).cpu().numpy()
+            features = encoder.point_mlp(batch["observation.pointcloud"])  # (1, N, F)
+        return winning_points(features)[0].cpu().numpy()
 
     return winners, encoder.point_mlp[-3].out_features
 
