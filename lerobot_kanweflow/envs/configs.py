@@ -49,6 +49,7 @@ from lerobot_kanweflow.envs.metaworld_pointcloud import (
     METAWORLD_FPS,
     MetaworldPointCloudEnv,
     metaworld_expert,
+    metaworld_state_dim,
     resolve_metaworld_tasks,
 )
 from lerobot_kanweflow.envs.pointcloud_env import (
@@ -254,10 +255,19 @@ class MetaworldPointCloudEnvConfig(PointCloudEnvConfig):
     crop_max: list[float] = field(default_factory=lambda: list(METAWORLD_CROP_MAX))
     agent_pos_dim: int = METAWORLD_AGENT_POS_DIM
     action_dim: int = METAWORLD_ACTION_DIM
+    # Append the first object's world position (the puck, the mug, ...) to observation.state, making it
+    # 12-d. A simulator's privileged state, which a robot's sensors do not give: for diagnostics, e.g.
+    # whether a policy fails for want of seeing the object precisely or for another reason.
+    include_object_position: bool = False
 
     def __post_init__(self):
         _check_positive("episode_length", self.episode_length)
+        self.agent_pos_dim = metaworld_state_dim(self.include_object_position)
         super().__post_init__()
+
+    @property
+    def gym_kwargs(self) -> dict:
+        return {**super().gym_kwargs, "include_object_position": self.include_object_position}
 
     def resolve_tasks(self, group: str) -> list[str]:
         self.require_simulator()  # LeRobot's task tables import metaworld

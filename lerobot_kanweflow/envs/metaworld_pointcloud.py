@@ -2,7 +2,8 @@
 
 Observation (a dict, the keys LeRobot's `preprocess_observation` maps to `observation.*`):
     agent_pos   (9,) float32   end-effector position + right and left finger pad positions
-                               (DP3's `get_robot_state`, see `metaworld_agent_pos`).
+                               (DP3's `get_robot_state`, see `metaworld_agent_pos`); (12,) with
+                               `include_object_position`, the first object's world position appended.
     pointcloud  (N, 3|6) float32 world-frame xyz (+ rgb in [0, 1]) from the `corner2` depth camera,
                                cropped to the table workspace and farthest-point sampled (N = 1024).
     pixels      (H, W, 3) uint8  optional, the same camera's image, flipped upright like LeRobot's
@@ -42,6 +43,9 @@ METAWORLD_CROP_MAX = (0.68, 0.99, 0.8)
 
 METAWORLD_FPS = 80  # Meta-World: timestep 0.0025 s x frame_skip 5 (also LeRobot's `metaworld` fps).
 METAWORLD_AGENT_POS_DIM = 9
+# Meta-World's state vector holds the first object's world position at entries 4-6 (after the hand
+# position and the gripper opening).
+OBJECT_POSITION = slice(4, 7)
 METAWORLD_ACTION_DIM = 4
 
 
@@ -58,6 +62,11 @@ def metaworld_agent_pos(sawyer_env) -> np.ndarray:
             sawyer_env._get_site_pos("leftEndEffector"),
         ]
     ).astype(np.float32)
+
+
+def metaworld_state_dim(include_object_position: bool) -> int:
+    """Size of `agent_pos`: DP3's 9-d robot state, plus 3 with the object's position."""
+    return METAWORLD_AGENT_POS_DIM + (3 if include_object_position else 0)
 
 
 def resolve_metaworld_tasks(task: str) -> list[str]:
@@ -116,10 +125,12 @@ class MetaworldPointCloudEnv(PointCloudEnv):
         include_pixels: bool = False,
         include_depth: bool = False,
         include_pointcloud: bool = True,
+        include_object_position: bool = False,
     ):
+        self.include_object_position = include_object_position
         super().__init__(
             episode_length=episode_length,
-            agent_pos_dim=METAWORLD_AGENT_POS_DIM,
+            agent_pos_dim=metaworld_state_dim(include_object_position),
             action_dim=METAWORLD_ACTION_DIM,
             num_points=num_points,
             image_size=image_size,
@@ -158,7 +169,10 @@ class MetaworldPointCloudEnv(PointCloudEnv):
         return env
 
     def _agent_pos(self) -> np.ndarray:
-        return metaworld_agent_pos(self._env)
+        state = metaworld_agent_pos(self._env)
+        if self.include_object_position:
+            state = np.concatenate([state, self.raw_observation[OBJECT_POSITION].astype(np.float32)])
+        return state
 
     @property
     def sawyer_env(self):

@@ -12,6 +12,7 @@ from lerobot.scripts.lerobot_eval import rollout
 
 import lerobot_kanweflow  # noqa: F401  (registers the env types)
 from lerobot_kanweflow.envs.configs import MetaworldPointCloudEnvConfig
+from lerobot_kanweflow.envs.dataset_frames import dataset_features
 from lerobot_kanweflow.envs.metaworld_pointcloud import (
     MetaworldPointCloudEnv,
     metaworld_agent_pos,
@@ -123,6 +124,28 @@ def test_same_seed_same_cloud_and_agent_pos_is_dp3_state():
             env.step(np.zeros(3))
     finally:
         env.close()
+
+
+def test_object_position_in_the_state_is_the_objects_body_position():
+    cfg = MetaworldPointCloudEnvConfig(task="sweep-into-v3", include_object_position=True, **SMALL)
+    assert env_to_policy_features(cfg)["observation.state"].shape == (12,)
+    assert dataset_features(cfg, video=False)["observation.state"]["shape"] == (12,)
+    env = cfg.make_task_env("sweep-into-v3")
+    plain = MetaworldPointCloudEnv("sweep-into-v3", **SMALL)
+    try:
+        for seed in (3, 4):
+            obs, _ = env.reset(seed=seed)
+            reference, _ = plain.reset(seed=seed)
+            for _ in range(seed):  # also after steps that move the hand (and perhaps the puck)
+                obs, *_ = env.step(np.array([0.0, 1.0, -1.0, 1.0]))
+                reference, *_ = plain.step(np.array([0.0, 1.0, -1.0, 1.0]))
+            assert obs["agent_pos"].shape == (12,) and reference["agent_pos"].shape == (9,)
+            np.testing.assert_array_equal(obs["agent_pos"][:9], reference["agent_pos"])
+            # The puck's body in MuJoCo's own state, not Meta-World's observation vector.
+            np.testing.assert_allclose(obs["agent_pos"][9:], env.sawyer_env.data.body("obj").xpos, rtol=1e-6)
+    finally:
+        env.close()
+        plain.close()
 
 
 @pytest.mark.slow  # ~40 s: forkserver workers import LeRobot and Meta-World
