@@ -26,7 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .saved_policy import load_saved_policy
+from .saved_policy import load_saved_policy, observation_batch
 
 # The object counts as moved once its centre is this far (m) from where the episode started.
 MOVED_M = 0.02
@@ -77,14 +77,12 @@ def checkpoint_actor(checkpoint: Path, env_config) -> tuple[Callable[[dict], np.
     does (preprocess_observation, the env's and the policy's processors, select_action, back)."""
     import torch
     from lerobot.envs.factory import make_env_pre_post_processors
-    from lerobot.envs.utils import preprocess_observation
 
     policy, pre, post = load_saved_policy(checkpoint)
     env_pre, env_post = make_env_pre_post_processors(env_cfg=env_config, policy_cfg=policy.config)
 
     def act(observation: dict) -> np.ndarray:
-        batch = {key: value[None] for key, value in observation.items()}  # a vector env of one
-        batch = pre(env_pre(preprocess_observation(batch)))
+        batch = observation_batch(observation, pre, env_pre)
         with torch.inference_mode():
             action = post(policy.select_action(batch))
         return env_post({"action": action})["action"][0].cpu().numpy()

@@ -21,7 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .saved_policy import load_saved_policy
+from .saved_policy import load_saved_policy, observation_batch
 
 
 def object_point_counts(
@@ -73,7 +73,6 @@ def encoder_channel_winners(checkpoint: Path) -> tuple[Callable[[dict], np.ndarr
     point that wins each max-pooled channel of its acting network's point encoder, on the cloud as
     the policy's preprocessor hands it over (normalised)."""
     import torch
-    from lerobot.envs.utils import preprocess_observation
 
     from lerobot_kanweflow.model.point_encoder import winning_points
 
@@ -83,7 +82,7 @@ def encoder_channel_winners(checkpoint: Path) -> tuple[Callable[[dict], np.ndarr
         raise SystemExit(f"--checkpoint: {checkpoint} has no point-cloud encoder")
 
     def winners(observation: dict) -> np.ndarray:
-        batch = preprocessor(preprocess_observation({key: value[None] for key, value in observation.items()}))
+        batch = observation_batch(observation, preprocessor)
         with torch.inference_mode():
             features = encoder.point_mlp(batch["observation.pointcloud"])  # (1, N, F)
         return winning_points(features)[0].cpu().numpy()
