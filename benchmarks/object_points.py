@@ -32,22 +32,29 @@ def object_point_counts(
     radius: float,
     channel_winners: Callable[[dict], np.ndarray] | None = None,
     use_rgb: bool = False,
+    crop_min: tuple[float, float, float] | None = None,
 ) -> dict:
     """{"per_frame": [distinct points within `radius` of the object, every frame], "at_reset": [one per
     episode], "distinct": [distinct points of the whole cloud, every frame]}; with `channel_winners`
     (observation -> (F,) index of each channel's winning point in its cloud) also "channels_won":
     [channels whose winner lies within `radius` of the object, every frame]. `use_rgb`: clouds with
-    each point's colour, (N, 6), for a policy trained on them (the counts use the positions)."""
-    from lerobot_kanweflow.envs.metaworld_pointcloud import MetaworldPointCloudEnv, metaworld_expert
+    each point's colour, (N, 6), for a policy trained on them (the counts use the positions). `crop_min`:
+    the crop box's lower corner in metres (`--env.crop_min`), else the env's."""
+    from lerobot_kanweflow.envs.metaworld_pointcloud import (
+        OBJECT_POSITION,
+        MetaworldPointCloudEnv,
+        metaworld_expert,
+    )
 
-    env = MetaworldPointCloudEnv(task, episode_length=episode_length, num_points=num_points, use_rgb=use_rgb)
+    crop = {} if crop_min is None else {"crop_min": tuple(crop_min)}
+    env = MetaworldPointCloudEnv(task, episode_length=episode_length, num_points=num_points, use_rgb=use_rgb, **crop)
     expert = metaworld_expert(task)
     per_frame, at_reset, distinct, channels_won = [], [], [], []
     try:
         for seed in range(episodes):
             observation, _ = env.reset(seed=seed)
             for step in range(episode_length):
-                centre = env.raw_observation[4:7]
+                centre = env.raw_observation[OBJECT_POSITION]
                 cloud = observation["pointcloud"][:, :3]
                 points = np.unique(cloud, axis=0)
                 count = int((np.linalg.norm(points - centre, axis=1) < radius).sum())
@@ -100,7 +107,17 @@ def main(argv: list[str] | None = None) -> list[dict]:
     parser.add_argument("--radius", type=float, default=0.03, help="metres from the object's centre")
     parser.add_argument("--checkpoint", type=Path, help="a policy's pretrained_model directory (one task and size)")
     parser.add_argument("--use_rgb", action="store_true", help="clouds with colour, for a --checkpoint trained on them")
+    parser.add_argument("--crop_min", help="x,y,z: the crop box's lower corner in metres (--env.crop_min), "
+                        "else the env's; for a --checkpoint trained on such clouds")
     args = parser.parse_args(argv)
+    crop_min = None
+    if args.crop_min is not None:
+        try:
+            crop_min = tuple(float(v) for v in args.crop_min.split(","))
+        except ValueError:
+            crop_min = ()
+        if len(crop_min) != 3:
+            raise SystemExit(f"--crop_min: expected x,y,z in metres, got {args.crop_min!r}")
     try:
         sizes = [int(n) for n in args.points.split(",")]
     except ValueError:
@@ -123,7 +140,7 @@ def main(argv: list[str] | None = None) -> list[dict]:
     for task in tasks:
         for num_points in sizes:
             counts = object_point_counts(task, num_points, args.episodes, args.episode_length, args.radius, winners,
-                                         args.use_rgb)
+                                         args.use_rgb, crop_min)
             frames = np.asarray(counts["per_frame"])
             row = {
                 "task": task,

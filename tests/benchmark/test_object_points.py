@@ -38,6 +38,18 @@ def test_the_puck_is_in_the_cloud_and_more_points_find_more_of_it():
     assert 0 < small["at_reset"][0] < large["at_reset"][0] < 1024
 
 
+def test_a_crop_floor_above_sweep_intos_platform_puts_more_of_the_points_on_the_puck():
+    # sweep-into-v3's puck lies on a raised platform (top near z = 0.05) that the default floor keeps;
+    # without it the same number of points is drawn from the rest of the scene.
+    default = object_points.object_point_counts("sweep-into-v3", 1024, episodes=1, episode_length=1, radius=0.03)
+    cropped = object_points.object_point_counts("sweep-into-v3", 1024, episodes=1, episode_length=1, radius=0.03,
+                                                crop_min=(-0.68, 0.22, 0.065))
+    assert cropped["distinct"] == default["distinct"] == [1024]
+    assert cropped["at_reset"][0] > 2 * default["at_reset"][0] > 0
+    with pytest.raises(SystemExit, match="--crop_min"):
+        object_points.main(["--tasks=sweep-into-v3", "--crop_min=0,0.2"])
+
+
 def test_cli_prints_a_row_per_task_and_size(capsys):
     rows = object_points.main(["--tasks=push-wall-v3", "--points=64,128", "--episodes=1", "--episode_length=2"])
     assert [(r["task"], r["points"]) for r in rows] == [("push-wall-v3", 64), ("push-wall-v3", 128)]
