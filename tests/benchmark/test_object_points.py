@@ -50,6 +50,19 @@ def test_a_crop_floor_above_sweep_intos_platform_puts_more_of_the_points_on_the_
         object_points.main(["--tasks=sweep-into-v3", "--crop_min=0,0.2"])
 
 
+def test_the_cli_counts_under_the_crop_it_is_given_with_a_checkpoint(tmp_path):
+    from tiny_policy import POINTS, save_checkpoint
+
+    save_checkpoint(tmp_path)
+    crop = (-0.68, 0.22, 0.065)
+    reference = object_points.object_point_counts("sweep-into-v3", POINTS, 1, 1, radius=0.05, crop_min=crop)
+    default = object_points.object_point_counts("sweep-into-v3", POINTS, 1, 1, radius=0.05)
+    assert reference["at_reset"] != default["at_reset"]
+    rows = object_points.main(["--tasks=sweep-into-v3", f"--points={POINTS}", "--episodes=1", "--episode_length=1",
+                               "--radius=0.05", "--crop_min=-0.68,0.22,0.065", f"--checkpoint={tmp_path}"])
+    assert rows[0]["at_reset"] == reference["at_reset"] and "won_median" in rows[0]
+
+
 def test_cli_prints_a_row_per_task_and_size(capsys):
     rows = object_points.main(["--tasks=push-wall-v3", "--points=64,128", "--episodes=1", "--episode_length=2"])
     assert [(r["task"], r["points"]) for r in rows] == [("push-wall-v3", 64), ("push-wall-v3", 128)]
