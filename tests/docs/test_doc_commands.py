@@ -338,6 +338,9 @@ COMMANDS: dict[str, Run | Covered] = {
     '--dataset.root=outputs/datasets/reach_pc --dataset.num_episodes=10': Run(),
     'kanweflow-view-cloud --repo_id=local/reach_pc --root=outputs/datasets/reach_pc --episode=0 --frame=0 '
     '--output=outputs/reach_cloud.png': Run(creates=("outputs/reach_cloud.png",)),
+    "kanweflow-record --env.type=metaworld_pointcloud --env.task=sweep-into-v3 --env.crop_min='[-0.68,0.22,0.065]' "
+    '--dataset.repo_id=local/sweep_into_raised_floor --dataset.root=outputs/datasets/sweep_into_raised_floor '
+    '--dataset.num_episodes=10': Run(),
     'kanweflow-record --env.type=metaworld_pointcloud --env.task=reach-v3 --env.include_depth=true '
     '--env.include_pixels=true --env.include_pointcloud=false --dataset.repo_id=local/reach_depth '
     '--dataset.root=outputs/datasets/reach_depth --dataset.num_episodes=10': Run(),
@@ -438,6 +441,56 @@ COMMANDS: dict[str, Run | Covered] = {
     '--eval.n_episodes=20 --eval.batch_size=1 --policy.device=cpu --seed=1000 '
     '--env.episode_length=200 --output_dir=outputs/curves/sweep-into-v3-rgb/eval/step002000': Run(
         overrides={"--policy.path": "outputs/curves/sweep-into-v3-rgb/train/seed0/checkpoints/last/pretrained_model"}),
+    # docs/runs.md: sweep-into-v3 with the puck's position in the state.
+    'kanweflow-record --env.type=metaworld_pointcloud --env.task=sweep-into-v3 --env.include_object_position=true '
+    '--dataset.repo_id=local/sweep-into-v3_objpos '
+    '--dataset.root=outputs/curves/sweep-into-v3-objpos/datasets/sweep-into-v3_objpos '
+    '--dataset.num_episodes=10 --dataset.seed=0': Run(),
+    'nohup lerobot-train --dataset.repo_id=local/sweep-into-v3_objpos '
+    '--dataset.root=outputs/curves/sweep-into-v3-objpos/datasets/sweep-into-v3_objpos '
+    '--output_dir=outputs/curves/sweep-into-v3-objpos/train/seed0 --steps=20000 --batch_size=32 '
+    '--save_freq=2000 --log_freq=100 --env_eval_freq=0 --num_workers=1 --dataset.streaming=true '
+    '--seed=0 --policy.device=cpu --policy.push_to_hub=false --wandb.enable=false '
+    '--policy.type=kanweflow --policy.down_dims=[128,256,512] --policy.blocks_per_stage=1 '
+    '--policy.pointcloud_hidden_dims=[32,64,128] \'--policy.input_features={"observation.state": '
+    '{"type": "STATE", "shape": [12]}, "observation.pointcloud": {"type": "STATE", "shape": [1024, '
+    "3]}}' &": Run(overrides={"--dataset.streaming": "false"}),  # the map-style reader for a 1-episode dataset
+    'lerobot-eval '
+    '--policy.path=outputs/curves/sweep-into-v3-objpos/train/seed0/checkpoints/002000/pretrained_model '
+    '--env.type=metaworld_pointcloud --env.task=sweep-into-v3 --env.include_object_position=true '
+    '--eval.n_episodes=20 --eval.batch_size=1 --policy.device=cpu --seed=1000 '
+    '--env.episode_length=200 --output_dir=outputs/curves/sweep-into-v3-objpos/eval/step002000': Run(
+        overrides={"--policy.path": "outputs/curves/sweep-into-v3-objpos/train/seed0/checkpoints/last/pretrained_model"}),
+    # docs/runs.md: sweep-into-v3 with the crop's floor above the platform.
+    'kanweflow-record --env.type=metaworld_pointcloud --env.task=sweep-into-v3 '
+    "--env.crop_min='[-0.68,0.22,0.065]' --dataset.repo_id=local/sweep-into-v3_crop "
+    '--dataset.root=outputs/curves/sweep-into-v3-crop/datasets/sweep-into-v3_crop '
+    '--dataset.num_episodes=10 --dataset.seed=0': Run(),
+    'nohup lerobot-train --dataset.repo_id=local/sweep-into-v3_crop '
+    '--dataset.root=outputs/curves/sweep-into-v3-crop/datasets/sweep-into-v3_crop '
+    '--output_dir=outputs/curves/sweep-into-v3-crop/train/seed0 --steps=20000 --batch_size=32 '
+    '--save_freq=2000 --log_freq=100 --env_eval_freq=0 --num_workers=1 --dataset.streaming=true '
+    '--seed=0 --policy.device=cpu --policy.push_to_hub=false --wandb.enable=false '
+    '--policy.type=kanweflow --policy.down_dims=[128,256,512] --policy.blocks_per_stage=1 '
+    '--policy.pointcloud_hidden_dims=[32,64,128] \'--policy.input_features={"observation.state": '
+    '{"type": "STATE", "shape": [9]}, "observation.pointcloud": {"type": "STATE", "shape": [1024, '
+    "3]}}' &": Run(overrides={"--dataset.streaming": "false"}),  # the map-style reader for a 1-episode dataset
+    'lerobot-eval '
+    '--policy.path=outputs/curves/sweep-into-v3-crop/train/seed0/checkpoints/002000/pretrained_model '
+    "--env.type=metaworld_pointcloud --env.task=sweep-into-v3 --env.crop_min='[-0.68,0.22,0.065]' "
+    '--eval.n_episodes=20 --eval.batch_size=1 --policy.device=cpu --seed=1000 '
+    '--env.episode_length=200 --output_dir=outputs/curves/sweep-into-v3-crop/eval/step002000': Run(
+        overrides={"--policy.path": "outputs/curves/sweep-into-v3-crop/train/seed0/checkpoints/last/pretrained_model"}),
+    'nohup lerobot-train --dataset.repo_id=local/sweep-into-v3_crop '
+    '--dataset.root=outputs/curves/sweep-into-v3-crop/datasets/sweep-into-v3_crop '
+    '--output_dir=outputs/curves/sweep-into-v3-crop/train/flowpolicy/seed0 --steps=10000 --batch_size=32 '
+    '--save_freq=2000 --log_freq=100 --env_eval_freq=0 --num_workers=1 --dataset.streaming=true '
+    '--seed=0 --policy.device=cpu --policy.push_to_hub=false --wandb.enable=false '
+    '--policy.type=kanweflow --policy.unet_down_dims=[128,256,512] --policy.pointcloud_hidden_dims=[32,64,128] '
+    '--policy.backbone=unet --policy.time_sampling=flowpolicy --policy.consistency_target=online '
+    '--policy.acr_weight=0.0 \'--policy.input_features={"observation.state": '
+    '{"type": "STATE", "shape": [9]}, "observation.pointcloud": {"type": "STATE", "shape": [1024, '
+    "3]}}' &": Run(overrides={"--dataset.streaming": "false"}),  # the map-style reader for a 1-episode dataset
     # docs/runs.md: the curves record in git (docs/data/curves.json).
     'python -m benchmarks.curves collect --output_dir=outputs/curves/push-wall-v3 --trained_at=6fc3bb7': Covered(
         "tests/benchmark/test_curves.py::test_cli_collect_round_trip_and_clear_errors",
@@ -447,6 +500,12 @@ COMMANDS: dict[str, Run | Covered] = {
     # docs/benchmarks.md: the object's points in the cloud.
     'python -m benchmarks.object_points --tasks=sweep-into-v3,push-wall-v3 --points=1024,2048': Run(
         expect=r"\| sweep-into-v3 \| 64 \|"),
+    'python -m benchmarks.object_points --tasks=sweep-into-v3 --points=1024 --crop_min=-0.68,0.22,0.065': Run(
+        expect=r"\| sweep-into-v3 \| 1024 \|"),
+    'python -m benchmarks.object_points --tasks=sweep-into-v3 --points=1024 --crop_min=-0.68,0.22,0.065 '
+    '--checkpoint=outputs/curves/sweep-into-v3-crop/train/seed0/checkpoints/002000/pretrained_model': Covered(
+        "tests/benchmark/test_object_points.py::test_the_cli_counts_under_the_crop_it_is_given_with_a_checkpoint",
+        "it needs the curves' checkpoints; the test runs the command on a saved tiny policy"),
     # docs/benchmarks.md: the encoder channels the object wins.
     'python -m benchmarks.object_points --tasks=sweep-into-v3 --points=1024 --checkpoint=outputs/curves/sweep-into-v3/'
     'train/sweep-into-v3/kanweflow_paper_widths/seed0/checkpoints/008000/pretrained_model': Covered(
