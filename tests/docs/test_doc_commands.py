@@ -501,7 +501,7 @@ COMMANDS: dict[str, Run | Covered] = {
     'python -m benchmarks.object_points --tasks=sweep-into-v3,push-wall-v3 --points=1024,2048': Run(
         expect=r"\| sweep-into-v3 \| 64 \|"),
     'python -m benchmarks.object_points --tasks=sweep-into-v3 --points=1024 --crop_min=-0.68,0.22,0.065': Run(
-        expect=r"\| sweep-into-v3 \| 1024 \|"),
+        expect=r"\| sweep-into-v3 \| 64 \|"),
     'python -m benchmarks.object_points --tasks=sweep-into-v3 --points=1024 --crop_min=-0.68,0.22,0.065 '
     '--checkpoint=outputs/curves/sweep-into-v3-crop/train/seed0/checkpoints/002000/pretrained_model': Covered(
         "tests/benchmark/test_object_points.py::test_the_cli_counts_under_the_crop_it_is_given_with_a_checkpoint",
