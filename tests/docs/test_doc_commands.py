@@ -441,6 +441,15 @@ COMMANDS: dict[str, Run | Covered] = {
     '--eval.n_episodes=20 --eval.batch_size=1 --policy.device=cpu --seed=1000 '
     '--env.episode_length=200 --output_dir=outputs/curves/sweep-into-v3-rgb/eval/step002000': Run(
         overrides={"--policy.path": "outputs/curves/sweep-into-v3-rgb/train/seed0/checkpoints/last/pretrained_model"}),
+    # docs/runs.md: resuming the raised-floor runs (after their trainings on the page).
+    'nohup lerobot-train --config_path=outputs/curves/sweep-into-v3-crop/train/seed0/checkpoints/last/'
+    'pretrained_model/train_config.json --resume=true &': Run(
+        overrides={"--steps": "3"},
+        creates=("outputs/curves/sweep-into-v3-crop/train/seed0/checkpoints/000003/pretrained_model/model.safetensors",)),
+    'nohup lerobot-train --config_path=outputs/curves/sweep-into-v3-crop/train/flowpolicy/seed0/checkpoints/last/'
+    'pretrained_model/train_config.json --resume=true &': Run(
+        overrides={"--steps": "3"},
+        creates=("outputs/curves/sweep-into-v3-crop/train/flowpolicy/seed0/checkpoints/000003/pretrained_model/model.safetensors",)),
     # docs/runs.md: sweep-into-v3 with the puck's position in the state.
     'kanweflow-record --env.type=metaworld_pointcloud --env.task=sweep-into-v3 --env.include_object_position=true '
     '--dataset.repo_id=local/sweep-into-v3_objpos '
