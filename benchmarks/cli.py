@@ -88,7 +88,9 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     return parser.parse_args(argv)
 
 
-def _list(value: str | None, flag: str, cast=str) -> list | None:
+def comma_list(value: str | None, flag: str, cast=str) -> list | None:
+    """The items of a comma-separated flag value, each `cast`; None for None; SystemExit naming `flag`
+    for an empty list or an item `cast` rejects."""
     if value is None:
         return None
     items = [v.strip() for v in value.split(",") if v.strip()]
@@ -126,9 +128,9 @@ def main(argv: list[str] | None = None) -> None:
     check_device(args.device)
     try:
         scale = get_scale(args.scale).with_overrides(
-            tasks=_list(args.tasks, "--tasks"),
-            seeds=_list(args.seeds, "--seeds", int),
-            arms=_list(args.arms, "--arms"),
+            tasks=comma_list(args.tasks, "--tasks"),
+            seeds=comma_list(args.seeds, "--seeds", int),
+            arms=comma_list(args.arms, "--arms"),
             num_points=args.num_points,
         )
     except ValueError as error:
@@ -136,7 +138,7 @@ def main(argv: list[str] | None = None) -> None:
     try:
         arms = resolve_arms(list(scale.arms))
         efficiency_names = (
-            _list(args.efficiency_arms, "--efficiency_arms")
+            comma_list(args.efficiency_arms, "--efficiency_arms")
             or scale.efficiency_arms
             or scale.arms
         )

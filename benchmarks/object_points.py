@@ -21,6 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .cli import comma_list
 from .saved_policy import load_saved_policy, observation_batch
 
 
@@ -110,21 +111,13 @@ def main(argv: list[str] | None = None) -> list[dict]:
     parser.add_argument("--crop_min", help="x,y,z: the crop box's lower corner in metres (--env.crop_min), "
                         "else the env's; for a --checkpoint trained on such clouds")
     args = parser.parse_args(argv)
-    crop_min = None
-    if args.crop_min is not None:
-        try:
-            crop_min = tuple(float(v) for v in args.crop_min.split(","))
-        except ValueError:
-            crop_min = ()
-        if len(crop_min) != 3:
-            raise SystemExit(f"--crop_min: expected x,y,z in metres, got {args.crop_min!r}")
-    try:
-        sizes = [int(n) for n in args.points.split(",")]
-    except ValueError:
-        raise SystemExit(f"--points: expected a comma list of integers, got {args.points!r}") from None
+    crop_min = comma_list(args.crop_min, "--crop_min", float)
+    if crop_min is not None and len(crop_min) != 3:
+        raise SystemExit(f"--crop_min: expected x,y,z in metres, got {args.crop_min!r}")
+    sizes = comma_list(args.points, "--points", int)
     if args.episodes < 1 or args.episode_length < 1 or args.radius <= 0:
         raise SystemExit("--episodes, --episode_length and --radius must be positive")
-    tasks = [t.strip() for t in args.tasks.split(",") if t.strip()]
+    tasks = comma_list(args.tasks, "--tasks")
     winners, channels = None, None
     if args.checkpoint is not None:
         if len(tasks) != 1 or len(sizes) != 1:
@@ -140,7 +133,7 @@ def main(argv: list[str] | None = None) -> list[dict]:
     for task in tasks:
         for num_points in sizes:
             counts = object_point_counts(task, num_points, args.episodes, args.episode_length, args.radius, winners,
-                                         args.use_rgb, crop_min)
+                                         args.use_rgb, None if crop_min is None else tuple(crop_min))
             frames = np.asarray(counts["per_frame"])
             row = {
                 "task": task,
