@@ -262,7 +262,16 @@ class MetaworldPointCloudEnvConfig(PointCloudEnvConfig):
 
     def __post_init__(self):
         _check_positive("episode_length", self.episode_length)
-        self.agent_pos_dim = metaworld_state_dim(self.include_object_position)
+        # The state's size follows include_object_position; the field is kept so that saved configs
+        # name it. A value that is neither the default nor the derived size is a contradiction.
+        state_dim = metaworld_state_dim(self.include_object_position)
+        if self.agent_pos_dim not in (METAWORLD_AGENT_POS_DIM, state_dim):
+            raise ValueError(
+                f"env.agent_pos_dim: Meta-World's state is {state_dim}-d with "
+                f"env.include_object_position={str(self.include_object_position).lower()}, got "
+                f"{self.agent_pos_dim}; leave env.agent_pos_dim unset, it follows env.include_object_position"
+            )
+        self.agent_pos_dim = state_dim
         super().__post_init__()
 
     @property

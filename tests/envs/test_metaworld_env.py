@@ -148,6 +148,19 @@ def test_object_position_in_the_state_is_the_objects_body_position():
         plain.close()
 
 
+@pytest.mark.parametrize(
+    ("include_object_position", "agent_pos_dim", "expected"),
+    [(False, 9, 9), (True, 9, 12), (True, 12, 12), (False, 12, None), (True, 7, None), (False, 10, None)],
+)
+def test_state_size_follows_the_object_position_switch(include_object_position, agent_pos_dim, expected):
+    kwargs = dict(task="sweep-into-v3", include_object_position=include_object_position, agent_pos_dim=agent_pos_dim)
+    if expected is None:
+        with pytest.raises(ValueError, match="env.agent_pos_dim"):
+            MetaworldPointCloudEnvConfig(**kwargs)
+    else:
+        assert MetaworldPointCloudEnvConfig(**kwargs).agent_pos_dim == expected
+
+
 @pytest.mark.slow  # ~40 s: forkserver workers import LeRobot and Meta-World
 def test_async_vector_env_steps():
     cfg = MetaworldPointCloudEnvConfig(task="reach-v3", **SMALL)
