@@ -12,7 +12,9 @@ the streaming reader and one worker (`make demo`'s reader), batch 32, timed by `
 the wall-clock rate between the first and the last log line, and LeRobot's `updt_s` and `data_s`.
 Runs alternate between the versions over `--rounds` rounds, so that a change of machine load hits
 both alike. Each run is one row: its version, widths, `OMP_NUM_THREADS` and the figures. `--json PATH` keeps them
-all with the machine, its load and both commits.
+all with the machine, its load and both commits. The version `current_bf16` is this checkout with
+`--policy.use_amp=true` (the forward pass under bfloat16 autocast): not the same numerics, so an
+option, measured beside the exact levers (its loss deviation: `benchmarks.training_step`).
 """
 
 from __future__ import annotations
@@ -52,15 +54,19 @@ def unpack_commit(commit: str, into: Path) -> Path:
     return into
 
 
-def run_with_code(code_root: Path, dataset_root: Path, output_dir: Path, widths: dict, steps: int, log_freq: int,
+# Extra `lerobot-train` flags of each version.
+VERSION_FLAGS = {"baseline": [], "current": [], "current_bf16": ["--policy.use_amp=true"]}
+
+
+def run_with_code(code_root: Path, dataset_root: Path, output_dir: Path, flags: list[str], steps: int, log_freq: int,
                  threads: int | None) -> dict:
-    """`train_run.train_run` at batch 32 with the plugin found first under `code_root`, `OMP_NUM_THREADS=threads`
-    (None: torch's default)."""
+    """`train_run.train_run` at batch 32 with `flags` and the plugin found first under `code_root`,
+    `OMP_NUM_THREADS=threads` (None: torch's default)."""
     env = dict(os.environ, PYTHONPATH=os.pathsep.join([str(code_root), os.environ.get("PYTHONPATH", "")]))
     env.pop("OMP_NUM_THREADS", None)
     if threads is not None:
         env["OMP_NUM_THREADS"] = str(threads)
-    return train_run(dataset_root, output_dir, override_flags(widths),
+    return train_run(dataset_root, output_dir, flags,
                      batch_size=32, steps=steps, log_freq=log_freq, env=env)
 
 
@@ -81,9 +87,12 @@ def main(argv: list[str] | None = None) -> dict:
     else:
         configs, points, steps, log_freq, rounds = WIDTHS, 1024, 70, 10, args.rounds
     # (widths, version, OMP_NUM_THREADS): the baseline with torch's default, this checkout with it and,
-    # at the demo's widths, with one thread (what docs/speed.md recommends there on two cores).
+    # at the demo's widths, with one thread (what docs/speed.md recommends there on two cores); then this
+    # checkout in bfloat16 with the faster of those thread settings.
+    one_thread = ("demo", "quick")
     runs = [(name, version, None) for name in configs for version in ("baseline", "current")]
-    runs += [(name, "current", 1) for name in configs if name in ("demo", "quick")]
+    runs += [(name, "current", 1) for name in configs if name in one_thread]
+    runs += [(name, "current_bf16", 1 if name in one_thread else None) for name in configs]
     baseline = subprocess.run(["git", "-C", str(REPOSITORY), "rev-parse", args.baseline],
                               capture_output=True, text=True, check=True).stdout.strip()
     figures = {
@@ -97,16 +106,17 @@ def main(argv: list[str] | None = None) -> dict:
           f"load {figures['machine']['load_average_start'][0]:.2f}; batch 32, {points} points, {steps} steps")
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
-        roots = {"baseline": unpack_commit(baseline, tmp / "baseline"), "current": REPOSITORY}
+        baseline_root = unpack_commit(baseline, tmp / "baseline")
+        roots = {"baseline": baseline_root, "current": REPOSITORY, "current_bf16": REPOSITORY}
         dataset = write_synthetic_dataset(tmp / "clouds", num_episodes=10, episode_length=52, num_points=points)
         samples: dict[str, list[dict]] = {}
         for round_index in range(rounds):
             for name, version, threads in runs:
                 key = f"{name}/{version}/{threads or 'default'}"
                 run = run_with_code(roots[version], dataset, tmp / f"train_{round_index}_{key.replace('/', '_')}",
-                                configs[name], steps, log_freq, threads)
+                                    override_flags(configs[name]) + VERSION_FLAGS[version], steps, log_freq, threads)
                 samples.setdefault(key, []).append(run)
-                print(f"  round {round_index + 1}: {name:5s} widths, {version:8s}, OMP_NUM_THREADS={threads or 'default':7}: "
+                print(f"  round {round_index + 1}: {name:5s} widths, {version:12s}, OMP_NUM_THREADS={threads or 'default':7}: "
                       f"updt_s {run['update_s']:.3f}, data_s {run['data_s']:.3f} -> {run['samples_per_s']:.1f} samples/s",
                       flush=True)
     for key, rounds_of_key in samples.items():

@@ -23,6 +23,10 @@ Lever settings, each with the levers of the ones before it ("before" is the step
   same switch), queued before the next target pass; before it, `update()` waits for it.
 - `one_thread`: the whole step with one intra-op thread (what `OMP_NUM_THREADS=1` gives
   `lerobot-train`); the others run with torch's default.
+- `bf16_autocast`: the online forward pass under `torch.autocast(bfloat16)`, as `lerobot-train
+  --policy.use_amp=true` runs it (the backward pass follows the forward's dtypes; the target pass's
+  thread is outside the autocast, which is thread-local). Not exact: its loss deviation is the
+  figure that says whether it is exact enough.
 
 `--json PATH` keeps every figure with the machine, its load and the commit.
 """
@@ -45,7 +49,7 @@ from .speed import QUICK_WIDTHS, random_batch, update_step
 
 # examples/demo.py's SMALL_MODEL, and the config defaults (the paper's widths).
 WIDTHS = {"demo": DEMO_WIDTHS["rwkv_kan"], "paper": {}}
-SETTINGS = ("before", "no_grad_chunks", "target_thread", "averages_thread", "one_thread")
+SETTINGS = ("before", "no_grad_chunks", "target_thread", "averages_thread", "one_thread", "bf16_autocast")
 
 
 @contextmanager
@@ -70,11 +74,18 @@ def lever_setting(name: str, policy):
         policy.update = update_and_wait
     if "one_thread" in on:
         torch.set_num_threads(1)
+    if "bf16_autocast" in on:
+        def forward_in_bf16(*args, **kwargs):
+            with torch.autocast(torch.device(policy.config.device).type, dtype=torch.bfloat16):
+                return type(policy).forward(policy, *args, **kwargs)
+
+        policy.forward = forward_in_bf16
     try:
         yield
     finally:
         point_encoder.NO_GRAD_CHUNK_ELEMENTS, point_encoder.winning_points, policy.config.no_grad_thread = saved[:3]
         policy.__dict__.pop("update", None)
+        policy.__dict__.pop("forward", None)
         torch.set_num_threads(saved[3])
 
 

@@ -38,6 +38,9 @@ def test_quick_run_times_every_setting_and_the_chunked_losses_equal_the_whole_ba
     for setting in ("target_thread", "averages_thread", "one_thread"):
         losses = run["losses"][setting]
         assert max(abs(a - b) / abs(b) for a, b in zip(losses, before, strict=True)) < 1e-5, setting
+    # bfloat16 autocast changes the values (so it did run), within a few percent over 3 steps.
+    bf16 = run["losses"]["bf16_autocast"]
+    assert 1e-6 < max(abs(a - b) / abs(b) for a, b in zip(bf16, before, strict=True)) < 0.05
     # "before" is one pass over the whole batch, the lever's setting 13 pieces.
     assert {tuple(pieces) for budget, pieces in calls if budget == 2**62} == {(64,)}
     assert {tuple(pieces) for budget, pieces in calls if budget != 2**62} == {(5,) * 12 + (4,)}
