@@ -9,6 +9,11 @@ is filled by repeating points, which adds no information:
 
     python -m benchmarks.object_points --tasks=sweep-into-v3,push-wall-v3 --points=1024,2048
 
+Beside the counts, the largest share of a frame's distinct points within any `--band` of height (at
+reset): a scene whose cloud lies mostly on one flat surface above the table, such as sweep-into-v3's
+raised platform, puts most points there and few on the object; `--crop_min` can then raise the
+crop's floor above it.
+
 With `--checkpoint` (a trained policy's pretrained_model directory, one task, its cloud size), also
 how many of its point encoder's max-pooled channels the object's points win on those frames: the
 encoder's feature of a cloud is, per channel, that of its winning point, so a channel won by a
@@ -25,6 +30,15 @@ from .cli import comma_list
 from .saved_policy import load_saved_policy, observation_batch
 
 
+def densest_height_share(heights: np.ndarray, band: float) -> float:
+    """The largest fraction of `heights` (M,) within any half-open interval [h, h + band)."""
+    if heights.size == 0:
+        return 0.0
+    ordered = np.sort(heights)
+    ends = np.searchsorted(ordered, ordered + band, side="left")
+    return float((ends - np.arange(ordered.size)).max() / ordered.size)
+
+
 def object_point_counts(
     task: str,
     num_points: int,
@@ -34,9 +48,11 @@ def object_point_counts(
     channel_winners: Callable[[dict], np.ndarray] | None = None,
     use_rgb: bool = False,
     crop_min: tuple[float, float, float] | None = None,
+    band: float = 0.025,
 ) -> dict:
     """{"per_frame": [distinct points within `radius` of the object, every frame], "at_reset": [one per
-    episode], "distinct": [distinct points of the whole cloud, every frame]}; with `channel_winners`
+    episode], "distinct": [distinct points of the whole cloud, every frame], "densest_band_at_reset":
+    [`densest_height_share` of the distinct points with `band`, one per episode]}; with `channel_winners`
     (observation -> (F,) index of each channel's winning point in its cloud) also "channels_won":
     [channels whose winner lies within `radius` of the object, every frame]. `use_rgb`: clouds with
     each point's colour, (N, 6), for a policy trained on them (the counts use the positions). `crop_min`:
@@ -50,7 +66,7 @@ def object_point_counts(
     crop = {} if crop_min is None else {"crop_min": tuple(crop_min)}
     env = MetaworldPointCloudEnv(task, episode_length=episode_length, num_points=num_points, use_rgb=use_rgb, **crop)
     expert = metaworld_expert(task)
-    per_frame, at_reset, distinct, channels_won = [], [], [], []
+    per_frame, at_reset, distinct, channels_won, densest_band = [], [], [], [], []
     try:
         for seed in range(episodes):
             observation, _ = env.reset(seed=seed)
@@ -66,13 +82,14 @@ def object_point_counts(
                     channels_won.append(int(on_object[channel_winners(observation)].sum()))
                 if step == 0:
                     at_reset.append(count)
+                    densest_band.append(densest_height_share(points[:, 2], band))
                 action = np.clip(expert(env), -1.0, 1.0).astype(np.float32)
                 observation, _, terminated, truncated, _ = env.step(action)
                 if terminated or truncated:
                     break
     finally:
         env.close()
-    counts = {"per_frame": per_frame, "at_reset": at_reset, "distinct": distinct}
+    counts = {"per_frame": per_frame, "at_reset": at_reset, "distinct": distinct, "densest_band_at_reset": densest_band}
     return counts if channel_winners is None else {**counts, "channels_won": channels_won}
 
 
@@ -106,6 +123,7 @@ def main(argv: list[str] | None = None) -> list[dict]:
     parser.add_argument("--episodes", type=int, default=5, help="expert episodes per task (reset seeds 0, 1, ...)")
     parser.add_argument("--episode_length", type=int, default=200)
     parser.add_argument("--radius", type=float, default=0.03, help="metres from the object's centre")
+    parser.add_argument("--band", type=float, default=0.025, help="metres of height for the densest-band share")
     parser.add_argument("--checkpoint", type=Path, help="a policy's pretrained_model directory (one task and size)")
     parser.add_argument("--use_rgb", action="store_true", help="clouds with colour, for a --checkpoint trained on them")
     parser.add_argument("--crop_min", help="x,y,z: the crop box's lower corner in metres (--env.crop_min), "
@@ -115,8 +133,8 @@ def main(argv: list[str] | None = None) -> list[dict]:
     if crop_min is not None and len(crop_min) != 3:
         raise SystemExit(f"--crop_min: expected x,y,z in metres, got {args.crop_min!r}")
     sizes = comma_list(args.points, "--points", int)
-    if args.episodes < 1 or args.episode_length < 1 or args.radius <= 0:
-        raise SystemExit("--episodes, --episode_length and --radius must be positive")
+    if args.episodes < 1 or args.episode_length < 1 or args.radius <= 0 or args.band <= 0:
+        raise SystemExit("--episodes, --episode_length, --radius and --band must be positive")
     tasks = comma_list(args.tasks, "--tasks")
     winners, channels = None, None
     if args.checkpoint is not None:
@@ -128,12 +146,13 @@ def main(argv: list[str] | None = None) -> list[dict]:
     rows = []
     won_header = f" | encoder channels won by the object (of {channels}): median | 10th percentile | frames with none won" if winners else ""
     print("| task | points | on the object, per frame: median | 10th percentile | frames with none | at reset "
-          f"| distinct points in the cloud: median{won_header} |")
-    print("|---|---:|---:|---:|---:|---|---:|" + ("---:|---:|---:|" if winners else ""))
+          f"| distinct points in the cloud: median | in the densest {100 * args.band:g} cm of height, at reset: "
+          f"median share{won_header} |")
+    print("|---|---:|---:|---:|---:|---|---:|---:|" + ("---:|---:|---:|" if winners else ""))
     for task in tasks:
         for num_points in sizes:
             counts = object_point_counts(task, num_points, args.episodes, args.episode_length, args.radius, winners,
-                                         args.use_rgb, None if crop_min is None else tuple(crop_min))
+                                         args.use_rgb, None if crop_min is None else tuple(crop_min), args.band)
             frames = np.asarray(counts["per_frame"])
             row = {
                 "task": task,
@@ -143,9 +162,10 @@ def main(argv: list[str] | None = None) -> list[dict]:
                 "none": float((frames == 0).mean()),
                 "at_reset": counts["at_reset"],
                 "distinct": float(np.median(counts["distinct"])),
+                "densest_band": float(np.median(counts["densest_band_at_reset"])),
             }
             line = (f"| {task} | {num_points} | {row['median']:.0f} | {row['p10']:.0f} | {100 * row['none']:.0f}% "
-                    f"| {', '.join(map(str, row['at_reset']))} | {row['distinct']:.0f} |")
+                    f"| {', '.join(map(str, row['at_reset']))} | {row['distinct']:.0f} | {100 * row['densest_band']:.0f}% |")
             if winners:
                 won = np.asarray(counts["channels_won"])
                 row.update(won_median=float(np.median(won)), won_p10=float(np.percentile(won, 10)),

@@ -12,8 +12,20 @@ def test_counts_span_none_to_every_point():
     # Closed bounds: a radius wider than the workspace holds every point of every frame, a vanishing one none.
     everything = object_points.object_point_counts("push-wall-v3", 64, episodes=1, episode_length=3, radius=100.0)
     nothing = object_points.object_point_counts("push-wall-v3", 64, episodes=1, episode_length=3, radius=1e-9)
-    assert everything == {"per_frame": [64, 64, 64], "at_reset": [64], "distinct": [64, 64, 64]}
-    assert nothing == {"per_frame": [0, 0, 0], "at_reset": [0], "distinct": [64, 64, 64]}
+    counted = ("per_frame", "at_reset", "distinct")
+    assert {k: everything[k] for k in counted} == {"per_frame": [64, 64, 64], "at_reset": [64], "distinct": [64, 64, 64]}
+    assert {k: nothing[k] for k in counted} == {"per_frame": [0, 0, 0], "at_reset": [0], "distinct": [64, 64, 64]}
+    # A band taller than the scene holds the whole cloud.
+    tall = object_points.object_point_counts("push-wall-v3", 64, episodes=1, episode_length=1, radius=0.03, band=100.0)
+    assert tall["densest_band_at_reset"] == [1.0]
+
+
+def test_densest_height_share_is_the_largest_fraction_in_any_band():
+    heights = np.array([0.10, 0.0, 0.02, 0.01, 0.5])
+    assert object_points.densest_height_share(heights, 0.025) == 3 / 5  # 0, 0.01, 0.02
+    assert object_points.densest_height_share(heights, 0.02) == 2 / 5  # [h, h + band) is half-open
+    assert object_points.densest_height_share(heights, 1.0) == 1.0
+    assert object_points.densest_height_share(np.array([]), 0.025) == 0.0
 
 
 def test_repeated_points_count_once(monkeypatch):
@@ -29,7 +41,8 @@ def test_repeated_points_count_once(monkeypatch):
 
     monkeypatch.setattr(MetaworldPointCloudEnv, "observation", repeated)
     counts = object_points.object_point_counts("push-wall-v3", 64, episodes=1, episode_length=1, radius=100.0)
-    assert counts == {"per_frame": [16], "at_reset": [16], "distinct": [16]}
+    assert {k: counts[k] for k in ("per_frame", "at_reset", "distinct")} == {"per_frame": [16], "at_reset": [16],
+                                                                            "distinct": [16]}
 
 
 def test_the_puck_is_in_the_cloud_and_more_points_find_more_of_it():
@@ -46,6 +59,10 @@ def test_a_crop_floor_above_sweep_intos_platform_puts_more_of_the_points_on_the_
                                                 crop_min=(-0.68, 0.22, 0.065))
     assert cropped["distinct"] == default["distinct"] == [1024]
     assert cropped["at_reset"][0] > 2 * default["at_reset"][0] > 0
+    # Most of the default crop's cloud is the platform; push-wall-v3's table scene spreads over heights.
+    push_wall = object_points.object_point_counts("push-wall-v3", 1024, episodes=1, episode_length=1, radius=0.03)
+    assert default["densest_band_at_reset"][0] > 0.6 > 0.3 > push_wall["densest_band_at_reset"][0]
+    assert cropped["densest_band_at_reset"][0] < 0.6
     with pytest.raises(SystemExit, match="--crop_min"):
         object_points.main(["--tasks=sweep-into-v3", "--crop_min=0,0.2"])
 
