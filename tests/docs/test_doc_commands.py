@@ -509,6 +509,9 @@ COMMANDS: dict[str, Run | Covered] = {
     # docs/benchmarks.md: the object's points in the cloud.
     'python -m benchmarks.object_points --tasks=sweep-into-v3,push-wall-v3 --points=1024,2048': Run(
         expect=r"\| sweep-into-v3 \| 64 \|"),
+    'python -m benchmarks.object_points --tasks=basketball-v3,bin-picking-v3,box-close-v3,coffee-pull-v3,hammer-v3,'
+    'peg-insert-side-v3,push-wall-v3,soccer-v3,sweep-v3,sweep-into-v3 --points=1024': Run(
+        expect=r"\| sweep-into-v3 \| 64 \| .* \| \d+% \|"),
     'python -m benchmarks.object_points --tasks=sweep-into-v3 --points=1024 --crop_min=-0.68,0.22,0.065': Run(
         expect=r"\| sweep-into-v3 \| 64 \|"),
     'python -m benchmarks.object_points --tasks=sweep-into-v3 --points=1024 --crop_min=-0.68,0.22,0.065 '
