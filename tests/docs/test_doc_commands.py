@@ -490,6 +490,13 @@ COMMANDS: dict[str, Run | Covered] = {
     '--eval.n_episodes=20 --eval.batch_size=1 --policy.device=cpu --seed=1000 '
     '--env.episode_length=200 --output_dir=outputs/curves/sweep-into-v3-crop/eval/step002000': Run(
         overrides={"--policy.path": "outputs/curves/sweep-into-v3-crop/train/seed0/checkpoints/last/pretrained_model"}),
+    'lerobot-eval '
+    '--policy.path=outputs/curves/sweep-into-v3-crop/train/bf16/seed0/checkpoints/002000/pretrained_model '
+    "--policy.use_amp=false --env.type=metaworld_pointcloud --env.task=sweep-into-v3 "
+    "--env.crop_min='[-0.68,0.22,0.065]' "
+    '--eval.n_episodes=20 --eval.batch_size=1 --policy.device=cpu --seed=1000 '
+    '--env.episode_length=200 --output_dir=outputs/curves/sweep-into-v3-crop/eval/bf16/step002000': Run(
+        overrides={"--policy.path": "outputs/curves/sweep-into-v3-crop/train/seed0/checkpoints/last/pretrained_model"}),
     'nohup lerobot-train --dataset.repo_id=local/sweep-into-v3_crop '
     '--dataset.root=outputs/curves/sweep-into-v3-crop/datasets/sweep-into-v3_crop '
     '--output_dir=outputs/curves/sweep-into-v3-crop/train/flowpolicy/seed0 --steps=10000 --batch_size=32 '
