@@ -66,6 +66,14 @@ def _check_positive(name: str, value: int) -> None:
         raise ValueError(f"env.{name} must be a positive integer, got {value!r}")
 
 
+def _derived(name: str, given: int, default: int, derived: int, source: str) -> int:
+    """`derived`, the value field `name` follows from `source`; `given` must be it or the field's
+    default (a saved config names the field, so it is kept rather than removed)."""
+    if given not in (default, derived):
+        raise ValueError(f"env.{name}: {derived} with {source}, got {given}; leave env.{name} unset, it follows them")
+    return derived
+
+
 def _check_box(crop_min, crop_max) -> None:
     if len(crop_min) != 3 or len(crop_max) != 3:
         raise ValueError(
@@ -262,16 +270,11 @@ class MetaworldPointCloudEnvConfig(PointCloudEnvConfig):
 
     def __post_init__(self):
         _check_positive("episode_length", self.episode_length)
-        # The state's size follows include_object_position; the field is kept so that saved configs
-        # name it. A value that is neither the default nor the derived size is a contradiction.
-        state_dim = metaworld_state_dim(self.include_object_position)
-        if self.agent_pos_dim not in (METAWORLD_AGENT_POS_DIM, state_dim):
-            raise ValueError(
-                f"env.agent_pos_dim: Meta-World's state is {state_dim}-d with "
-                f"env.include_object_position={str(self.include_object_position).lower()}, got "
-                f"{self.agent_pos_dim}; leave env.agent_pos_dim unset, it follows env.include_object_position"
-            )
-        self.agent_pos_dim = state_dim
+        self.agent_pos_dim = _derived(
+            "agent_pos_dim", self.agent_pos_dim, METAWORLD_AGENT_POS_DIM,
+            metaworld_state_dim(self.include_object_position),
+            f"env.include_object_position={str(self.include_object_position).lower()}",
+        )
         super().__post_init__()
 
     @property
@@ -318,7 +321,8 @@ class AdroitPointCloudEnvConfig(PointCloudEnvConfig):
             raise ValueError(
                 f"env.task: Adroit tasks in one config must share an action size, got {self.task!r}"
             )
-        (self.action_dim,) = dims
+        (action_dim,) = dims
+        self.action_dim = _derived("action_dim", self.action_dim, 0, action_dim, f"env.task={self.task!r}")
         super().__post_init__()
 
     def resolve_tasks(self, group: str) -> list[str]:

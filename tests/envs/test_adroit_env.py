@@ -44,6 +44,11 @@ def test_task_names_and_errors():
         resolve_adroit_task("kettle")
     with pytest.raises(ValueError, match="action size"):
         AdroitPointCloudEnvConfig(task="door,pen")
+    # The action size follows the task: unset or the task's own is accepted, another names the field.
+    assert AdroitPointCloudEnvConfig(task="pen").action_dim == 24
+    assert AdroitPointCloudEnvConfig(task="pen", action_dim=24).action_dim == 24
+    with pytest.raises(ValueError, match="env.action_dim"):
+        AdroitPointCloudEnvConfig(task="pen", action_dim=28)
 
 
 def test_success_is_the_goal_state_at_the_last_step():
