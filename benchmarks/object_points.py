@@ -21,7 +21,7 @@ point on the object carries the object's position and one won elsewhere does not
 """
 
 import argparse
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from pathlib import Path
 
 import numpy as np
@@ -47,7 +47,7 @@ def object_point_counts(
     radius: float,
     channel_winners: Callable[[dict], np.ndarray] | None = None,
     use_rgb: bool = False,
-    crop_min: tuple[float, float, float] | None = None,
+    crop_min: Sequence[float] | None = None,
     band: float = 0.025,
 ) -> dict:
     """{"per_frame": [distinct points within `radius` of the object, every frame], "at_reset": [one per
@@ -152,7 +152,7 @@ def main(argv: list[str] | None = None) -> list[dict]:
     for task in tasks:
         for num_points in sizes:
             counts = object_point_counts(task, num_points, args.episodes, args.episode_length, args.radius, winners,
-                                         args.use_rgb, None if crop_min is None else tuple(crop_min), args.band)
+                                         args.use_rgb, crop_min, args.band)
             frames = np.asarray(counts["per_frame"])
             row = {
                 "task": task,

@@ -106,8 +106,8 @@ def main(argv: list[str] | None = None) -> dict:
           f"load {figures['machine']['load_average_start'][0]:.2f}; batch 32, {points} points, {steps} steps")
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
-        baseline_root = unpack_commit(baseline, tmp / "baseline")
-        roots = {"baseline": baseline_root, "current": REPOSITORY, "current_bf16": REPOSITORY}
+        roots = {"baseline": unpack_commit(baseline, tmp / "baseline"), "current": REPOSITORY,
+                 "current_bf16": REPOSITORY}
         dataset = write_synthetic_dataset(tmp / "clouds", num_episodes=10, episode_length=52, num_points=points)
         samples: dict[str, list[dict]] = {}
         for round_index in range(rounds):
