@@ -14,9 +14,12 @@ serve both. The file records in its metadata the format (`FORMAT`; files of an o
 refused with the advice to re-export), the observation keys and shapes, the window sizes, `time_eps`
 and a digest of the weights, which the runtime checks.
 
-`--quantize=int8` writes ONNX Runtime's dynamic int8 quantisation of the weights (activations
+`--quantize=int8` writes ONNX Runtime's dynamic 8-bit quantisation of the weights (activations
 quantised per call) instead: a smaller file for small computers, at an accuracy cost that
-`python -m benchmarks.speed` measures; it is never the default.
+`python -m benchmarks.speed` measures; it is never the default. Before writing it, the exporter runs
+the float and the quantised graph on the same sample observations on this computer and refuses the
+file if their actions differ by more than `--int8_tolerance`, so a CPU whose integer kernels
+misbehave cannot produce a silently different policy.
 """
 
 # No `from __future__ import annotations`: lerobot.configs.parser.wrap reads the real config class
@@ -41,8 +44,14 @@ from lerobot_kanweflow.export.format import (
     START_TIME_INPUT,
     export_metadata,
 )
+from lerobot_kanweflow.export.onnx_runtime import OnnxRuntimeChunk
 
 QUANTIZATIONS = (None, "int8")
+# Largest |int8 action - float action| that `quantize_onnx` accepts, in normalised action units (the
+# chunk lies in [-1, 1]): a twentieth of the range.
+INT8_TOLERANCE = 0.1
+# Sample observations the int8 check runs (one batch, seeded).
+_CHECK_BATCH = 16
 # Example batch of the trace: 2, so that the exporter keeps the batch symbolic (size 1 would be specialised).
 _TRACE_BATCH = 2
 
@@ -85,8 +94,11 @@ def example_inputs(policy, batch_size: int = _TRACE_BATCH) -> tuple[torch.Tensor
     return tuple(inputs)
 
 
-def export_onnx(policy, output: str | Path, quantize: str | None = None) -> Path:
-    """Write `policy`'s act path to `output` (see the module docstring); returns the path."""
+def export_onnx(policy, output: str | Path, quantize: str | None = None, int8_tolerance: float = INT8_TOLERANCE) -> Path:
+    """Write `policy`'s act path to `output` (see the module docstring); returns the path.
+
+    With `quantize="int8"` the file is written only if the int8 graph's actions stay within
+    `int8_tolerance` of the float graph's (`quantize_onnx`)."""
     if quantize not in QUANTIZATIONS:
         raise ValueError(f"quantize: expected one of {QUANTIZATIONS}, got {quantize!r}")
     import onnx  # the `export` extra
@@ -128,24 +140,64 @@ def export_onnx(policy, output: str | Path, quantize: str | None = None) -> Path
     with tempfile.TemporaryDirectory() as tmp:
         float_path = Path(tmp) / DEFAULT_FILENAME
         _save(model, float_path)
-        return quantize_onnx(float_path, output)
+        return quantize_onnx(float_path, output, int8_tolerance)
 
 
-def quantize_onnx(float_path: str | Path, output: str | Path) -> Path:
-    """Write ONNX Runtime's dynamic int8 quantisation of an exported file (int8 weights, activations
-    quantised per call), keeping its metadata; returns `output`."""
+class Int8DeviationError(ValueError):
+    """The quantised graph's actions strayed from the float graph's past the tolerance; nothing was written."""
+
+
+def quantize_onnx(float_path: str | Path, output: str | Path, tolerance: float = INT8_TOLERANCE) -> Path:
+    """Write ONNX Runtime's dynamic 8-bit quantisation of an exported file (8-bit weights, activations
+    quantised per call), keeping its metadata; returns `output`.
+
+    Unsigned 8-bit weights and activations (u8/u8): with signed weights (u8/s8) ONNX Runtime's x86
+    kernels on CPUs without VNNI multiply-add pairs into saturating 16-bit sums, which moves the
+    actions by a large part of their range; u8/u8 takes a path without that saturation on every x86
+    CPU at the same file size. Whatever the CPU does, the file is checked here: the largest
+    |action difference| on sample observations (`int8_deviation`) must be at most `tolerance`, else
+    `Int8DeviationError` and `output` is left untouched. The deviation found is kept in the metadata.
+    """
     import onnx
     from onnxruntime.quantization import QuantType, quantize_dynamic
 
+    if not tolerance > 0:
+        raise ValueError(f"int8_tolerance must be positive, got {tolerance!r}")
     output = Path(output)
     metadata = {prop.key: prop.value for prop in onnx.load(float_path, load_external_data=False).metadata_props}
     with tempfile.TemporaryDirectory() as tmp:
         quantized_path = Path(tmp) / output.name
-        quantize_dynamic(float_path, quantized_path, weight_type=QuantType.QInt8)
+        # Dynamic quantisation always makes the activations unsigned 8-bit.
+        quantize_dynamic(float_path, quantized_path, weight_type=QuantType.QUInt8)
+        deviation = int8_deviation(float_path, quantized_path)
+        if deviation > tolerance:
+            raise Int8DeviationError(
+                f"--quantize=int8: on this CPU the int8 graph's actions differ from the float graph's by up to "
+                f"{deviation:.3f} (normalised actions, range [-1, 1]) on {_CHECK_BATCH} sample observations, past "
+                f"--int8_tolerance={tolerance}; {output} was not written. Act with the float export, or accept "
+                "the deviation with a larger --int8_tolerance."
+            )
         quantized = onnx.load(quantized_path)
-    onnx.helper.set_model_props(quantized, {**metadata, "quantization": "int8"})
+    onnx.helper.set_model_props(quantized, {**metadata, "quantization": "int8", "int8_max_deviation": f"{deviation:.6f}"})
     _save(quantized, output)
     return output
+
+
+def int8_deviation(float_path: str | Path, quantized_path: str | Path, seed: int = 0) -> float:
+    """Largest |action difference| between two exports of one policy, run on this CPU on `_CHECK_BATCH`
+    sample inputs built from the float file's metadata: observations uniform in the normalised range
+    [-1, 1] (B, n_obs, ...), standard normal noise (B, horizon, A), the flow started at `time_eps`."""
+    reference = OnnxRuntimeChunk(float_path)
+    quantized = OnnxRuntimeChunk(quantized_path)
+    metadata = reference.metadata
+    shapes = json.loads(metadata["observation_shapes"])
+    n_obs = int(metadata["n_obs_steps"])
+    generator = torch.Generator().manual_seed(seed)
+    observations = {
+        key: torch.rand(_CHECK_BATCH, n_obs, *shapes[key], generator=generator) * 2 - 1 for key in reference.observation_keys
+    }
+    noise = torch.randn(_CHECK_BATCH, int(metadata["horizon"]), int(metadata["action_dim"]), generator=generator)
+    return (quantized(observations, noise) - reference(observations, noise)).abs().max().item()
 
 
 def _save(model, path: Path) -> None:
@@ -163,8 +215,11 @@ class ExportConfig:
     policy: PreTrainedConfig | None = None
     # Where to write; None = `model.onnx` (or `model.int8.onnx` with --quantize=int8) in the checkpoint directory.
     output: str | None = None
-    # None (float32, the default) or "int8" (dynamic int8 weights; see the module docstring).
+    # None (float32, the default) or "int8" (dynamic 8-bit weights; see the module docstring).
     quantize: str | None = None
+    # With --quantize=int8: the largest |action difference| from the float graph (normalised units, the
+    # chunk lies in [-1, 1]) that the exporter accepts on its sample observations before writing the file.
+    int8_tolerance: float = INT8_TOLERANCE
 
     def __post_init__(self) -> None:
         path = parser.get_path_arg("policy")
@@ -177,6 +232,8 @@ class ExportConfig:
             raise ValueError(f"kanweflow-export exports `kanweflow` policies; {path} holds a {self.policy.type!r} policy.")
         if self.quantize not in QUANTIZATIONS:
             raise ValueError(f"--quantize must be one of {QUANTIZATIONS[1:]} or absent, got {self.quantize!r}")
+        if not self.int8_tolerance > 0:
+            raise ValueError(f"--int8_tolerance must be positive, got {self.int8_tolerance!r}")
 
     @classmethod
     def __get_path_fields__(cls) -> list[str]:
@@ -194,7 +251,7 @@ def export_main(cfg: ExportConfig) -> Path:
     checkpoint = cfg.policy.pretrained_path
     policy = KANWeFlowPolicy.from_pretrained(checkpoint, config=cfg.policy)
     output = Path(cfg.output) if cfg.output else default_output(checkpoint, cfg.quantize)
-    export_onnx(policy, output, cfg.quantize)
+    export_onnx(policy, output, cfg.quantize, cfg.int8_tolerance)
     logging.info("Wrote %s; act with it: --policy.inference.backend=onnxruntime --policy.inference.onnx_path=%s", output, output)
     return output
 

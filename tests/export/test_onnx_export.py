@@ -21,7 +21,7 @@ from lerobot_kanweflow.configuration_kanweflow import InferenceConfig
 pytest.importorskip("onnxruntime")
 pytest.importorskip("onnxscript")
 
-from lerobot_kanweflow.export.onnx_export import quantize_onnx  # noqa: E402
+from lerobot_kanweflow.export.onnx_export import Int8DeviationError, int8_deviation, quantize_onnx  # noqa: E402
 from lerobot_kanweflow.export.onnx_runtime import OnnxRuntimeChunk  # noqa: E402
 
 FEATURES = {
@@ -124,14 +124,52 @@ def test_a_missing_file_names_the_command_to_write_it(checkpoint, tmp_path):
 
 
 def test_int8_export_keeps_the_checks_and_stays_close(checkpoint, tmp_path):
-    quantized = quantize_onnx(checkpoint / "model.onnx", tmp_path / "model.int8.onnx")
+    # A tolerance far above any deviation: this test measures the file itself, on this CPU, against eager.
+    quantized = quantize_onnx(checkpoint / "model.onnx", tmp_path / "model.int8.onnx", tolerance=10.0)
     policy = load(checkpoint, "onnxruntime", onnx_path=str(quantized))
     obs, start = observations(8), noise(8)
     got = policy.predict_action_chunk(obs, noise=start)
-    assert policy.chunk_backend.runtime.metadata["quantization"] == "int8"
+    metadata = policy.chunk_backend.runtime.metadata
+    assert metadata["quantization"] == "int8"
     difference = (got - load(checkpoint, "torch").predict_action_chunk(obs, noise=start)).abs().max()
-    # int8 weights change the actions (it is not the float graph) but not by more than a small part of [-1, 1].
+    # 8-bit weights change the actions (it is not the float graph) but not by more than a small part of [-1, 1].
     assert 0 < difference < 0.2
+    # The deviation the exporter's own check found is recorded, and is of the same size as the one seen here.
+    assert 0 < float(metadata["int8_max_deviation"]) < 0.2
+
+
+def test_int8_export_refuses_a_graph_past_the_tolerance_and_writes_nothing(checkpoint, tmp_path):
+    output = tmp_path / "model.int8.onnx"
+    with pytest.raises(Int8DeviationError, match=r"differ from the float graph's by up to 0\.\d+ .*int8_tolerance=1e-06"):
+        quantize_onnx(checkpoint / "model.onnx", output, tolerance=1e-6)
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_int8_deviation_measures_the_largest_action_difference(checkpoint, tmp_path):
+    """Known references: a file against itself differs by exactly 0; against a copy that adds 0.25 to one
+    action entry after the graph's last node, by 0.25."""
+    import numpy as np
+    import onnx
+    from onnx import helper, numpy_helper
+
+    assert int8_deviation(checkpoint / "model.onnx", checkpoint / "model.onnx") == 0.0
+    model = onnx.load(checkpoint / "model.onnx")
+    (output,) = model.graph.output
+    for node in model.graph.node:
+        node.output[:] = ["unshifted" if name == output.name else name for name in node.output]
+    shift = np.zeros((1, 1, 4), np.float32)
+    shift[0, 0, 2] = 0.25
+    model.graph.initializer.append(numpy_helper.from_array(shift, "shift"))
+    model.graph.node.append(helper.make_node("Add", ["unshifted", "shift"], [output.name]))
+    shifted = tmp_path / "shifted.onnx"
+    onnx.save(model, shifted)
+    assert int8_deviation(checkpoint / "model.onnx", shifted) == pytest.approx(0.25, abs=1e-6)
+
+
+@pytest.mark.parametrize("tolerance", [0.0, -0.1])
+def test_int8_tolerance_must_be_positive(checkpoint, tmp_path, tolerance):
+    with pytest.raises(ValueError, match="int8_tolerance"):
+        quantize_onnx(checkpoint / "model.onnx", tmp_path / "model.int8.onnx", tolerance=tolerance)
 
 
 def test_an_infinite_velocity_is_reported_although_actions_are_clipped(checkpoint):
