@@ -1,9 +1,11 @@
 """A small synthetic LeRobotDataset with `kanweflow-record`'s features, for the tests and the speed benchmark.
 
 Features: `observation.state` (9,), optionally `observation.pointcloud` (N, 3) and one RGB camera
-(H, W, 3) uint8, and `action` (4,). The content is a learnable task: each episode starts at a uniform
-random state in [-1, 1]^9, the expert action is the known map tanh(2 * state[:4]), the state moves by
-0.05 * action, and the cloud is a Gaussian blob (std 0.1) around state[:3]. Images are uniform noise.
+(H, W, 3) uint8, and `action` (4,). The cloud is an (N, 3) feature (LeRobot's `Array2D`), or with
+`flat_clouds=True` stored flat as `kanweflow-record` stores it ((3N,), `lerobot_kanweflow.cloud_layout`).
+The content is a learnable task: each episode starts at a uniform random state in [-1, 1]^9, the
+expert action is the known map tanh(2 * state[:4]), the state moves by 0.05 * action, and the cloud
+is a Gaussian blob (std 0.1) around state[:3]. Images are uniform noise.
 """
 
 from __future__ import annotations
@@ -28,6 +30,7 @@ def write_synthetic_dataset(
     task: str = "reach the point",
     fps: int = 10,
     seed: int = 0,
+    flat_clouds: bool = False,
 ) -> Path:
     """Write the dataset at `root` (LeRobotDataset v3, no videos) and return `root`.
 
@@ -37,12 +40,17 @@ def write_synthetic_dataset(
     """
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
+    from lerobot_kanweflow.cloud_layout import flat_cloud_feature
+
     if num_points is None and image_key is None:
         raise ValueError("num_points, image_key: the dataset needs a cloud or an image (the policy reads one)")
     root = Path(root)
     features = {"observation.state": {"dtype": "float32", "shape": (STATE_DIM,), "names": state_names}}
     if num_points is not None:
-        features["observation.pointcloud"] = {"dtype": "float32", "shape": (num_points, 3), "names": None}
+        features["observation.pointcloud"] = (
+            flat_cloud_feature((num_points, 3)) if flat_clouds
+            else {"dtype": "float32", "shape": (num_points, 3), "names": None}
+        )
     if image_key is not None:
         features[image_key] = {
             "dtype": "image", "shape": (image_size, image_size, 3), "names": ["height", "width", "channels"],
@@ -57,7 +65,8 @@ def write_synthetic_dataset(
         for _ in range(episode_length):
             frame = {"observation.state": state}
             if num_points is not None:
-                frame["observation.pointcloud"] = (rng.normal(size=(num_points, 3)) * 0.1 + state[:3]).astype(np.float32)
+                cloud = (rng.normal(size=(num_points, 3)) * 0.1 + state[:3]).astype(np.float32)
+                frame["observation.pointcloud"] = cloud.reshape(-1) if flat_clouds else cloud
             if image_key is not None:
                 frame[image_key] = rng.integers(0, 256, (image_size, image_size, 3), dtype=np.uint8)
             action = np.tanh(state[:ACTION_DIM] * 2).astype(np.float32)

@@ -309,11 +309,20 @@ class KANWeFlowConfig(PreTrainedConfig, LegacyFlatFields):
 
     # --- Features.
     # Set by `set_dataset_feature_metadata` (LeRobot's `make_policy` calls it with the dataset's features):
-    # the keys the dataset flags as depth maps, and the depth each stores a missing reading as.
+    # the keys the dataset flags as depth maps, and the depth each stores a missing reading as. It also
+    # gives a cloud stored flat its (N, D) input feature.
     _dataset_depth_keys: ClassVar[frozenset[str]] = frozenset()
     _dataset_depth_floors_m: ClassVar[dict[str, float]] = {}
 
     def set_dataset_feature_metadata(self, dataset_features: dict[str, dict]) -> None:
+        # cloud_layout imports this module.
+        from .cloud_layout import is_flat_cloud, recorded_cloud_shape
+
+        # LeRobot reads a flat cloud's input feature as its stored (N*D,) shape; the network reads (N, D).
+        cloud, stored = (self.input_features or {}).get(OBS_POINTCLOUD), dataset_features.get(OBS_POINTCLOUD)
+        flat = stored is not None and is_flat_cloud(stored)
+        if cloud is not None and flat and tuple(cloud.shape) == tuple(stored["shape"]):
+            self.input_features[OBS_POINTCLOUD] = PolicyFeature(cloud.type, recorded_cloud_shape(stored))
         flagged = {key: ft for key, ft in dataset_features.items() if (ft.get("info") or {}).get("is_depth_map")}
         self._dataset_depth_keys = frozenset(flagged)
         # Video depth is quantised with codes clamped to [depth_min, depth_max]: a 0 comes back as depth_min.

@@ -1,13 +1,15 @@
 """Pre/post-processing pipelines of KAN-We-Flow, saved and loaded with every checkpoint.
 
-LeRobot's default pipeline (rename -> batch -> device -> normalise; unnormalise -> cpu) with two
-changes. The point cloud is normalised per x/y/z coordinate (and per colour channel) with statistics
-over frames *and points*, as DP3 does. LeRobot reduces dataset statistics over frames only, which
-for an (N, 3) cloud gives one min/max per point slot; farthest-point-sampled clouds have no
-meaningful slot order, so those per-slot numbers are folded into per-coordinate ones and applied by
-a step of our own (`PointCloudNormalizerStep`). LeRobot's normaliser is told to normalise only what
-the network reads, skipping the cloud and any depth map (`normalize_observation_keys`), a setting
-that survives LeRobot's stats overrides when fine-tuning.
+LeRobot's default pipeline (rename -> batch -> device -> normalise; unnormalise -> cpu) with three
+changes. A cloud stored flat ((N*D,), as `kanweflow-record` writes it: `cloud_layout.py`) is reshaped
+to the (N, D) the network reads (`PointCloudUnflattenStep`). The point cloud is normalised per x/y/z
+coordinate (and per colour channel) with statistics over frames *and points*, as DP3 does. LeRobot
+reduces a flat cloud's statistics over frames only, which gives one min/max per point slot and
+coordinate; farthest-point-sampled clouds have no meaningful slot order, so those per-slot numbers are
+folded into per-coordinate ones and applied by a step of our own (`PointCloudNormalizerStep`); an
+(N, D) feature's statistics LeRobot already pools per coordinate. LeRobot's normaliser is told to
+normalise only what the network reads, skipping the cloud and any depth map
+(`normalize_observation_keys`), a setting that survives LeRobot's stats overrides when fine-tuning.
 
 With a depth calibration, `DepthToPointCloudStep` (`depth/processor.py`) builds the cloud from the
 depth maps right after the device step (so on the policy's device, before normalisation). Its cloud
@@ -38,22 +40,33 @@ from .depth.processor import check_depth_units, crop_box_cloud_stats, depth_step
 from .observation_checks import check_trailing_shapes
 
 
-def pointcloud_stats_per_coordinate(stats: dict[str, Any]) -> dict[str, torch.Tensor]:
-    """Fold per-point-slot cloud stats, shape (N, D), into per-coordinate stats, shape (D,).
+def pointcloud_stats_per_coordinate(
+    stats: dict[str, Any], point_dim: int, key: str = OBS_POINTCLOUD
+) -> dict[str, torch.Tensor]:
+    """Fold per-point-slot cloud stats into per-coordinate stats, shape (D,) with D = `point_dim`.
 
-    Exact for min, max, mean and std (every slot holds the same number of frames, so the pooled
-    mean is the mean of slot means and the pooled variance is mean(std^2 + mean^2) - mean^2).
-    Quantiles cannot be pooled exactly and are dropped. Stats already of shape (D,) pass through.
+    Per-slot stats have shape (N, D) (a 2-D cloud feature) or (N*D,) (a cloud stored flat, point after
+    point: `cloud_layout.py`). Exact for min, max, mean and std (every slot holds the same number of
+    frames, so the pooled mean is the mean of slot means and the pooled variance is
+    mean(std^2 + mean^2) - mean^2). Quantiles cannot be pooled exactly and are dropped. Stats already
+    of shape (D,) pass through. Raises ValueError naming `key` for any other shape.
     """
     as_tensor = {
         k: torch.as_tensor(np.asarray(v), dtype=torch.float64)
         for k, v in stats.items()
         if k in ("min", "max", "mean", "std")
     }
-    if as_tensor["min"].ndim <= 1:
+    shape = tuple(as_tensor["min"].shape)
+    if shape == (point_dim,):
         return {k: v.float() for k, v in as_tensor.items()}
-    dim = as_tensor["min"].shape[-1]
-    flat = {k: v.reshape(-1, dim) for k, v in as_tensor.items()}
+    per_slot = len(shape) == 2 and shape[1] == point_dim
+    flat = len(shape) == 1 and shape[0] % point_dim == 0
+    if not (per_slot or flat):
+        raise ValueError(
+            f"`{key}` statistics have shape {shape}, but the policy reads clouds of {point_dim} values per point; "
+            f"expected per-coordinate ({point_dim},), per point slot (N, {point_dim}) or flat (N*{point_dim},) statistics."
+        )
+    flat = {k: v.reshape(-1, point_dim) for k, v in as_tensor.items()}
     folded = {"min": flat["min"].amin(0), "max": flat["max"].amax(0)}
     if "mean" in flat:
         folded["mean"] = flat["mean"].mean(0)
@@ -61,6 +74,45 @@ def pointcloud_stats_per_coordinate(stats: dict[str, Any]) -> dict[str, torch.Te
             second_moment = (flat["std"] ** 2 + flat["mean"] ** 2).mean(0)
             folded["std"] = (second_moment - folded["mean"] ** 2).clamp_min(0).sqrt()
     return {k: v.float() for k, v in folded.items()}
+
+
+@ProcessorStepRegistry.register(name="kanweflow_pointcloud_unflatten")
+@dataclass
+class PointCloudUnflattenStep(ObservationProcessorStep):
+    """Reshape a cloud stored flat, (..., N*D) point after point (`cloud_layout.py`), to (..., N, D).
+
+    `shape` is the policy's (N, D). Clouds that are (..., N, D) already (an env's, a dataset's 2-D cloud
+    feature) pass unchanged; with N = 1 the two layouts cannot be told apart and nothing is reshaped.
+    """
+
+    key: str = OBS_POINTCLOUD
+    shape: list[int] = field(default_factory=list)
+
+    def observation(self, observation: dict[str, Any]) -> dict[str, Any]:
+        num_points, point_dim = self.shape
+        cloud = observation.get(self.key)
+        if not isinstance(cloud, torch.Tensor) or num_points == 1 or cloud.dim() == 0:
+            return observation
+        if cloud.shape[-1] != num_points * point_dim:
+            return observation
+        observation = dict(observation)
+        observation[self.key] = cloud.unflatten(-1, (num_points, point_dim))
+        return observation
+
+    def get_config(self) -> dict[str, Any]:
+        return {"key": self.key, "shape": list(self.shape)}
+
+    def transform_features(
+        self, features: dict[PipelineFeatureType, dict[str, PolicyFeature]]
+    ) -> dict[PipelineFeatureType, dict[str, PolicyFeature]]:
+        observations = features.get(PipelineFeatureType.OBSERVATION, {})
+        cloud = observations.get(self.key)
+        if cloud is None or tuple(cloud.shape) != (self.shape[0] * self.shape[1],):
+            return features
+        return {
+            **features,
+            PipelineFeatureType.OBSERVATION: {**observations, self.key: PolicyFeature(cloud.type, tuple(self.shape))},
+        }
 
 
 @ProcessorStepRegistry.register(name="kanweflow_pointcloud_add_batch_dim")
@@ -122,19 +174,26 @@ class ObservationShapeCheckStep(ObservationProcessorStep):
 class PointCloudNormalizerStep(ObservationProcessorStep):
     """Min-max normalise a cloud (..., N, D) to [-1, 1] per coordinate with (D,)-shaped stats.
 
-    `stats` may be LeRobot's per-slot stats ((N, D) arrays) or already folded ones; without stats
-    the cloud passes through unchanged (a policy built from an env, before any data).
+    `stats` may be LeRobot's per-slot stats ((N, D) or flat (N*D,) arrays, folded with `point_dim` = D)
+    or already folded ones; without stats the cloud passes through unchanged (a policy built from an
+    env, before any data).
     """
 
     key: str = OBS_POINTCLOUD
     stats: dict[str, Any] | None = None
     eps: float = 1e-8
+    point_dim: int | None = None
     _min: torch.Tensor | None = field(default=None, init=False, repr=False)
     _max: torch.Tensor | None = field(default=None, init=False, repr=False)
 
     def __post_init__(self):
         if self.stats:
-            folded = pointcloud_stats_per_coordinate(self.stats)
+            if self.point_dim is None:
+                raise ValueError(
+                    f"PointCloudNormalizerStep: `point_dim` (values per point of `{self.key}`) is needed to fold its "
+                    "statistics."
+                )
+            folded = pointcloud_stats_per_coordinate(self.stats, self.point_dim, self.key)
             self._min, self._max = folded["min"], folded["max"]
         self.stats = None  # kept as tensors (saved in the safetensors state), not in the JSON config
 
@@ -180,16 +239,20 @@ def make_kanweflow_pre_post_processors(
 ]:
     """Build the pipelines from `dataset_stats` as LeRobot computes them (`dataset.meta.stats`).
 
-    Pre: rename -> add batch dim (cloud included) -> shape check -> device -> [depth maps -> cloud, with a
-    depth calibration] -> normalise state/images (LeRobot) -> normalise cloud.
+    Pre: rename -> [flat cloud -> (N, D), for a cloud input] -> add batch dim (cloud included) -> shape
+    check -> device -> [depth maps -> cloud, with a depth calibration] -> normalise state/images
+    (LeRobot) -> normalise cloud.
     Post: unnormalise action -> cpu.
     """
     other_stats = {k: v for k, v in (dataset_stats or {}).items() if k != OBS_POINTCLOUD}
     steps = make_default_policy_processor_steps(config, other_stats if dataset_stats is not None else None)
     cloud_stats = (dataset_stats or {}).get(OBS_POINTCLOUD)
     steps.normalize.normalize_observation_keys = {k for k in config.observation_features if k != OBS_POINTCLOUD}
+    stored_cloud = (config.input_features or {}).get(OBS_POINTCLOUD)
+    unflatten = [] if stored_cloud is None else [PointCloudUnflattenStep(shape=list(stored_cloud.shape))]
     input_steps = [
         steps.rename_observations,
+        *unflatten,
         steps.add_batch_dim,
         AddPointCloudBatchDimStep(),
         ObservationShapeCheckStep(
@@ -203,7 +266,12 @@ def make_kanweflow_pre_post_processors(
         check_depth_units(calibration, dataset_stats)
         input_steps.append(depth_step_from_config(config))
         cloud_stats = crop_box_cloud_stats(calibration, config.depth.use_rgb)
+    cloud = config.pointcloud_feature
+    if cloud is None:
+        normalize_cloud = PointCloudNormalizerStep()  # a dataset's cloud that the policy does not read
+    else:
+        normalize_cloud = PointCloudNormalizerStep(stats=cloud_stats, point_dim=cloud.shape[-1])
     return make_policy_processor_pipelines(
-        input_steps=[*input_steps, steps.normalize, PointCloudNormalizerStep(stats=cloud_stats)],
+        input_steps=[*input_steps, steps.normalize, normalize_cloud],
         output_steps=[steps.unnormalize, steps.to_cpu],
     )

@@ -14,7 +14,8 @@ Sources:
             (`envs/minari_conversion.py`).
 
 Dataset: the keys the env gives a policy (`envs/dataset_frames.py`): `observation.state`,
-`observation.pointcloud` (float32 (N, 3) or (N, 6); none with `--env.include_pointcloud=false`),
+`observation.pointcloud` (float32 (N, 3) or (N, 6) clouds stored flat, (N*D,) with `info.cloud_shape`
+[N, D], `cloud_layout.py`; none with `--env.include_pointcloud=false`),
 `observation.image` with `--env.include_pixels=true`, and `action`. With `--env.include_depth=true`
 the camera's depth map is a LeRobot depth feature `observation.images.<cam>_depth` (uint16 mm frames,
 `info.is_depth_map`; 12-bit video quantised by `--dataset.depth_encoder.*`, or lossless TIFF with
@@ -27,8 +28,9 @@ as `task`). `--env.task` may be a comma list or a difficulty group: one multi-ta
 Interrupting (Ctrl-C) keeps every finished episode: episodes are written whole, and the dataset is
 finalized on the way out, so it stays loadable. `--resume=true` appends to an existing dataset until
 each task has `num_episodes`, continuing from the next unused seed; it refuses an env config or a
-depth quantisation that differs from the dataset's. `recording_log.json` in the
-dataset root lists, per kept episode, its task, length and source (expert: reset seed and attempt
+depth quantisation that differs from the dataset's, and a dataset whose clouds are stored (N, D)
+(convert it first: `python -m lerobot_kanweflow.cloud_layout`). `recording_log.json` in the dataset
+root lists, per kept episode, its task, length and source (expert: reset seed and attempt
 number; minari: the Minari episode id), and every failed expert attempt.
 """
 
@@ -50,6 +52,8 @@ from lerobot.utils.constants import DEFAULT_FEATURES
 from lerobot.utils.utils import init_logging
 from tqdm import tqdm
 
+from lerobot_kanweflow.cloud_layout import is_flat_cloud, recorded_cloud_shape
+from lerobot_kanweflow.configuration_kanweflow import OBS_POINTCLOUD
 from lerobot_kanweflow.depth.calibration import save_calibration_file
 from lerobot_kanweflow.envs.configs import PointCloudEnvConfig
 from lerobot_kanweflow.envs.dataset_frames import Frame, dataset_features, observation_frame
@@ -167,6 +171,8 @@ def open_dataset(cfg: RecordConfig) -> LeRobotDataset:
         )
     for key, spec in features.items():
         existing = recorded[key]
+        if key == OBS_POINTCLOUD:
+            _check_same_cloud_layout(cfg.dataset.root, existing, spec)
         if tuple(existing["shape"]) != tuple(spec["shape"]) or existing["dtype"] != spec["dtype"]:
             raise ValueError(
                 f"--resume=true: dataset at {cfg.dataset.root} has feature {key}={existing}, "
@@ -175,6 +181,21 @@ def open_dataset(cfg: RecordConfig) -> LeRobotDataset:
         if key in dataset.meta.depth_keys:
             _check_same_depth_quantiser(key, existing.get("info") or {}, cfg.dataset.depth_encoder)
     return dataset
+
+
+def _check_same_cloud_layout(root: str, recorded: dict, spec: dict) -> None:
+    """Appended clouds must be stored as the recorded ones: flat, with the same (N, D)."""
+    if not is_flat_cloud(recorded):
+        raise ValueError(
+            f"--resume=true: dataset at {root} stores {OBS_POINTCLOUD} as {tuple(recorded['shape'])} arrays, the "
+            "recorder stores clouds flat; convert the dataset first: python -m lerobot_kanweflow.cloud_layout "
+            f"--root={root} --output_root=NEW_DIR, then resume NEW_DIR"
+        )
+    if recorded_cloud_shape(recorded) != recorded_cloud_shape(spec):
+        raise ValueError(
+            f"--resume=true: dataset at {root} has {OBS_POINTCLOUD} clouds of shape {recorded_cloud_shape(recorded)}, "
+            f"but the env config gives {recorded_cloud_shape(spec)} (check env.num_points / use_rgb)"
+        )
 
 
 def _check_same_depth_quantiser(key: str, info: dict, encoder: DepthEncoderConfig) -> None:

@@ -95,6 +95,7 @@ def _from_dataset(cfg: ViewCloudConfig) -> tuple[np.ndarray, np.ndarray | None, 
     from lerobot.datasets import LeRobotDataset
     from lerobot.utils.constants import OBS_IMAGE
 
+    from lerobot_kanweflow.cloud_layout import recorded_cloud_shape
     from lerobot_kanweflow.configuration_kanweflow import OBS_POINTCLOUD
 
     dataset = LeRobotDataset(cfg.repo_id, root=cfg.root, episodes=[cfg.episode])
@@ -111,7 +112,8 @@ def _from_dataset(cfg: ViewCloudConfig) -> tuple[np.ndarray, np.ndarray | None, 
     image = None
     if OBS_IMAGE in item:
         image = (item[OBS_IMAGE].permute(1, 2, 0).numpy() * 255).astype(np.uint8)
-    return item[OBS_POINTCLOUD].numpy(), image, f"{cfg.repo_id} episode {cfg.episode} frame {cfg.frame}"
+    cloud = item[OBS_POINTCLOUD].numpy().reshape(recorded_cloud_shape(dataset.features[OBS_POINTCLOUD]))
+    return cloud, image, f"{cfg.repo_id} episode {cfg.episode} frame {cfg.frame}"
 
 
 @parser.wrap()

@@ -82,7 +82,7 @@ def test_converts_recorded_states_into_point_cloud_episodes(tiny_door_dataset, t
     dataset = LeRobotDataset("local/door_pc", root=root)
     assert dataset.num_episodes == 2 and dataset.num_frames == 2 * STEPS and dataset.fps == 100
     item = dataset[0]
-    assert item["observation.pointcloud"].shape == (64, 3)
+    assert item["observation.pointcloud"].shape == (64 * 3,)  # stored flat (lerobot_kanweflow.cloud_layout)
     assert item["observation.state"].shape == (24,)
     assert item["action"].shape == (28,)
 
@@ -99,7 +99,7 @@ def test_converts_recorded_states_into_point_cloud_episodes(tiny_door_dataset, t
     env.reset(seed=0)
     env.adroit_env.set_env_state({k: v[3] for k, v in episode.infos["state"].items()})
     np.testing.assert_allclose(
-        dataset[3]["observation.pointcloud"].numpy(), env.observation()["pointcloud"], atol=1e-6
+        dataset[3]["observation.pointcloud"].numpy().reshape(64, 3), env.observation()["pointcloud"], atol=1e-6
     )
     env.close()
 

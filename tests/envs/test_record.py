@@ -6,6 +6,8 @@ import numpy as np
 import pytest
 from lerobot.datasets import LeRobotDataset
 
+from benchmarks.synthetic_dataset import write_synthetic_dataset
+from lerobot_kanweflow.cloud_layout import flatten_cloud_dataset
 from lerobot_kanweflow.envs.configs import MetaworldPointCloudEnvConfig
 from lerobot_kanweflow.envs.metaworld_pointcloud import metaworld_expert
 from lerobot_kanweflow.record import RECORDING_LOG, DatasetRecordConfig, RecordConfig, record
@@ -48,7 +50,15 @@ def test_records_loadable_dataset_with_pixels_and_drops_failed_attempts(tmp_path
     dataset = LeRobotDataset("local/test_reach", root=root)
     assert dataset.num_episodes == 1 and dataset.fps == 80
     item = dataset[0]
-    assert item["observation.pointcloud"].shape == (64, 3)
+    # Clouds are stored flat, point after point, with their (N, D) layout in the feature's info.
+    assert item["observation.pointcloud"].shape == (64 * 3,)
+    assert dataset.meta.features["observation.pointcloud"]["info"] == {"cloud_shape": [64, 3]}
+    env = MetaworldPointCloudEnvConfig(**{**ENV, "include_pixels": True}).make_task_env("reach-v3")
+    try:
+        first = env.reset(seed=1)[0]["pointcloud"]  # the kept episode's reset seed
+    finally:
+        env.close()
+    np.testing.assert_array_equal(item["observation.pointcloud"].numpy().reshape(64, 3), first)
     assert item["observation.state"].shape == (9,)
     assert item["action"].shape == (4,)
     assert item["observation.image"].shape == (3, 48, 48)
@@ -94,6 +104,19 @@ def test_resume_rejects_a_different_cloud_shape(tmp_path):
     record(_config(root, num_episodes=1))
     with pytest.raises(ValueError, match="observation.pointcloud"):
         record(_config(root, num_episodes=2, resume=True, num_points=32))
+
+
+def test_resume_refuses_clouds_stored_n_by_3_and_appends_once_converted(tmp_path):
+    """A dataset with the recorder's features but (N, 3) cloud arrays, as recorded before the flat layout."""
+    old = write_synthetic_dataset(tmp_path / "old", "local/test_reach", num_episodes=1, episode_length=5, num_points=64, fps=80)
+    with pytest.raises(ValueError, match=r"observation.pointcloud as \(64, 3\) arrays.*lerobot_kanweflow.cloud_layout"):
+        record(_config(old, num_episodes=1, resume=True))
+    converted = flatten_cloud_dataset(old, tmp_path / "converted")
+    record(_config(converted, num_episodes=1, resume=True))
+    before, after = LeRobotDataset("local/test_reach", root=old), LeRobotDataset("local/test_reach", root=converted)
+    assert after.num_episodes == 2
+    np.testing.assert_array_equal(after[4]["observation.pointcloud"].numpy(), before[4]["observation.pointcloud"].numpy().reshape(-1))
+    assert after[5]["observation.pointcloud"].shape == (64 * 3,)  # the appended episode's first frame
 
 
 def test_config_errors_name_the_field():

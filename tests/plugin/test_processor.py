@@ -32,14 +32,24 @@ def _per_slot_stats(x):
     return {"min": x.min(0), "max": x.max(0), "mean": x.mean(0), "std": x.std(0), "count": np.array([len(x)])}
 
 
-def test_folded_stats_equal_stats_over_frames_and_points():
+@pytest.mark.parametrize("stored", ["per_slot", "flat"])
+def test_folded_stats_equal_stats_over_frames_and_points(stored):
+    """Per point slot (N, 3), or per value of a cloud stored flat (3N,), point after point."""
     cloud, _, _ = _raw_data()
-    folded = pointcloud_stats_per_coordinate(_per_slot_stats(cloud))
+    stats = _per_slot_stats(cloud if stored == "per_slot" else cloud.reshape(len(cloud), -1))
+    folded = pointcloud_stats_per_coordinate(stats, point_dim=3)
     flat = cloud.reshape(-1, 3)
     np.testing.assert_allclose(folded["min"], flat.min(0), rtol=1e-6)
     np.testing.assert_allclose(folded["max"], flat.max(0), rtol=1e-6)
     np.testing.assert_allclose(folded["mean"], flat.mean(0), rtol=1e-5, atol=1e-6)
     np.testing.assert_allclose(folded["std"], flat.std(0), rtol=1e-5)
+
+
+def test_stats_that_do_not_fold_into_the_clouds_coordinates_are_refused_by_name():
+    cloud, _, _ = _raw_data(points=5)
+    for stats in (_per_slot_stats(cloud.reshape(len(cloud), -1)[:, :14]), _per_slot_stats(cloud[..., :2])):
+        with pytest.raises(ValueError, match=r"`observation.pointcloud` statistics have shape \((14,|5, 2)\)"):
+            pointcloud_stats_per_coordinate(stats, point_dim=3)
 
 
 def _config(points=32):
@@ -119,3 +129,20 @@ def test_cloud_with_wrong_point_dimension_is_refused_by_the_normaliser():
     pre, _ = make_kanweflow_pre_post_processors(_config(), stats)
     with pytest.raises(ValueError, match="observation.pointcloud"):
         pre({"observation.pointcloud": torch.zeros(32, 4), "observation.state": torch.zeros(5)})
+
+
+def test_a_cloud_stored_flat_is_preprocessed_as_the_same_cloud_n_by_3():
+    """A flat dataset's per-value statistics and flat clouds give what the (N, 3) ones give."""
+    stats, (cloud, state, _) = _stats()
+    flat_stats = {**stats, "observation.pointcloud": _per_slot_stats(cloud.reshape(len(cloud), -1))}
+    pre, _ = make_kanweflow_pre_post_processors(_config(), stats)
+    flat_pre, _ = make_kanweflow_pre_post_processors(_config(), flat_stats)
+    batch = torch.tensor(cloud[:6], dtype=torch.float32).reshape(3, 2, 32, 3)  # (B, n_obs_steps, N, 3)
+    expected = pre({"observation.pointcloud": batch})["observation.pointcloud"]
+    got = flat_pre({"observation.pointcloud": batch.reshape(3, 2, 96)})["observation.pointcloud"]
+    torch.testing.assert_close(got, expected)
+    # A single flat frame, and (N, 3) clouds (an env's) through the flat dataset's pipeline.
+    frame = {"observation.pointcloud": torch.tensor(cloud[3], dtype=torch.float32), "observation.state": torch.zeros(5)}
+    single = flat_pre({**frame, "observation.pointcloud": frame["observation.pointcloud"].reshape(-1)})
+    torch.testing.assert_close(single["observation.pointcloud"], pre(dict(frame))["observation.pointcloud"])
+    torch.testing.assert_close(flat_pre({"observation.pointcloud": batch})["observation.pointcloud"], expected)
