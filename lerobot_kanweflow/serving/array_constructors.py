@@ -6,7 +6,8 @@ How they are pickled (numpy 1 names its module `numpy.core`, numpy 2 `numpy._cor
   (protocols 2-4, and non-contiguous arrays), or `_frombuffer(buffer, dtype, shape, order)` (protocol 5);
 - a dtype: `dtype(typestr, align, copy)` then BUILD `(3, byte_order, subarray, names, fields, elsize,
   alignment, flags)`; a scalar: `scalar(dtype, data)`;
-- a torch tensor: `_rebuild_tensor_v2(storage, offset, size, stride, requires_grad, backward_hooks)`,
+- a torch tensor: `_rebuild_tensor_v2(storage, offset, size, stride, requires_grad, backward_hooks)`, a
+  view of at most as many elements as its storage holds, inside it,
   its storage `torch.storage._load_from_bytes(data)` with `data` in `torch.save`'s legacy format: five
   pickles (magic number, format version, system info, the storage as a persistent id, the storage
   keys), then the storage's element count (int64, little-endian) and its raw bytes.
@@ -37,6 +38,7 @@ from lerobot_kanweflow.serving.pickle_machine import (
 )
 
 NUMERIC_TYPESTRS = frozenset({"b1", "i1", "i2", "i4", "i8", "u1", "u2", "u4", "u8", "f2", "f4", "f8", "c8", "c16"})
+SCALAR_TYPES = frozenset(np.dtype(typestr).type for typestr in NUMERIC_TYPESTRS)
 BYTE_ORDERS = frozenset({"<", ">", "|", "="})
 MAX_NDIM = 32
 MAX_DIM = 1 << 62
@@ -257,6 +259,10 @@ def _rebuild_tensor(machine, args) -> torch.Tensor:
         extent = offset
     if extent > numel:
         raise RefusedMessage(f"a tensor of size {size}, stride {stride} and offset {offset} beyond its {numel} elements")
+    # Nor may it show more elements than the storage holds: a stride of 0 repeats one element over any
+    # size, and whatever copies the tensor (torch.stack, numpy, the processors) allocates the full size.
+    if math.prod(size) > numel:
+        raise RefusedMessage(f"a tensor of size {size} (stride {stride}) shows more elements than its storage's {numel}")
     machine.budget.charge(ARRAY_OVERHEAD_BYTES, "a torch tensor")
     tensor = storage.flat.as_strided(size, stride, offset)
     if requires_grad:

@@ -24,14 +24,19 @@ class DecodeLimits:
     )
     min_allocation_bytes: int = field(default=1 * MIB, metadata={"help": "...or this many, whichever is more,"})
     max_allocation_bytes: int = field(default=256 * MIB, metadata={"help": "...and never more than this"})
+    max_cpu_s: float = field(
+        default=0.25,
+        metadata={"help": "CPU seconds decoding one message may take (LeRobot's messages take milliseconds)"},
+    )
 
     def __post_init__(self):
         for name in ("max_depth", "max_entries_per_container", "max_entries", "min_allocation_bytes",
                      "max_allocation_bytes"):
             if getattr(self, name) < 1:
                 raise ValueError(f"decode.{name} must be at least 1, got {getattr(self, name)}")
-        if self.allocation_ratio <= 0:
-            raise ValueError(f"decode.allocation_ratio must be positive, got {self.allocation_ratio}")
+        for name in ("allocation_ratio", "max_cpu_s"):
+            if getattr(self, name) <= 0:
+                raise ValueError(f"decode.{name} must be positive, got {getattr(self, name)}")
 
     def allocation_budget(self, message_bytes: int) -> int:
         """Bytes the objects decoded from a message of `message_bytes` may take."""

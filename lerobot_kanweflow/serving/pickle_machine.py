@@ -3,8 +3,9 @@
 `pickle.Unpickler`, even with `find_class` restricted, calls whatever an allowed global resolves to
 with whatever arguments the stream holds, applies BUILD (`__setstate__`, or `setattr` for each
 entry) to any object, a class or a function included, hashes any object used as a dict key, and
-allocates what a constructor's arguments ask for. `PickleMachine` reads the opcodes with
-`pickletools.genops` and performs each one itself:
+allocates what a constructor's arguments ask for; `pickletools.genops` builds each opcode's string
+or bytes argument before anything can charge it. `PickleMachine` reads the opcodes itself (with
+`pickletools`' table) and performs each one:
 
 - a global resolves to a `Constructor`, whose checks build the object or refuse: no other callable
   is reached;
@@ -12,9 +13,15 @@ allocates what a constructor's arguments ask for. `PickleMachine` reads the opco
   data, a message dataclass awaiting its fields), once;
 - dict keys and set elements are str, 64-bit int, float, bool or None, and a dict or set holds at
   most `max_entries_per_container`: no key takes long to hash, and colliding keys cost little;
-- objects are charged to a `Budget` before they are made (data read from the message as it is read);
+- objects are charged to a `Budget` before they are made: a string, bytes or long argument at its
+  largest size (a str takes up to 4 bytes per byte of UTF-8) before it is read, then at its own;
+- decoding stops at `max_cpu_s` of the thread's CPU time, however long the opcode stream;
 - the result is walked once: no cycles, containers nested at most `max_depth` deep, nothing of the
-  decoder's own left in it.
+  decoder's own left in it, and nothing reached twice but an immutable atom (str, bytes, number,
+  None, enum member ...: `shareable_types`) or a flat tuple of atoms (a shape). A container shared
+  through the memo costs one reference to build and is one object to walk, but numpy, torch and
+  LeRobot's frame builder copy it at every path that reaches it: ten references to the level below,
+  13 levels deep, are 10**13 copies in a message under a kilobyte.
 
 It reads protocols 2 to 5 (what `pickle.dumps` writes), with buffers in-band; the text opcodes of
 protocols 0 and 1, extension codes and out-of-band buffers are refused.
@@ -23,6 +30,7 @@ protocols 0 and 1, extension codes and out-of-band buffers are refused.
 import pickle  # nosec: only for its error type; nothing is unpickled with it
 import pickletools
 import sys
+import time
 from collections import OrderedDict
 from collections.abc import Callable, Iterable, Mapping
 
@@ -33,6 +41,24 @@ SLOT_BYTES = 8
 # Charged per dict or set insertion, memo entry and MARK: a hash table entry (or an empty list) and its growth.
 ENTRY_BYTES = 64
 INT64 = 1 << 63
+# How often (in opcodes) the decoder looks at its CPU time: often enough to stop within a millisecond.
+CPU_CHECK_OPCODES = 512
+# Opcode name -> (bytes of its length prefix, whether the length is signed, the type it builds,
+# the most bytes that object takes per byte of the argument, and per object).
+SIZED_ARGUMENTS = {
+    "SHORT_BINUNICODE": (1, False, str, 4, 80),
+    "BINUNICODE": (4, False, str, 4, 80),
+    "BINUNICODE8": (8, False, str, 4, 80),
+    "SHORT_BINBYTES": (1, False, bytes, 1, 40),
+    "BINBYTES": (4, False, bytes, 1, 40),
+    "BINBYTES8": (8, False, bytes, 1, 40),
+    "BYTEARRAY8": (8, False, bytearray, 1, 64),
+    "LONG1": (1, False, int, 1, 40),
+    "LONG4": (4, True, int, 1, 40),
+    "SHORT_BINSTRING": (1, False, bytes, 1, 40),
+    "BINSTRING": (4, True, bytes, 1, 40),
+}
+ATOM_TYPES = frozenset({str, bytes, int, float, bool, complex, type(None)})
 
 
 class RefusedMessage(pickle.UnpicklingError):
@@ -57,11 +83,14 @@ def _shortened(name: str) -> str:
 
 
 class Budget:
-    """Bytes the objects of one message may take, and dict/set insertions it may make (shared by nested loads)."""
+    """Bytes the objects of one message may take, dict/set insertions it may make and the thread CPU time
+    (`time.thread_time()`) by which decoding must end (shared by nested loads)."""
 
-    def __init__(self, max_bytes: int, max_entries: int):
+    def __init__(self, max_bytes: int, max_entries: int, cpu_deadline: float = float("inf"), max_cpu_s: float = 0.0):
         self.max_bytes = max_bytes
         self.max_entries = max_entries
+        self.cpu_deadline = cpu_deadline
+        self.max_cpu_s = max_cpu_s
         self.bytes = 0
         self.entries = 0
 
@@ -72,6 +101,10 @@ class Budget:
                 f"{what} would make the message's objects take more than {self.max_bytes} bytes "
                 "(--decode.allocation_ratio, --decode.min_allocation_bytes, --decode.max_allocation_bytes)"
             )
+
+    def check_time(self) -> None:
+        if time.thread_time() > self.cpu_deadline:
+            raise RefusedMessage(f"decoding the message took more than {self.max_cpu_s} s of CPU time (--decode.max_cpu_s)")
 
     def count_entry(self) -> None:
         self.entries += 1
@@ -135,7 +168,8 @@ class PickleMachine:
     """Decodes one pickle at a time from a file with the allow-list `constructors`, charging `budget`.
 
     `fielded_types`: the types whose instances' `__dict__` values the result walk descends into (the
-    message dataclasses). `persistent_load(machine, pid)`: the object for a persistent id (BINPERSID);
+    message dataclasses). `shareable_types`: immutable atoms besides `ATOM_TYPES` that the result may
+    reach more than once. `persistent_load(machine, pid)`: the object for a persistent id (BINPERSID);
     without it persistent ids are refused.
     """
 
@@ -146,33 +180,37 @@ class PickleMachine:
         budget: Budget,
         fielded_types: Iterable[type] = (),
         persistent_load: Callable | None = None,
+        shareable_types: Iterable[type] = (),
     ):
         self.constructors = constructors
         self.limits = limits
         self.budget = budget
         self.fielded_types = frozenset(fielded_types)
         self.persistent_load = persistent_load
+        self.shareable_types = ATOM_TYPES | frozenset(shareable_types)
 
     def nested(self, constructors: Mapping[tuple[str, str], Constructor], persistent_load: Callable | None = None):
         """A machine for a pickle embedded in this message's data, within this message's budget."""
-        return PickleMachine(constructors, self.limits, self.budget, (), persistent_load)
+        return PickleMachine(constructors, self.limits, self.budget, (), persistent_load, self.shareable_types)
 
     def load(self, file):
         """The object of the next pickle in `file` (read up to and including its STOP opcode)."""
         self.stack: list = []
         self.marks: list[list] = []
         self.memo: dict[int, object] = {}
-        opcodes = pickletools.genops(file)
+        opcodes = self._opcodes(file)
         first = next(opcodes, None)
         if first is None or first[0].name != "PROTO":
             raise RefusedMessage("not a pickle of protocol 2 or higher (LeRobot's messages start with PROTO)")
         self._op_PROTO(first[1])
         handlers = OPCODE_HANDLERS
         budget = self.budget
-        for opcode, arg, _ in opcodes:
+        for count, (opcode, arg) in enumerate(opcodes, 1):
             budget.bytes += SLOT_BYTES  # inline: this runs once per opcode
             if budget.bytes > budget.max_bytes:
                 budget.charge(0, "the pickle's stack")
+            if not count % CPU_CHECK_OPCODES:
+                budget.check_time()
             if opcode.name == "STOP":
                 result = self.stack.pop()
                 self._check_structure(result)
@@ -182,6 +220,43 @@ class PickleMachine:
                 raise RefusedMessage(f"the pickle opcode {opcode.name} is not used by LeRobot's messages")
             handler(self, arg)
         raise RefusedMessage("the pickle ends before its STOP opcode")
+
+    def _opcodes(self, file):
+        """(opcode, argument) pairs read from `file`; a sized argument charged at its largest before it is read."""
+        read = file.read
+        code2op = pickletools.code2op
+        while True:
+            code = read(1)
+            if not code:
+                return
+            opcode = code2op.get(code.decode("latin-1"))
+            if opcode is None:
+                raise RefusedMessage(f"not a valid message: {code!r} is not a pickle opcode")
+            sized = SIZED_ARGUMENTS.get(opcode.name)
+            if sized is not None:
+                yield opcode, self._read_sized(file, opcode.name, *sized)
+            elif opcode.arg is None:
+                yield opcode, None
+            else:
+                yield opcode, opcode.arg.reader(file)
+
+    def _read_sized(self, file, name: str, prefix: int, signed: bool, kind: type, per_byte: int, per_object: int):
+        length = int.from_bytes(file.read(prefix), "little", signed=signed)
+        if length < 0:
+            raise RefusedMessage(f"{name} with a negative length")
+        bound = per_object + per_byte * length
+        self.budget.charge(bound, f"a {kind.__name__} of {length} bytes")
+        data = file.read(length)
+        if len(data) != length:
+            raise RefusedMessage(f"the pickle ends inside a {name} of {length} bytes")
+        if kind is str:
+            value = str(data, "utf-8", "surrogatepass")
+        elif kind is int:
+            value = pickle.decode_long(data)
+        else:
+            value = kind(data) if kind is bytearray else data
+        self.budget.bytes += sys.getsizeof(value) - bound  # the object's own size from here on
+        return value
 
     # Stack and memo.
 
@@ -251,10 +326,13 @@ class PickleMachine:
         self.budget.charge(sys.getsizeof(value), f"a {type(value).__name__} of the message")
         self.stack.append(value)
 
-    _op_BININT = _op_BININT1 = _op_BININT2 = _op_LONG1 = _op_LONG4 = _push_sized
-    _op_BINFLOAT = _push_sized
-    _op_SHORT_BINUNICODE = _op_BINUNICODE = _op_BINUNICODE8 = _push_sized
-    _op_SHORT_BINBYTES = _op_BINBYTES = _op_BINBYTES8 = _op_BYTEARRAY8 = _push_sized
+    def _push_charged(self, value) -> None:
+        self.stack.append(value)  # charged as it was read (`_read_sized`)
+
+    _op_BININT = _op_BININT1 = _op_BININT2 = _op_BINFLOAT = _push_sized
+    _op_LONG1 = _op_LONG4 = _push_charged
+    _op_SHORT_BINUNICODE = _op_BINUNICODE = _op_BINUNICODE8 = _push_charged
+    _op_SHORT_BINBYTES = _op_BINBYTES = _op_BINBYTES8 = _op_BYTEARRAY8 = _push_charged
 
     # Containers.
 
@@ -437,12 +515,18 @@ class PickleMachine:
         return None
 
     def _check_structure(self, root) -> None:
-        """Refuse a result with a cycle, nesting deeper than `max_depth` or a decoder intermediate in it."""
+        """Refuse a result with a cycle, nesting deeper than `max_depth`, a decoder intermediate in it, or
+        anything but an atom reached twice."""
         if isinstance(root, Intermediate):
             raise RefusedMessage(f"the message is {describe(root)}, an unfinished object")
         heights: dict[int, int] = {}  # id -> containers nested in it, itself included
         open_ids: set[int] = set()  # containers on the walk's current path
+        reached: set[int] = {id(root)}
         todo = [(root, False)] if self._children(root) is not None else []
+        shareable = self.shareable_types
+        flat_tuples: set[int] = set()  # tuples of atoms seen: shareable, their items checked once
+        budget = self.budget
+        walked = 0
         while todo:
             value, expanded = todo.pop()
             key = id(value)
@@ -453,18 +537,29 @@ class PickleMachine:
                     raise RefusedMessage(f"containers nested more than {self.limits.max_depth} deep (--decode.max_depth)")
                 heights[key] = height
                 continue
-            if key in heights:
-                continue
             open_ids.add(key)
             todo.append((value, True))
             for child in self._children(value):
-                if self._children(child) is not None:
-                    if id(child) in open_ids:
-                        raise RefusedMessage("the message contains itself (a cycle)")
-                    if id(child) not in heights:
-                        todo.append((child, False))
-                elif isinstance(child, Intermediate):
+                walked += 1
+                if not walked % CPU_CHECK_OPCODES:
+                    budget.check_time()
+                if type(child) in shareable or id(child) in flat_tuples:
+                    continue
+                if type(child) is tuple and all(type(item) in shareable for item in child):
+                    flat_tuples.add(id(child))
+                    continue
+                if isinstance(child, Intermediate):
                     raise RefusedMessage(f"the message holds {describe(child)}, an unfinished object")
+                if id(child) in open_ids:
+                    raise RefusedMessage("the message contains itself (a cycle)")
+                if id(child) in reached:
+                    raise RefusedMessage(
+                        f"the message reaches {describe(child)} twice (shared through the pickle's memo): numpy "
+                        "and LeRobot would copy it once per path to it"
+                    )
+                reached.add(id(child))
+                if self._children(child) is not None:
+                    todo.append((child, False))
 
 
 # Opcode name -> the method performing it (e.g. "SETITEMS" -> PickleMachine._op_SETITEMS).

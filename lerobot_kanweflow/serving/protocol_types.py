@@ -110,3 +110,4 @@ CONSTRUCTORS = {
     (FeatureType.__module__, FeatureType.__name__): Constructor("FeatureType", call=_feature_type),
 }
 FIELDED_TYPES = frozenset(MESSAGE_FIELDS)
+SHAREABLE_TYPES = frozenset({FeatureType})

@@ -14,10 +14,12 @@ included. `loads` runs the pickle on `PickleMachine` with the constructors below
   `bytearray` as `pickle` writes them (below).
 
 Anything else raises `RefusedMessage` (a `pickle.UnpicklingError`) before it is built, as does a
-message past its `DecodeLimits`; every other failure while decoding is raised as `RefusedMessage` too.
+message past its `DecodeLimits` (its CPU time included) and one that reaches anything but an atom
+twice; every other failure while decoding is raised as `RefusedMessage` too.
 """
 
 import io
+import time
 from collections import OrderedDict
 
 from lerobot_kanweflow.serving import array_constructors, protocol_types
@@ -98,6 +100,9 @@ BUILTIN_CONSTRUCTORS = {
     ("collections", "OrderedDict"): Constructor("collections.OrderedDict", call=_ordered_dict),
 }
 CONSTRUCTORS = {**BUILTIN_CONSTRUCTORS, **array_constructors.CONSTRUCTORS, **protocol_types.CONSTRUCTORS}
+# Immutable values a message may reach more than once: enum members are singletons, and numpy scalars
+# are copied by value wherever they go.
+SHAREABLE_TYPES = frozenset({*protocol_types.SHAREABLE_TYPES, *array_constructors.SCALAR_TYPES})
 
 
 def loads(data: bytes, limits: DecodeLimits | None = None):
@@ -109,8 +114,12 @@ def loads(data: bytes, limits: DecodeLimits | None = None):
     limits = limits or DecodeLimits()
     if not isinstance(data, (bytes, bytearray, memoryview)):
         raise RefusedMessage(f"a message is bytes, got {describe(data)}")
-    budget = Budget(limits.allocation_budget(len(data)), limits.max_entries)
-    machine = PickleMachine(CONSTRUCTORS, limits, budget, protocol_types.FIELDED_TYPES)
+    budget = Budget(
+        limits.allocation_budget(len(data)), limits.max_entries, time.thread_time() + limits.max_cpu_s, limits.max_cpu_s
+    )
+    machine = PickleMachine(
+        CONSTRUCTORS, limits, budget, protocol_types.FIELDED_TYPES, shareable_types=SHAREABLE_TYPES
+    )
     try:
         return machine.load(io.BytesIO(data))
     except RefusedMessage:

@@ -6,9 +6,11 @@ takes forever to hash) are assembled from opcodes. Nothing here hashes or builds
 itself, so building a payload is instant.
 """
 
+import math
 import pickle
 import random
 import time
+from collections import OrderedDict
 
 import numpy as np
 from lerobot.async_inference.helpers import TimedObservation
@@ -101,8 +103,6 @@ def build_on_global(module: str, name: str, attributes: dict) -> bytes:
 
 
 def mutations_of_globals():
-    from collections import OrderedDict
-
     return {
         # Every later observation's get_observation() returns an empty OrderedDict.
         "TimedObservation": build_on_global(
@@ -172,3 +172,123 @@ def mutations(data: bytes, count: int, seed: int):
             at = rng.randrange(len(mutated))
             mutated[at:at] = piece * rng.randint(1, 4)
         yield kind, bytes(mutated)
+
+
+# 6. Expansion after decoding: what numpy, torch or LeRobot's frame builder would make of a small message.
+def zero_stride_tensor(rows: int = 1 << 25, cols: int = 3):
+    """A (rows, cols) float32 tensor with stride (0, 0) over a storage of one element: a few hundred bytes
+    that become rows x cols x 4 bytes wherever the tensor is copied."""
+    import torch
+
+    return Reduce(torch._utils._rebuild_tensor_v2,
+                  (torch.zeros(1)._typed_storage(), 0, (rows, cols), (0, 0), False, OrderedDict()))
+
+
+def strided_tensor(storage_elements: int, size: tuple, stride: tuple, offset: int = 0):
+    import torch
+
+    return Reduce(torch._utils._rebuild_tensor_v2,
+                  (torch.arange(float(storage_elements))._typed_storage(), offset, size, stride, False, OrderedDict()))
+
+
+def shared_nested_list(depth: int = 13, fan_out: int = 10) -> list:
+    """A list of `fan_out` references to the level below, `depth` deep: fan_out**depth paths, one object
+    per level in the pickle (its memo)."""
+    value: list = []
+    for _ in range(depth):
+        value = [value] * fan_out
+    return value
+
+
+def cpu_heavy_stream(nbytes: int) -> bytes:
+    """NONE, POP, NONE, POP, ...: nbytes of opcodes that each build nothing, decoded one at a time."""
+    return PROTO_2 + b"N0" * (nbytes // 2) + b"N" + STOP
+
+
+def string_of(nbytes: int) -> bytes:
+    """A pickled str of nbytes of UTF-8, one 4-byte character among ASCII: the str takes 4 bytes per character."""
+    text = "\U0001F600" + "a" * (nbytes - 4)
+    return PROTO_2 + b"\x8d" + len(text.encode()).to_bytes(8, "little") + text.encode() + STOP
+
+
+# The structure-aware fuzz: valid messages whose values are mutated.
+FUZZ_DTYPES = ["i1", "f2", "?", "c8", ">f4", "f8", "i8", "u2"]
+
+
+def mutated_observations(valid: dict, state_names: list[str], cloud_shape: tuple[int, int], count: int, seed: int):
+    """`count` mutations of the observation `valid` (state scalars at `state_names`, a `pointcloud` of
+    `cloud_shape`), each one value changed as an attacker would change it: sharing through the memo,
+    tensor strides, array sizes and dtypes, missing, renamed or extra keys, values of other types.
+
+    Yields (kind, must_be_refused, observation dict): must_be_refused is True where the checkpoint cannot
+    take the observation, False where it is still valid (an extra key, a float64 cloud, ...).
+    """
+    rng = random.Random(seed)
+    points, dims = cloud_shape
+
+    def some_key():
+        return rng.choice([rng.choice(state_names), "pointcloud", "extra"])
+
+    def sharing():
+        key = some_key()
+        shared = rng.choice([
+            lambda: shared_nested_list(rng.randint(2, 13), rng.randint(2, 10)),
+            lambda: [valid["pointcloud"]] * rng.randint(2, 50),
+            lambda: {"a": (shared := list(range(8))), "b": shared},
+        ])()
+        if rng.random() < 0.3:  # the very array of the cloud, under a second key
+            return True, {**valid, "pointcloud": (cloud := valid["pointcloud"].copy()), "extra": cloud}
+        return True, {**valid, key: shared}
+
+    def stride():
+        elements = rng.choice([1, 4, points * dims])
+        size = rng.choice([(points, dims), (elements,), (rng.randint(0, 1 << 20), dims), (1 << 16, 1 << 8)])
+        step = tuple(rng.choice([0, 1, dims]) for _ in size)
+        extent = sum((n - 1) * s for n, s in zip(size, step, strict=True)) + 1 if all(size) else 0
+        if extent > elements:  # a view beyond the storage: refused by the long-standing check
+            step = (0,) * len(size)
+        # A tensor is never a state value or a cloud, and one of more elements than its storage is refused
+        # wherever it is: only a tensor under an extra key that fits its storage is valid.
+        key = some_key()
+        fits = math.prod(size) <= elements
+        return not (key == "extra" and fits), {**valid, key: strided_tensor(elements, size, step)}
+
+    def size():
+        shape = rng.choice([
+            (0, dims), (1, dims), (points - 1, dims), (points + 1, dims), (4 * points, dims), (1 << 16, dims),
+            (points,), (points, dims, 1), (points, 6 if dims == 3 else 3), (points * dims,),
+        ])
+        return True, {**valid, "pointcloud": np.zeros(shape, dtype=np.float32)}
+
+    def dtype():
+        typestr = rng.choice(FUZZ_DTYPES)
+        if rng.random() < 0.5:
+            return np.dtype(typestr) != np.float64, {**valid, "pointcloud": valid["pointcloud"].astype(typestr)}
+        value = np.array(1, dtype=typestr)[()] if rng.random() < 0.5 else np.ones(3, dtype=typestr)
+        refused = not isinstance(value, np.generic) or value.dtype.kind not in "iuf"
+        return refused, {**valid, rng.choice(state_names): value}
+
+    def names():
+        mutated = dict(valid)
+        kind = rng.randrange(5)
+        if kind == 0:
+            del mutated[rng.choice([*state_names, "pointcloud"])]
+            return True, mutated
+        if kind == 1:
+            name = rng.choice(state_names)
+            mutated[name + ".renamed"] = mutated.pop(name)
+            return True, mutated
+        if kind == 2:
+            mutated |= {f"extra_{i}": float(i) for i in range(rng.randint(1, 1000))}
+            return False, mutated
+        if kind == 3:
+            mutated[rng.choice(state_names)] = rng.choice(["0.5", None, True, [0.5], (0.5,), {"v": 0.5}, b"\x00"])
+            return True, mutated
+        mutated[rng.choice(state_names)] = rng.choice([2**70, -(2**63), 1e308, float("nan")])
+        return False, mutated
+
+    mutators = {"sharing": sharing, "stride": stride, "size": size, "dtype": dtype, "names": names}
+    for _ in range(count):
+        kind = rng.choice(sorted(mutators))
+        refused, observation = mutators[kind]()
+        yield kind, refused, observation

@@ -240,9 +240,76 @@ def test_nesting_and_cycles_are_refused():
     holder = {"a": {}}
     holder["a"]["back"] = holder
     assert "cycle" in refused(pickle.dumps(holder))
-    # Memo sharing without a cycle is a DAG, walked once per node.
-    shared = [list(range(10))] * 1000
-    assert restricted_pickle.loads(pickle.dumps([shared] * 1000))[999][999] == list(range(10))
+
+
+def test_anything_but_an_atom_reached_twice_is_refused():
+    """A list of 10 references to the level below, 13 deep, is 675 bytes and one object per level, and
+    10**13 paths for np.asarray or LeRobot's frame builder: refused, as is any container, array or tensor
+    reached twice. Atoms (str, numbers, None, enum members, numpy scalars) and flat tuples of them (a
+    shape) may be shared."""
+    hostile = payloads.observation_pickle({"state": payloads.shared_nested_list(13, 10)})
+    assert len(hostile) < 1024
+    started = time.process_time()
+    assert "twice" in refused(hostile)
+    assert time.process_time() - started < 1
+    array, tensor = np.arange(3.0), torch.arange(3.0)
+    inner = [1.0, 2.0]
+    for value in ([inner, inner], {"a": inner, "b": [inner]}, (inner, inner), [array, array], {"a": tensor, "b": tensor},
+                  [{"x": 1}] * 2, {"a": {"k": 1}, "b": None, "c": None}):
+        if not isinstance(value, dict) or len(value) != 3:
+            for protocol in PROTOCOLS:
+                assert "twice" in refused(pickle.dumps(value, protocol=protocol)), value
+    atoms = ["a str", 2**40, 0.5, None, True, np.float32(0.25), FeatureType.STATE, b"bytes", (1, "two", None)]
+    # One (3,) object in every feature: a shape constant, as a robot's or LeRobot's code may share it.
+    shared_atoms = {"list": atoms * 3, "features": [PolicyFeature(FeatureType.STATE, (3,)) for _ in range(3)]}
+    for protocol in PROTOCOLS:
+        data = pickle.dumps(shared_atoms, protocol=protocol)
+        assert data.count(pickle.BINGET) + data.count(pickle.LONG_BINGET) >= 8
+        assert_same(restricted_pickle.loads(data), pickle.loads(data))
+    assert "twice" in refused(pickle.dumps([((1, 2),)] * 3))  # a tuple holding a tuple is not flat
+
+
+def test_a_tensor_view_of_more_elements_than_its_storage_is_refused():
+    """(2**25, 3) float32 with stride (0, 0) over one element: a 780-byte message that torch.stack or
+    numpy turns into 384 MiB. A view of at most its storage's elements (any strides inside it) loads."""
+    hostile = payloads.observation_pickle({"cloud": payloads.zero_stride_tensor()})
+    assert len(hostile) < 1024
+    assert "more elements than its storage" in refused(hostile)
+    assert "more elements than its storage" in refused(pickle.dumps(payloads.strided_tensor(4, (5,), (0,))))
+    for size, stride in [((4,), (0,)), ((2, 2), (0, 1)), ((2, 2), (2, 1)), ((0, 7), (0, 0))]:
+        loaded = restricted_pickle.loads(pickle.dumps(payloads.strided_tensor(4, size, stride)))
+        assert loaded.shape == size and loaded.stride() == stride
+
+
+def test_strings_are_charged_before_they_are_built():
+    """A BINUNICODE8 of 1 MiB of UTF-8 with one 4-byte character is a 4 MiB str: refused under a 2 MiB
+    budget before the str (or the bytes it is decoded from) exists."""
+    import tracemalloc
+
+    data = payloads.string_of(1 << 20)
+    tracemalloc.start()
+    try:
+        message = refused(data, min_allocation_bytes=2 << 20, max_allocation_bytes=2 << 20)
+        _, peak = tracemalloc.get_traced_memory()
+    finally:
+        tracemalloc.stop()
+    assert "allocation" in message and "a str of" in message
+    assert peak < 1 << 20, peak
+    # Charged at its largest (4 bytes per byte) before it is read, at its own size once built.
+    assert len(restricted_pickle.loads(data, limits(allocation_ratio=5))) == (1 << 20) - 3
+    # A length past the message's end is refused before anything is read.
+    assert "allocation" in refused(b"\x80\x02\x8d" + (1 << 40).to_bytes(8, "little") + b"abc.")
+    assert "ends inside" in refused(b"\x80\x02\x8d" + (100).to_bytes(8, "little") + b"abc.")
+
+
+def test_decoding_stops_at_its_cpu_deadline():
+    """8 MiB of opcodes that build nothing take seconds of pure-Python decoding: cut at --decode.max_cpu_s
+    of the thread's CPU time, however the message is made."""
+    data = payloads.cpu_heavy_stream(8 << 20)
+    started = time.thread_time()
+    assert "max_cpu_s" in refused(data, max_cpu_s=0.05, max_allocation_bytes=1 << 30, allocation_ratio=16)
+    assert time.thread_time() - started < 1.0
+    assert restricted_pickle.loads(pickle.dumps(observation_message()), limits(max_cpu_s=0.05)).timestep == 7
 
 
 def test_message_fields_are_type_checked():
@@ -344,4 +411,4 @@ def test_opcodes_that_only_grow_the_stack_are_charged_too():
     """DUP (one byte, one stack slot) or MARK (one byte, one list) repeated: bounded like any object."""
     for opcode in (b"2", b"("):
         data = b"\x80\x02N" + opcode * 2_000_000 + b"."
-        assert "allocation" in refused(data)
+        assert "allocation" in refused(data, max_cpu_s=600)
