@@ -9,10 +9,23 @@ through a `DataLoader` configured as `lerobot-train` configures it (map-style: L
 - `loader_throughput`: samples/s of the loader in this process.
 - `order_statistics`: per-batch episode diversity and index gaps of a sample order, to compare the
   streaming reader's shuffle buffer with the map-style sampler's full permutation.
+- `python -m benchmarks.data_path`: the two cloud layouts side by side, the same content written once
+  as an (N, 3) `Array2D` feature (datasets recorded before) and once flat as `kanweflow-record` writes
+  it (`lerobot_kanweflow.cloud_layout`): LeRobot's cost of one cloud from a row to a tensor, and the
+  map-style and streaming readers' samples/s in this process, alternating between the layouts over
+  `--rounds` rounds so that a change of machine load hits both alike.
+
+    python -m benchmarks.data_path                 # 20 episodes of 100 frames, 1024-point clouds
+    python -m benchmarks.data_path --quick         # a small dataset: checks the plumbing
 """
 
 from __future__ import annotations
 
+import argparse
+import os
+import platform
+import statistics
+import tempfile
 import time
 from pathlib import Path
 
@@ -55,15 +68,16 @@ def training_loader(dataset, batch_size: int, num_workers: int = 0, seed: int = 
     )
 
 
-def loader_throughput(loader, num_batches: int, warmup_batches: int = 1) -> float:
+def loader_throughput(loader, num_batches: int, warmup_batches: int | None = None) -> float:
     """Samples per second over `num_batches` batches of `loader`, after `warmup_batches` untimed ones.
 
-    An iterable (streaming) dataset fills its shuffle buffer before the first sample, so for it the
-    whole pass from the first batch is timed (warm-up 0 is forced): that is what a training run waits for.
+    By default 1 warm-up batch, except for an iterable (streaming) dataset: it fills its shuffle
+    buffer before the first sample, so the whole pass from the first batch is timed (what a training
+    run waits for). Pass `warmup_batches` to time such a reader after its buffer is full (steady state).
     """
     iterator = iter(loader)
-    if isinstance(loader.dataset, torch.utils.data.IterableDataset):
-        warmup_batches = 0
+    if warmup_batches is None:
+        warmup_batches = 0 if isinstance(loader.dataset, torch.utils.data.IterableDataset) else 1
     for _ in range(warmup_batches):
         next(iterator)
     samples, start = 0, time.perf_counter()
@@ -104,3 +118,99 @@ def served_order(loader, max_samples: int) -> np.ndarray:
         if len(served) >= max_samples:
             break
     return np.asarray(served[:max_samples])
+
+
+CLOUD = "observation.pointcloud"
+LAYOUTS = ("array2d", "flat")
+
+
+def cloud_to_tensor_ms(dataset, rows: int) -> float:
+    """Milliseconds per cloud of LeRobot's map-style formatting: `rows` rows' cloud column from the
+    stored table to a tensor (`hf_transform_to_torch`, as `LeRobotDataset[index]` formats every column)."""
+    clouds = dataset.hf_dataset.select_columns([CLOUD])
+    rows = min(rows, len(clouds))
+    _ = clouds[0]  # the first access opens the table
+    start = time.perf_counter()
+    for index in range(rows):
+        _ = clouds[index]
+    return 1e3 * (time.perf_counter() - start) / rows
+
+
+def layout_figures(root: Path, config, quick: bool) -> dict[str, float]:
+    """One round of one layout's figures on the dataset at `root`."""
+    dataset = training_dataset(root, config)
+    map_batches = 2 if quick else 8
+    figures = {
+        "cloud_to_tensor_ms": cloud_to_tensor_ms(dataset, 50 if quick else 400),
+        "map_style_samples_per_s": loader_throughput(training_loader(dataset, 32), map_batches),
+    }
+    # Streaming in LeRobot 0.6.1 shards over min(files, num_workers): 0 workers would serve nothing. Its
+    # steady state: after the first batch (its shuffle buffer of 1000 frames filled), while frames are
+    # still read to refill it (the last 1000 frames of a pass come from the buffer alone). A dataset that
+    # fits the buffer has no steady state: its whole pass is timed.
+    stream = training_loader(training_dataset(root, config, streaming=True, num_workers=1), 32)
+    frames = dataset.num_frames
+    if frames > 1000 + 2 * 32:
+        figures["streaming_samples_per_s"] = loader_throughput(stream, (frames - 1000) // 32 - 1, warmup_batches=1)
+    else:
+        figures["streaming_samples_per_s"] = loader_throughput(stream, frames // 32, warmup_batches=0)
+    return figures
+
+
+def parse_args(argv: list[str] | None) -> argparse.Namespace:
+    parser = argparse.ArgumentParser(prog="python -m benchmarks.data_path", description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--rounds", type=int, default=2)
+    parser.add_argument("--points", type=int, default=1024, help="points per cloud")
+    parser.add_argument("--quick", action="store_true", help="4 episodes of 20 frames, 64 points, one round")
+    parser.add_argument("--json", type=Path, help="write every figure here")
+    return parser.parse_args(argv)
+
+
+def main(argv: list[str] | None = None) -> dict:
+    from lerobot_kanweflow import KANWeFlowConfig
+
+    from .report import source_revision, write_figures
+    from .synthetic_dataset import write_synthetic_dataset
+
+    args = parse_args(argv)
+    episodes, length, points, rounds = (4, 20, 64, 1) if args.quick else (20, 100, args.points, args.rounds)
+    config = KANWeFlowConfig(device="cpu")  # only its delta indices (2 observations, 4 actions) matter here
+    figures = {
+        "machine": {"processor": platform.processor() or platform.machine(), "cpus": os.cpu_count(),
+                    "load_average_start": os.getloadavg()},
+        "commit": source_revision(), "torch_threads": torch.get_num_threads(),
+        "dataset": {"episodes": episodes, "frames": episodes * length, "points": points}, "layouts": {},
+    }
+    commit = figures["commit"]
+    print(f"commit {(commit['commit'] or 'unknown')[:7]}{' (uncommitted changes)' if commit['dirty'] else ''}, "
+          f"{figures['machine']['processor']}, {figures['machine']['cpus']} CPUs, load "
+          f"{figures['machine']['load_average_start'][0]:.2f}; {episodes} x {length} frames, {points}-point clouds, "
+          "batch 32, 1 process", flush=True)
+    samples: dict[str, list[dict]] = {layout: [] for layout in LAYOUTS}
+    with tempfile.TemporaryDirectory() as tmp:
+        roots = {
+            layout: write_synthetic_dataset(Path(tmp) / layout, num_episodes=episodes, episode_length=length,
+                                            num_points=points, flat_clouds=layout == "flat")
+            for layout in LAYOUTS
+        }
+        for round_index in range(rounds):
+            for layout in LAYOUTS:
+                run = layout_figures(roots[layout], config, args.quick)
+                samples[layout].append(run)
+                print(f"  round {round_index + 1}: {layout:7s}: {run['cloud_to_tensor_ms']:.2f} ms per cloud, map-style "
+                      f"{run['map_style_samples_per_s']:.0f}, streaming {run['streaming_samples_per_s']:.0f} samples/s",
+                      flush=True)
+    for layout, runs in samples.items():
+        figures["layouts"][layout] = {"rounds": runs, **{name: statistics.median(run[name] for run in runs) for name in runs[0]}}
+    base, flat = figures["layouts"]["array2d"], figures["layouts"]["flat"]
+    for name in ("cloud_to_tensor_ms", "map_style_samples_per_s", "streaming_samples_per_s"):
+        ratio = base[name] / flat[name] if name.endswith("_ms") else flat[name] / base[name]
+        figures.setdefault("flat_speedup", {})[name] = ratio
+        print(f"{name:24s}: Array2D {base[name]:7.2f}, flat {flat[name]:7.2f} (median of {rounds}): x{ratio:.2f}")
+    write_figures(figures, args.json)
+    return figures
+
+
+if __name__ == "__main__":
+    main()

@@ -1,6 +1,8 @@
 """LeRobot's streaming reader (`--dataset.streaming=true`) against its default map-style reader, on our delta
 indices, and the order statistics the speed benchmark reports (docs/speed.md: data path)."""
 
+import json
+
 import numpy as np
 import pytest
 import torch
@@ -16,16 +18,20 @@ from lerobot_kanweflow import KANWeFlowConfig
 BOOKKEEPING = ("timestamp", "frame_index", "episode_index", "index", "task_index")
 
 
-@pytest.fixture(scope="module")
-def tiny_root(tmp_path_factory):
+@pytest.fixture(scope="module", params=["array2d", "flat"])
+def tiny_root(tmp_path_factory, request):
+    """(N, 3) clouds (datasets recorded before) or clouds stored flat (`kanweflow-record`'s)."""
     root = tmp_path_factory.mktemp("data_path") / "tiny_pointcloud"
+    if request.param == "flat":
+        return write_synthetic_dataset(root, "local/tiny_pointcloud", num_episodes=3, episode_length=9, flat_clouds=True)
     make_tiny_pointcloud_dataset(root, num_episodes=3, episode_length=9)
     return root
 
 
 def test_streaming_serves_exactly_the_samples_of_the_default_path(tiny_root):
     """Every frame once per pass, with the keys, values and `*_is_pad` flags LeRobotDataset[index] gives,
-    episode boundaries included (n_obs_steps 2 looks one frame back, the horizon three frames ahead)."""
+    episode boundaries included (n_obs_steps 2 looks one frame back, the horizon three frames ahead),
+    whichever the cloud layout."""
     config = KANWeFlowConfig(**TINY_POLICY_KWARGS)
     default = data_path.training_dataset(tiny_root, config)
     streaming = data_path.training_dataset(tiny_root, config, streaming=True, num_workers=1)
@@ -90,3 +96,28 @@ def test_synthetic_dataset_with_a_named_camera_and_no_cloud(tmp_path):
     assert "observation.pointcloud" not in meta.features
     assert tuple(meta.features["observation.images.front"]["shape"]) == (8, 8, 3)
     assert meta.features["observation.state"]["names"] == [f"s{i}" for i in range(9)]
+
+
+def test_a_flat_synthetic_dataset_holds_the_clouds_of_the_n_by_3_one(tmp_path):
+    content = dict(num_episodes=2, episode_length=4, num_points=16, seed=5)
+    n_by_3 = LeRobotDataset("local/a", root=write_synthetic_dataset(tmp_path / "a", **content))
+    flat = LeRobotDataset("local/f", root=write_synthetic_dataset(tmp_path / "f", flat_clouds=True, **content))
+    assert flat.meta.features["observation.pointcloud"]["info"] == {"cloud_shape": [16, 3]}
+    for index in range(n_by_3.num_frames):
+        flat_cloud = flat[index]["observation.pointcloud"]
+        assert flat_cloud.shape == (48,)
+        torch.testing.assert_close(flat_cloud.reshape(16, 3), n_by_3[index]["observation.pointcloud"], rtol=0, atol=0)
+
+
+def test_the_layout_comparison_reports_both_layouts_and_their_ratios(tmp_path):
+    figures = data_path.main(["--quick", f"--json={tmp_path / 'figures.json'}"])
+    measured = ("cloud_to_tensor_ms", "map_style_samples_per_s", "streaming_samples_per_s")
+    assert set(figures["layouts"]) == {"array2d", "flat"}
+    for layout in figures["layouts"].values():
+        assert all(layout[name] > 0 for name in measured) and len(layout["rounds"]) == 1
+    base, flat = figures["layouts"]["array2d"], figures["layouts"]["flat"]
+    assert figures["flat_speedup"]["cloud_to_tensor_ms"] == pytest.approx(base["cloud_to_tensor_ms"] / flat["cloud_to_tensor_ms"])
+    assert figures["flat_speedup"]["streaming_samples_per_s"] == pytest.approx(
+        flat["streaming_samples_per_s"] / base["streaming_samples_per_s"])
+    assert figures["dataset"] == {"episodes": 4, "frames": 80, "points": 64}
+    assert "load_average_end" in json.loads((tmp_path / "figures.json").read_text())["machine"]

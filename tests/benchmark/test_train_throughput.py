@@ -3,6 +3,8 @@
 
 import subprocess
 
+import pytest
+
 from benchmarks import train_throughput
 
 
@@ -22,3 +24,16 @@ def test_the_runs_train_the_demos_widths_as_lerobot_train_flags():
         "--policy.pointcloud_hidden_dims=[32,64,128]",
     ]
     assert train_throughput.WIDTHS["paper"] == {}
+
+
+def test_the_baseline_trains_on_n_by_3_clouds_and_this_checkout_on_both_layouts():
+    """The baseline reads no flat clouds; `current_array2d` beside it isolates what the layout changes."""
+    assert set(train_throughput.VERSION_LAYOUT) == set(train_throughput.VERSION_FLAGS)
+    assert train_throughput.VERSION_LAYOUT["baseline"] == train_throughput.VERSION_LAYOUT["current_array2d"] == "array2d"
+    assert train_throughput.VERSION_LAYOUT["current"] == train_throughput.VERSION_LAYOUT["current_bf16"] == "flat"
+    assert train_throughput.VERSION_FLAGS["current_array2d"] == train_throughput.VERSION_FLAGS["current"] == []
+
+
+def test_an_unknown_widths_name_is_refused_by_flag():
+    with pytest.raises(SystemExit, match="--widths: unknown \\['tiny'\\]"):
+        train_throughput.main(["--baseline=HEAD", "--widths=demo,tiny"])
