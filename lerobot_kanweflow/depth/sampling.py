@@ -10,22 +10,32 @@ Methods (`SAMPLING_METHODS`):
                even like `fps`, over far fewer candidates for a large depth map (not the same points
                as `fps`: an approximation of it).
 
-FPS is N sequential steps, each updating every point's distance to the chosen set. On a CPU a batch
-of many points takes a pruned form with the same result (`_pruned_farthest_point_indices`): the
-points are grouped into small spatially compact chunks, and a step only updates the chunks whose
-bounding box is nearer the new centre than their farthest point's distance to the chosen set, i.e.
-the only chunks where a distance can shrink. After the first steps the chosen set covers most of the
-scene and few chunks are touched, so the work per step falls from all K points to a small fraction.
+FPS is N sequential steps, each updating every point's distance to the chosen set. Three forms pick
+the same points to the bit (`FPS_FORMS`), one for each kind of call:
+    loop    a CPU call of few points (a simulated camera's frame, a live frame): the plain greedy loop,
+            compiled by numba (`_loop_farthest_point_indices`). The torch forms cost a few operator
+            dispatches per step whatever the size, which is most of a small frame's time.
+    pruned  a CPU batch of many points (a training batch, a large depth map): the points are grouped
+            into small spatially compact chunks, and a step only updates the chunks whose bounding box
+            is nearer the new centre than their farthest point's distance to the chosen set, i.e. the
+            only chunks where a distance can shrink. After the first steps the chosen set covers most
+            of the scene and few chunks are touched, so the work per step falls from all K points to a
+            small fraction.
+    dense   a GPU: every point's distance at every step, in a handful of whole-array operations.
 """
 
 from __future__ import annotations
 
+import functools
+
+import numpy as np
 import torch
 from torch import Tensor
 
 SAMPLING_METHODS = ("fps", "random", "voxel", "voxel_fps")
-# CPU batches of at least this many points (frames x packed width) take the pruned FPS: below it,
-# the dense form's few full passes cost less than the pruned form's many small operations.
+FPS_FORMS = ("loop", "pruned", "dense")
+# CPU batches of at least this many points (frames x packed width) take the pruned FPS, which can use
+# torch's threads; below it, the compiled loop's one pass per step costs less.
 PRUNED_FPS_MIN_POINTS = 32768
 # Points per chunk of the pruned FPS: a chunk's box must stay tight, and the boxes few.
 FPS_CHUNK_POINTS = 64
@@ -48,7 +58,7 @@ def pack_valid(points: Tensor, valid: Tensor) -> tuple[Tensor, Tensor]:
     return packed[:, :width], counts
 
 
-def farthest_point_indices(xyz: Tensor, counts: Tensor, num_samples: int, pruned: bool | None = None) -> Tensor:
+def farthest_point_indices(xyz: Tensor, counts: Tensor, num_samples: int, form: str | None = None) -> Tensor:
     """Greedy farthest point sampling of every frame at once, starting at column 0.
 
     xyz (F, K, 3) packed points (the first counts[f] columns of frame f are its points);
@@ -56,21 +66,75 @@ def farthest_point_indices(xyz: Tensor, counts: Tensor, num_samples: int, pruned
     float32) from those chosen so far, ties to the lowest column, as a plain greedy loop over the
     points in order picks them. Only meaningful for frames with counts > num_samples.
 
-    pruned: None picks the form for the batch: pruned on a CPU from `PRUNED_FPS_MIN_POINTS` points,
-    else dense (on a GPU the pruned form's per-step `nonzero` would wait for the device every step);
-    both give the same indices.
+    form: one of `FPS_FORMS`, or None to pick it for the batch: on a CPU the loop below
+    `PRUNED_FPS_MIN_POINTS` points and the pruned form from there, on a GPU the dense form (the pruned
+    form's per-step `nonzero` would wait for the device every step); all give the same indices.
     """
-    if pruned is None:
-        pruned = xyz.device.type == "cpu" and xyz.shape[0] * xyz.shape[1] >= PRUNED_FPS_MIN_POINTS
-    sampler = _pruned_farthest_point_indices if pruned else _dense_farthest_point_indices
-    return sampler(xyz.to(torch.float32), counts, num_samples)
+    if form is None:
+        if xyz.device.type != "cpu":
+            form = "dense"
+        else:
+            form = "pruned" if xyz.shape[0] * xyz.shape[1] >= PRUNED_FPS_MIN_POINTS else "loop"
+    samplers = {
+        "loop": _loop_farthest_point_indices,
+        "pruned": _pruned_farthest_point_indices,
+        "dense": _dense_farthest_point_indices,
+    }
+    if form not in samplers:
+        raise ValueError(f"FPS form must be one of {FPS_FORMS}, got {form!r}.")
+    return samplers[form](xyz.to(torch.float32), counts, num_samples)
+
+
+def _farthest_point_loop(planes: np.ndarray, counts: np.ndarray, num_samples: int) -> np.ndarray:
+    """The greedy loop, for numba: planes (F, 3, K) float32 coordinates, counts (F,) -> (F, num_samples) int64.
+
+    The arithmetic of the torch forms, ((dx^2 + dy^2) + dz^2) in float32, in that order, and a strict
+    `>` for the lowest column among equal distances. numba compiles without fastmath, so neither
+    contraction into fused multiply-adds nor reordering changes a rounding: the same bits on any CPU.
+    One plane per coordinate and the update apart from the search, so that the update vectorises.
+    """
+    frames = planes.shape[0]
+    chosen = np.zeros((frames, num_samples), dtype=np.int64)
+    for f in range(frames):
+        x, y, z = planes[f, 0], planes[f, 1], planes[f, 2]
+        count = counts[f]
+        distance = np.full(count, np.inf, dtype=np.float32)
+        farthest = 0
+        for step in range(num_samples):
+            chosen[f, step] = farthest
+            cx, cy, cz = x[farthest], y[farthest], z[farthest]
+            for i in range(count):
+                dx, dy, dz = x[i] - cx, y[i] - cy, z[i] - cz
+                distance[i] = min(distance[i], (dx * dx + dy * dy) + dz * dz)
+            best = np.float32(-1.0)
+            farthest = 0
+            for i in range(count):
+                if distance[i] > best:
+                    best, farthest = distance[i], i
+    return chosen
+
+
+@functools.cache
+def _compiled_farthest_point_loop():
+    # numba is imported and the loop compiled (or read from numba's cache) on the first loop-form call,
+    # not when the plugin is imported.
+    import numba
+
+    return numba.njit(cache=True, nogil=True)(_farthest_point_loop)
+
+
+def _loop_farthest_point_indices(xyz: Tensor, counts: Tensor, num_samples: int) -> Tensor:
+    """FPS as the plain loop, compiled: K work per step without torch's per-operation dispatch."""
+    planes = xyz.detach().permute(0, 2, 1).contiguous().cpu().numpy()
+    chosen = _compiled_farthest_point_loop()(planes, counts.cpu().numpy().astype(np.int64), num_samples)
+    return torch.from_numpy(chosen).to(xyz.device)
 
 
 def _squared_distance(planes: Tensor, centre: Tensor) -> Tensor:
     """planes (3, *shape) coordinates, centre (3, ...) broadcastable -> (*shape) squared distance.
 
-    One arithmetic for both FPS forms, ((dx^2 + dy^2) + dz^2) in float32, so that they agree to the bit.
-    Four whole-array operations: a single frame's FPS costs little more than their dispatch per step.
+    One arithmetic for the torch forms and the loop, ((dx^2 + dy^2) + dz^2) in float32, so that they
+    agree to the bit. Four whole-array operations, whose dispatch is most of a small frame's step.
     """
     squared = torch.sub(planes, centre).square_()
     return squared[0].add_(squared[1]).add_(squared[2])

@@ -1,5 +1,5 @@
-"""Point sampling: FPS (dense and pruned forms) against a plain loop, the pruned form equal to the
-dense one on a depth scene full of exact ties, voxel_fps against a plain loop over the voxels, random
+"""Point sampling: FPS (compiled loop, pruned and dense forms) against a plain loop, the three forms
+equal on depth scenes full of exact ties, voxel_fps against a plain loop over the voxels, random
 and voxel pick valid points without replacement, short clouds are padded so that they encode like
 their valid points."""
 
@@ -10,7 +10,13 @@ from scenes import boxes_on_a_table
 
 from lerobot_kanweflow.depth.calibration import parse_calibration
 from lerobot_kanweflow.depth.pointcloud import back_project, depth_to_metres, inside_box, valid_pixels
-from lerobot_kanweflow.depth.sampling import farthest_point_indices, pack_valid, sample_points
+from lerobot_kanweflow.depth.sampling import (
+    FPS_FORMS,
+    PRUNED_FPS_MIN_POINTS,
+    farthest_point_indices,
+    pack_valid,
+    sample_points,
+)
 from lerobot_kanweflow.model.point_encoder import PointCloudEncoder
 
 
@@ -41,13 +47,13 @@ def masked_batch(counts, width=None, dim=3, seed=0):
     return torch.from_numpy(points), torch.from_numpy(valid)
 
 
-@pytest.mark.parametrize("pruned", [False, True])
-def test_fps_equals_a_plain_loop_for_every_frame_of_a_masked_batch(pruned):
+@pytest.mark.parametrize("form", FPS_FORMS)
+def test_fps_equals_a_plain_loop_for_every_frame_of_a_masked_batch(form):
     counts, num_samples = [150, 97, 120], 24
     points, valid = masked_batch(counts)
     packed, packed_counts = pack_valid(points, valid)
     assert packed_counts.tolist() == counts
-    indices = farthest_point_indices(packed.contiguous(), packed_counts, num_samples, pruned=pruned)
+    indices = farthest_point_indices(packed.contiguous(), packed_counts, num_samples, form=form)
     cloud = packed.gather(1, indices.unsqueeze(-1).expand(-1, -1, 3))
     np.testing.assert_array_equal(sample_points(packed, packed_counts, num_samples, "fps").numpy(), cloud.numpy())
     for f in range(len(counts)):
@@ -56,13 +62,13 @@ def test_fps_equals_a_plain_loop_for_every_frame_of_a_masked_batch(pruned):
         np.testing.assert_array_equal(cloud[f].numpy(), plain)
 
 
-@pytest.mark.parametrize("pruned", [False, True])
-def test_fps_breaks_exact_ties_to_the_lowest_index_like_a_plain_loop(pruned):
+@pytest.mark.parametrize("form", FPS_FORMS)
+def test_fps_breaks_exact_ties_to_the_lowest_index_like_a_plain_loop(form):
     # A shuffled 6x6x6 lattice (exact in float32 and float64): most steps have several farthest points.
     lattice = np.stack(np.meshgrid(*[np.arange(6) * 0.5] * 3, indexing="ij"), axis=-1).reshape(-1, 3)
     lattice = lattice[np.random.default_rng(5).permutation(len(lattice))].astype(np.float32)
     xyz = torch.from_numpy(lattice)[None]
-    indices = farthest_point_indices(xyz, torch.tensor([len(lattice)]), 60, pruned=pruned)
+    indices = farthest_point_indices(xyz, torch.tensor([len(lattice)]), 60, form=form)
     assert indices[0].tolist() == reference_fps(lattice.astype(np.float64), 60)
 
 
@@ -79,18 +85,31 @@ def tabletop_points(frames: int, size: int = 64):
     return xyz, valid
 
 
-def test_the_pruned_fps_picks_the_dense_fps_points_on_depth_scenes_with_short_and_empty_frames():
+@pytest.mark.parametrize("form", ["loop", "pruned"])
+def test_the_cpu_forms_pick_the_dense_fps_points_on_depth_scenes_with_short_and_empty_frames(form):
     xyz, valid = tabletop_points(frames=4)
     valid[1, 300:] = False  # a short frame, fewer points than samples
     valid[2] = False  # no point at all
     packed, counts = pack_valid(xyz, valid)
     assert counts[0] > 1000 and counts[1] == valid[1].sum() and counts[2] == 0
-    dense = farthest_point_indices(packed, counts, 400, pruned=False)
-    pruned = farthest_point_indices(packed, counts, 400, pruned=True)
+    dense = farthest_point_indices(packed, counts, 400, form="dense")
+    indices = farthest_point_indices(packed, counts, 400, form=form)
     for f in (0, 3):  # the frames with more points than samples: the indices FPS defines
-        assert torch.equal(pruned[f], dense[f])
+        assert torch.equal(indices[f], dense[f])
     for f in (1, 2):  # unused by the sampler, but columns of the frame
-        assert ((pruned[f] >= 0) & (pruned[f] < packed.shape[1])).all()
+        assert ((indices[f] >= 0) & (indices[f] < packed.shape[1])).all()
+
+
+def test_a_single_frame_and_a_training_batch_sample_a_frame_alike():
+    """A simulated camera's frame takes the loop, the same frame in a training batch the pruned form
+    (`PRUNED_FPS_MIN_POINTS`): an env's stored cloud is the cloud the depth step builds in training."""
+    xyz, valid = tabletop_points(frames=16)
+    packed, counts = pack_valid(xyz, valid)
+    assert counts[0] < PRUNED_FPS_MIN_POINTS <= packed.shape[0] * packed.shape[1]
+    batch = sample_points(packed, counts, 256)
+    for f in (0, 7, 15):
+        single = sample_points(packed[f : f + 1, : int(counts[f])], counts[f : f + 1], 256)
+        assert torch.equal(single[0], batch[f])
 
 
 @pytest.mark.parametrize("method", ["random", "voxel", "voxel_fps"])
