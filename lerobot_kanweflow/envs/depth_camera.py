@@ -14,6 +14,7 @@ that `CloudSpec` (part of every env config) imports with LeRobot's base install.
 
 from __future__ import annotations
 
+import contextlib
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
@@ -51,6 +52,22 @@ class CloudSpec:
         return 6 if self.use_rgb else 3
 
 
+@contextlib.contextmanager
+def _one_torch_thread():
+    """torch's intra-op threads set to one inside, restored after.
+
+    A frame's operations (tens of thousands of elements) gain nothing from a second thread, and on a
+    busy CPU each parallel operation waits for a descheduled worker: milliseconds per operation.
+    """
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(threads)
+
+
+@_one_torch_thread()
 def frame_cloud(
     depth_mm: np.ndarray, calibration: DepthCalibration, num_points: int, rgb: np.ndarray | None = None
 ) -> np.ndarray:
