@@ -33,7 +33,7 @@ from .model.rwkv_kan_unet import RWKVKANUNet
 from .observation_checks import check_observations
 from .policy import real_time_chunking
 from .policy.backends import make_chunk_backend
-from .policy.checkpoint import EMA_UPDATES_KEY, load_policy_weights, save_policy_weights
+from .policy.checkpoint import EMA_UPDATES_KEY, load_policy_weights, save_policy_weights, writes_checkpoints
 from .policy.model_card import kanweflow_model_card
 from .policy.no_grad_thread import on_no_grad_thread, split_threads, submit_without_grad
 
@@ -334,8 +334,11 @@ class KANWeFlowPolicy(PreTrainedPolicy):
     def _save_pretrained(self, save_directory: Path, state_dict: dict[str, Tensor] | None = None) -> None:
         """Write config.json and model.safetensors (the acting weights); the rest goes to training_state/.
 
-        state_dict: a pre-gathered full state dict (LeRobot passes one under FSDP); default: this policy's.
+        Writes on rank 0 only in a process group: LeRobot's main branch calls this on every rank.
+        state_dict: a pre-gathered full state dict (LeRobot 0.6.1 passes one under FSDP); default: this policy's.
         """
+        if not writes_checkpoints():
+            return
         self.config._save_pretrained(Path(save_directory))
         save_policy_weights(self.state_dict() if state_dict is None else state_dict, save_directory)
 

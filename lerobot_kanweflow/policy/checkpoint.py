@@ -10,6 +10,10 @@ LeRobot writes beside `pretrained_model/` (with its optimizer and RNG state), wh
 finds it: the target, and with the EMA on the online weights and the update count. A directory that
 is not a `lerobot-train` checkpoint (a Hub download, a user's `save_pretrained` folder) holds a policy
 for acting; loading it starts the online weights, the target and the EMA from the acting weights.
+
+In a process group only rank 0 writes (`writes_checkpoints`): LeRobot 0.6.1 saves on the main process
+only, its main branch (0.6.2.dev) saves on every rank and leaves the gate to the policy's
+`_save_pretrained`, and every rank holds the same weights under DDP.
 """
 
 from __future__ import annotations
@@ -17,6 +21,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import torch
+import torch.distributed as dist
 from huggingface_hub import save_torch_state_dict
 from huggingface_hub.constants import SAFETENSORS_SINGLE_FILE
 from lerobot.utils.constants import PRETRAINED_MODEL_DIR, TRAINING_STATE_DIR
@@ -29,6 +34,12 @@ EMA_PREFIX = "ema_model."
 EMA_UPDATES_KEY = "ema_updates"
 TARGET_STATE_FILE = "kanweflow_ema_target.safetensors"
 ONLINE_STATE_FILE = "kanweflow_online_weights.safetensors"
+
+
+def writes_checkpoints() -> bool:
+    """Whether this process writes the policy's files: rank 0 of a process group, or a process outside
+    one (the rule of LeRobot's and accelerate's main process)."""
+    return not (dist.is_available() and dist.is_initialized()) or dist.get_rank() == 0
 
 
 def training_state_path(pretrained_dir: str | Path, filename: str) -> Path | None:

@@ -1,0 +1,90 @@
+"""The plugin called the way LeRobot's main branch (0.6.2.dev) calls it, faked on the installed 0.6.1.
+
+Main changes three call paths: `publish_trained_model` renders the Hub card with the free function
+`lerobot.common.train_utils.generate_model_card(model_cfg, cfg, dataset_meta)` and calls no method of
+the policy; `save_checkpoint` calls `save_pretrained` on every rank and leaves the main-process gate to
+`_save_pretrained(save_directory)`, whose rule is `torch.distributed`'s rank 0; and `--ema.enable`
+keeps diffusers' `EMAModel` over `policy.parameters()`, stepped right after `policy.update()`, and
+swaps its weights in to write `pretrained_model_ema/`. The tests make those calls as main's
+`common/train_utils.py` and `scripts/lerobot_train.py` make them; a non-main rank is this process as
+rank 1 of a process group of two (torch's fake backend, whose collectives do nothing).
+"""
+
+from pathlib import Path
+from types import SimpleNamespace
+
+import pytest
+import tiny_policy
+import torch
+import torch.distributed as dist
+from torch.testing._internal.distributed.fake_pg import FakeStore
+
+from lerobot.utils.constants import PRETRAINED_MODEL_DIR, TRAINING_STATE_DIR
+
+from lerobot_kanweflow import KANWeFlowPolicy
+from lerobot_kanweflow.policy.checkpoint import ONLINE_STATE_FILE, TARGET_STATE_FILE
+
+
+@pytest.fixture
+def rank(request):
+    """This process as rank `request.param` of a process group of two."""
+    dist.init_process_group("fake", rank=request.param, world_size=2, store=FakeStore())
+    try:
+        yield request.param
+    finally:
+        dist.destroy_process_group()
+
+
+# What LeRobot main's `save_checkpoint` uses of its accelerator (under DDP the unwrapped policy is the
+# policy); its rank gates read `torch.distributed`, not the accelerator.
+ACCELERATOR = SimpleNamespace(unwrap_model=lambda model: model, wait_for_everyone=lambda: None)
+
+
+def save_checkpoint_as_lerobot_main(checkpoint_dir: Path, policy, accelerator) -> None:
+    """The policy's part of LeRobot main's `save_checkpoint`, which runs on every rank: `save_pretrained`
+    of the unwrapped policy (`HubMixin.save_pretrained`: mkdir, then `_save_pretrained(save_directory)`),
+    then `training_state/`, which every rank creates; LeRobot's own files are written under
+    `is_main_process()` and are not the plugin's."""
+    pretrained_dir = checkpoint_dir / PRETRAINED_MODEL_DIR
+    pretrained_dir.mkdir(parents=True, exist_ok=True)
+    accelerator.unwrap_model(policy)._save_pretrained(pretrained_dir)
+    (checkpoint_dir / TRAINING_STATE_DIR).mkdir(parents=True, exist_ok=True)
+    accelerator.wait_for_everyone()
+
+
+def trained_policy(steps: int = 2):
+    policy = tiny_policy.make_policy().train()
+    optimizer = torch.optim.SGD(policy.get_optim_params(), lr=1e-2)
+    for k in range(steps):
+        torch.manual_seed(k)
+        loss, _ = policy.forward(tiny_policy.training_batch(seed=k))
+        loss.backward()
+        optimizer.step()
+        optimizer.zero_grad()
+        policy.update()
+    return policy
+
+
+@pytest.mark.parametrize("rank", [1], indirect=True)
+def test_a_non_main_rank_writes_nothing_when_lerobot_main_saves_on_every_rank(rank, tmp_path):
+    policy = trained_policy()
+    save_checkpoint_as_lerobot_main(tmp_path / "000002", policy, ACCELERATOR)
+    assert [p for p in tmp_path.rglob("*") if p.is_file()] == []
+
+
+@pytest.mark.parametrize("rank", [0], indirect=True)
+def test_the_main_rank_writes_the_checkpoint_that_loads_back(rank, tmp_path):
+    policy = trained_policy()
+    checkpoint = tmp_path / "000002"
+    save_checkpoint_as_lerobot_main(checkpoint, policy, ACCELERATOR)
+    written = sorted(p.relative_to(checkpoint).as_posix() for p in checkpoint.rglob("*") if p.is_file())
+    assert written == [
+        f"{PRETRAINED_MODEL_DIR}/config.json",
+        f"{PRETRAINED_MODEL_DIR}/model.safetensors",
+        f"{TRAINING_STATE_DIR}/{TARGET_STATE_FILE}",
+        f"{TRAINING_STATE_DIR}/{ONLINE_STATE_FILE}",
+    ]
+    loaded = KANWeFlowPolicy.from_pretrained(checkpoint / PRETRAINED_MODEL_DIR)
+    expected = policy.state_dict()
+    assert expected.keys() == loaded.state_dict().keys()
+    assert all(torch.equal(value, expected[key]) for key, value in loaded.state_dict().items())
