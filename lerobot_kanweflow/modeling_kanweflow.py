@@ -265,6 +265,12 @@ class KANWeFlowPolicy(PreTrainedPolicy):
         self.settle_averages()
         return super().load_state_dict(*args, **kwargs)
 
+    # `parameters()` reads through this too: LeRobot's `--ema.enable` steps its EMA over
+    # `policy.parameters()` right after `update()`, the averages included.
+    def named_parameters(self, *args, **kwargs):
+        self.settle_averages()
+        return super().named_parameters(*args, **kwargs)
+
     def _apply(self, *args, **kwargs):
         self.settle_averages()
         return super()._apply(*args, **kwargs)

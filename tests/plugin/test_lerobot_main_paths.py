@@ -10,6 +10,7 @@ swaps its weights in to write `pretrained_model_ema/`. The tests make those call
 rank 1 of a process group of two (torch's fake backend, whose collectives do nothing).
 """
 
+import threading
 from pathlib import Path
 from types import SimpleNamespace
 
@@ -17,11 +18,13 @@ import pytest
 import tiny_policy
 import torch
 import torch.distributed as dist
+from safetensors.torch import load_file
 from torch.testing._internal.distributed.fake_pg import FakeStore
 
 from lerobot.utils.constants import PRETRAINED_MODEL_DIR, TRAINING_STATE_DIR
 
-from lerobot_kanweflow import KANWeFlowPolicy
+from lerobot_kanweflow import KANWeFlowPolicy, modeling_kanweflow
+from lerobot_kanweflow.configuration_kanweflow import WeightEMAConfig
 from lerobot_kanweflow.policy.checkpoint import ONLINE_STATE_FILE, TARGET_STATE_FILE
 
 
@@ -88,3 +91,83 @@ def test_the_main_rank_writes_the_checkpoint_that_loads_back(rank, tmp_path):
     expected = policy.state_dict()
     assert expected.keys() == loaded.state_dict().keys()
     assert all(torch.equal(value, expected[key]) for key, value in loaded.state_dict().items())
+
+
+def slow_average_updates(monkeypatch, delay_s: float) -> list[str]:
+    """Each weight average's update on the no-grad thread takes `delay_s` longer; records each end."""
+    done, original = [], modeling_kanweflow.update_ema_
+
+    def slow(*args):
+        threading.Event().wait(delay_s)
+        original(*args)
+        done.append("done")
+
+    monkeypatch.setattr(modeling_kanweflow, "update_ema_", slow)
+    return done
+
+
+def train_with_lerobot_ema(policy, steps: int):
+    """LeRobot main's loop with `--ema.enable` (its defaults): the optimizer step, `policy.update()`,
+    then `EMAModel.step(policy.parameters())`. -> the EMA."""
+    from diffusers.training_utils import EMAModel
+
+    optimizer = torch.optim.SGD(policy.get_optim_params(), lr=1e-2)
+    ema = EMAModel(policy.parameters(), decay=0.9999, min_decay=0.0, update_after_step=0, use_ema_warmup=True,
+                   inv_gamma=1.0, power=0.75)
+    for k in range(steps):
+        torch.manual_seed(k)
+        loss, _ = policy.forward(tiny_policy.training_batch(seed=k))
+        loss.backward()
+        optimizer.step()
+        optimizer.zero_grad()
+        policy.update()
+        ema.step(policy.parameters())
+    return ema
+
+
+def test_lerobots_ema_reads_the_averages_after_the_update_on_the_no_grad_thread(monkeypatch):
+    """The no-grad thread's update is slowed: LeRobot's EMA must still read what the same loop on one
+    thread reads (its copies of the averages, which do not require grad, are the averages themselves)."""
+    shadows = {}
+    for threaded in (False, True):
+        policy = tiny_policy.make_policy().train()
+        policy.config.no_grad_thread = threaded
+        done = slow_average_updates(monkeypatch, delay_s=0.2) if threaded else None
+        ema = train_with_lerobot_ema(policy, steps=3)
+        if threaded:
+            assert len(done) == 6  # two averages a step: the last read waited for the last update
+        names = [name for name, _ in policy.named_parameters()]
+        shadows[threaded] = dict(zip(names, ema.shadow_params))
+        for name, param in policy.named_parameters():
+            if not param.requires_grad:
+                torch.testing.assert_close(shadows[threaded][name], param.detach(), rtol=0, atol=0, msg=name)
+    for name, value in shadows[False].items():
+        torch.testing.assert_close(shadows[True][name], value, rtol=1e-5, atol=1e-7, msg=name)
+
+
+@pytest.mark.parametrize("plugin_ema", [True, False])
+def test_pretrained_model_ema_holds_the_plugins_ema_when_on_else_lerobots(plugin_ema, tmp_path):
+    """docs/design.md: with `--policy.ema.enable=true` LeRobot's `pretrained_model_ema/` holds the
+    plugin's EMA (what `pretrained_model/` holds); with it off, LeRobot's EMA of the online weights."""
+    policy = tiny_policy.make_policy(ema=WeightEMAConfig(enable=plugin_ema)).train()
+    ema = train_with_lerobot_ema(policy, steps=3)
+    live = {k: v.clone() for k, v in policy.state_dict().items()}
+    policy.save_pretrained(tmp_path / PRETRAINED_MODEL_DIR)
+    # main's `_ema_weights`: LeRobot's EMA swapped in for the save, the live weights back afterwards.
+    params = list(policy.parameters())
+    ema.store(params)
+    ema.copy_to(params)
+    try:
+        policy.save_pretrained(tmp_path / f"{PRETRAINED_MODEL_DIR}_ema")
+    finally:
+        ema.restore(params)
+    saved = load_file(tmp_path / PRETRAINED_MODEL_DIR / "model.safetensors")
+    saved_ema = load_file(tmp_path / f"{PRETRAINED_MODEL_DIR}_ema" / "model.safetensors")
+    assert saved.keys() == saved_ema.keys()
+    if plugin_ema:
+        assert all(torch.equal(saved_ema[k], v) for k, v in saved.items())
+    else:
+        shadow = dict(zip((name for name, _ in policy.named_parameters()), ema.shadow_params))
+        assert all(torch.equal(saved_ema[k], shadow[k]) for k in saved if k in shadow)
+        assert any(not torch.equal(saved_ema[k], saved[k]) for k in saved)
+    assert all(torch.equal(v, live[k]) for k, v in policy.state_dict().items())
