@@ -34,7 +34,7 @@ from .observation_checks import check_observations
 from .policy import real_time_chunking
 from .policy.backends import make_chunk_backend
 from .policy.checkpoint import EMA_UPDATES_KEY, load_policy_weights, save_policy_weights, writes_checkpoints
-from .policy.model_card import kanweflow_model_card
+from .policy.model_card import add_section_to_lerobot_cards, with_plugin_section
 from .policy.no_grad_thread import on_no_grad_thread, split_threads, submit_without_grad
 
 # Normalised observations are clamped to [-B, B]. Training data lie in [-1, 1] (min-max) or within a
@@ -372,17 +372,13 @@ class KANWeFlowPolicy(PreTrainedPolicy):
         cfg=None,
         dataset_meta=None,
     ):
-        """LeRobot's model card plus a section naming the paper and this plugin (policy/model_card.py)."""
-        return kanweflow_model_card(
-            getattr(super(), "generate_model_card", None),
-            self.config,
-            dataset_repo_id,
-            model_type,
-            license,
-            tags,
-            cfg,
-            dataset_meta,
-        )
+        """LeRobot 0.6.1's model card plus a section naming the paper and this plugin (policy/model_card.py).
+
+        LeRobot's main branch has no such method and renders the card without the policy: there the
+        section comes in through `add_section_to_lerobot_cards`, called when this module is imported.
+        """
+        card = super().generate_model_card(dataset_repo_id, model_type, license, tags, cfg=cfg, dataset_meta=dataset_meta)
+        return with_plugin_section(card)
 
     # --- Acting.
     def reset(self) -> None:
@@ -482,3 +478,7 @@ class KANWeFlowPolicy(PreTrainedPolicy):
             key: value.clamp(-NORMALISED_INPUT_BOUND, NORMALISED_INPUT_BOUND) if value.is_floating_point() else value
             for key, value in checked.items()
         }
+
+
+# LeRobot imports the plugin before it trains or publishes anything.
+add_section_to_lerobot_cards()

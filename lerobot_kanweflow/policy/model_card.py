@@ -1,8 +1,19 @@
-"""The section `KANWeFlowPolicy.generate_model_card` adds to LeRobot's model card.
+"""The section the plugin adds to LeRobot's model card, on LeRobot 0.6.1 and on its main branch.
 
 A card that only says `kanweflow` would leave a reader of the Hub page unable to load the checkpoint:
 LeRobot has no such policy built in, it needs this plugin installed.
+
+LeRobot 0.6.1 renders the card in the policy method `PreTrainedPolicy.generate_model_card`, which
+`push_model_to_hub` calls; `KANWeFlowPolicy` overrides it. LeRobot's main branch (0.6.2.dev) drops the
+method: its `publish_trained_model` renders the card with the free function
+`lerobot.common.train_utils.generate_model_card(model_cfg, cfg, dataset_meta)`, looked up in that module
+when it runs, and calls nothing of the policy's. There the section can only come in through that
+function, so `add_section_to_lerobot_cards` wraps it.
 """
+
+import functools
+
+from ..configuration_kanweflow import KANWeFlowConfig
 
 PLUGIN_DISTRIBUTION = "lerobot_policy_kanweflow"
 PAPER_TITLE = "KAN We Flow? Advancing Robotic Manipulation with 3D Flow Matching via KAN & RWKV"
@@ -21,21 +32,30 @@ pip install {PLUGIN_DISTRIBUTION}
 ```
 """
 
+# Marks LeRobot's card function once wrapped, so that importing the plugin again wraps it only once.
+_ADDS_SECTION = "_kanweflow_adds_section"
 
-def kanweflow_model_card(lerobot_card_method, config, dataset_repo_id, model_type, license, tags, cfg, dataset_meta):
-    """LeRobot's card plus `MODEL_CARD_SECTION`, on LeRobot 0.6.1 and on its main branch.
 
-    LeRobot 0.6.1 renders the card in `PreTrainedPolicy.generate_model_card` (`lerobot_card_method`, bound;
-    `push_model_to_hub` calls it with all six arguments). LeRobot's main branch (0.6.2.dev) drops the
-    method for a free function `lerobot.common.train_utils.generate_model_card(model_cfg, cfg,
-    dataset_meta)` and calls the policy's own `generate_model_card(dataset_repo_id, model_type, license,
-    tags)` when the class defines one (pass `lerobot_card_method=None` there).
-    """
-    if lerobot_card_method is not None:
-        card = lerobot_card_method(dataset_repo_id, model_type, license, tags, cfg=cfg, dataset_meta=dataset_meta)
-    else:
-        from lerobot.common.train_utils import generate_model_card
-
-        card = generate_model_card(config, cfg=cfg, dataset_meta=dataset_meta)
+def with_plugin_section(card):
+    """LeRobot's rendered `card` (a `huggingface_hub.ModelCard`) with `MODEL_CARD_SECTION` appended."""
     card.text += MODEL_CARD_SECTION
     return card
+
+
+def add_section_to_lerobot_cards() -> None:
+    """Make `lerobot.common.train_utils.generate_model_card`, where LeRobot has it (its main branch),
+    add `MODEL_CARD_SECTION` to the card of a KAN-We-Flow config; the cards of other models stay as
+    LeRobot renders them. Nothing changes where LeRobot has no such function (0.6.1)."""
+    from lerobot.common import train_utils
+
+    render = getattr(train_utils, "generate_model_card", None)
+    if render is None or getattr(render, _ADDS_SECTION, False):
+        return
+
+    @functools.wraps(render)
+    def generate_model_card(model_cfg, cfg=None, dataset_meta=None):
+        card = render(model_cfg, cfg=cfg, dataset_meta=dataset_meta)
+        return with_plugin_section(card) if isinstance(model_cfg, KANWeFlowConfig) else card
+
+    setattr(generate_model_card, _ADDS_SECTION, True)
+    train_utils.generate_model_card = generate_model_card

@@ -10,6 +10,9 @@ swaps its weights in to write `pretrained_model_ema/`. The tests make those call
 rank 1 of a process group of two (torch's fake backend, whose collectives do nothing).
 """
 
+import json
+import subprocess
+import sys
 import threading
 from pathlib import Path
 from types import SimpleNamespace
@@ -26,6 +29,61 @@ from lerobot.utils.constants import PRETRAINED_MODEL_DIR, TRAINING_STATE_DIR
 from lerobot_kanweflow import KANWeFlowPolicy, modeling_kanweflow
 from lerobot_kanweflow.configuration_kanweflow import WeightEMAConfig
 from lerobot_kanweflow.policy.checkpoint import ONLINE_STATE_FILE, TARGET_STATE_FILE
+
+REPO_ROOT = Path(__file__).resolve().parents[2]
+
+# LeRobot main before the plugin is imported (its tools discover plugins at run time, after importing
+# `train_utils`): no policy method for the card, the free function instead. Then the plugin is imported
+# as LeRobot's discovery imports it, and the cards of a KAN-We-Flow config and of ACT are rendered as
+# `publish_trained_model` renders the README.md it uploads; again after the plugin wraps the function
+# a second time, as a second import would.
+MAIN_CARD_SCRIPT = r"""
+import json, sys
+from pathlib import Path
+from huggingface_hub import ModelCard
+import lerobot.common.train_utils as train_utils
+from lerobot.policies.pretrained import PreTrainedPolicy
+
+def generate_model_card(model_cfg, cfg=None, dataset_meta=None):
+    return ModelCard(f"---\nlicense: apache-2.0\ntags:\n- lerobot\n---\n\n# Model Card for {model_cfg.type}\n")
+
+del PreTrainedPolicy.generate_model_card
+train_utils.generate_model_card = generate_model_card
+
+sys.path.insert(0, "tests")
+import lerobot_policy_kanweflow
+import lerobot_kanweflow.modeling_kanweflow as modeling
+import tiny_policy
+from lerobot.policies.act.configuration_act import ACTConfig
+
+def publish_cards(out):
+    cards = {}
+    for name, model_cfg in (("kanweflow", tiny_policy.make_config()), ("act", ACTConfig())):
+        card = train_utils.generate_model_card(model_cfg, cfg=None, dataset_meta=None)
+        card.save(str(out / f"{name}.md"))
+        cards[name] = (out / f"{name}.md").read_text()
+    return cards
+
+out = Path(sys.argv[1])
+after_import = publish_cards(out)
+modeling.add_section_to_lerobot_cards()
+print(json.dumps([after_import, publish_cards(out)]))
+"""
+
+
+def test_the_hub_card_of_lerobot_mains_publish_carries_the_install_section(tmp_path):
+    proc = subprocess.run(
+        [sys.executable, "-c", MAIN_CARD_SCRIPT, str(tmp_path)],
+        cwd=REPO_ROOT, capture_output=True, text=True, timeout=300,
+    )
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    cards, cards_again = json.loads(proc.stdout.strip().splitlines()[-1])
+    assert cards_again == cards
+    kanweflow, act = cards["kanweflow"], cards["act"]
+    assert "# Model Card for kanweflow" in kanweflow and "license: apache-2.0" in kanweflow
+    assert kanweflow.count("pip install lerobot_policy_kanweflow") == 1
+    assert kanweflow.count("## KAN-We-Flow") == 1
+    assert "# Model Card for act" in act and "KAN-We-Flow" not in act and "lerobot_policy_kanweflow" not in act
 
 
 @pytest.fixture

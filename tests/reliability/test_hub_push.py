@@ -20,7 +20,6 @@ from huggingface_hub import HfApi, ModelCard
 from huggingface_hub.utils import filter_repo_objects
 
 from lerobot.configs.default import DatasetConfig
-from lerobot.configs.types import FeatureType, PolicyFeature
 from lerobot.configs.train import TrainPipelineConfig
 from lerobot.policies.factory import make_policy, make_pre_post_processors
 
@@ -133,26 +132,3 @@ def _stack_obs(batch: dict, n_obs: int) -> dict:
     """(1, ...) observation features -> (1, n_obs, ...) by repeating the single step (as `select_action` does at reset)."""
     return {k: v.unsqueeze(1).expand(-1, n_obs, *v.shape[1:]) for k, v in batch.items() if k.startswith("observation.")}
 
-
-def test_the_card_section_is_added_where_lerobot_main_renders_the_card(monkeypatch):
-    """LeRobot main (0.6.2.dev) has no `PreTrainedPolicy.generate_model_card`; its `publish_trained_model`
-    calls `model.generate_model_card(dataset_repo_id, type, license, tags)` on a policy class that defines
-    one, and renders LeRobot's own card with the free function `train_utils.generate_model_card(model_cfg,
-    cfg=..., dataset_meta=...)`. Simulated here on 0.6.1 by removing the method and adding the function."""
-    import lerobot.common.train_utils as train_utils
-    from lerobot.policies.pretrained import PreTrainedPolicy
-
-    calls = []
-
-    def main_generate_model_card(model_cfg, cfg=None, dataset_meta=None):
-        calls.append(model_cfg.type)
-        return ModelCard("---\nlicense: apache-2.0\ntags:\n- lerobot\n---\n\n# LeRobot's card\n")
-
-    monkeypatch.delattr(PreTrainedPolicy, "generate_model_card")
-    monkeypatch.setattr(train_utils, "generate_model_card", main_generate_model_card, raising=False)
-    config = KANWeFlowConfig(**TINY_POLICY_KWARGS, repo_id=REPO_ID)
-    config.input_features = {"observation.pointcloud": PolicyFeature(FeatureType.STATE, (16, 3))}
-    config.output_features = {"action": PolicyFeature(FeatureType.ACTION, (4,))}
-    card = KANWeFlowPolicy(config).generate_model_card("someone/data", config.type, config.license, config.tags)
-    assert calls == ["kanweflow"]
-    assert "# LeRobot's card" in card.text and PAPER in card.text and "pip install lerobot_policy_kanweflow" in card.text
