@@ -4,6 +4,7 @@
                        camera_to_base extrinsic and depth unit, plus the workspace crop box
     pointcloud.py      depth maps + calibration -> back-projection, validity, crop, merge of cameras
                        -> a fixed-size cloud (`depth_to_pointcloud`)
+    support_planes.py  each frame's large horizontal surfaces (a table, a platform), dropped by default
     sampling.py        N points from each frame's valid points (farthest point, random, voxel), and
                        the padding of a short cloud
     processor.py       `DepthToPointCloudStep`, the policy's preprocessor step around `depth_to_pointcloud`

@@ -14,6 +14,7 @@ from lerobot.configs.video import DEFAULT_DEPTH_MIN
 
 from .calibration import DepthCalibration, load_calibration_file, parse_calibration
 from .sampling import SAMPLING_METHODS
+from .support_planes import check_support_planes
 
 
 @dataclass
@@ -43,6 +44,11 @@ class DepthConfig:
     # On a live stream, a frame with no valid point (a sensor glitch) reuses the previous cloud for up to
     # this many frames in a row; then, or on the first frame, the step raises. 0: always raise.
     max_empty_frames: int = 3
+    # "remove": each frame also drops its large horizontal surfaces (a table, a platform), so that the
+    # objects on them keep their share of the N points; "keep": the crop box alone (DP3's and the
+    # paper's clouds). See `depth/support_planes.py`. A checkpoint saved before this field existed
+    # keeps the crop box alone: its preprocessor's depth step was saved without it.
+    support_planes: str = "remove"
 
     def __post_init__(self):
         if self.sampling not in SAMPLING_METHODS:
@@ -55,6 +61,7 @@ class DepthConfig:
             raise ValueError(f"`depth.min_valid_m` must be >= 0 (metres), got {self.min_valid_m}.")
         if self.max_empty_frames < 0:
             raise ValueError(f"`depth.max_empty_frames` must be >= 0, got {self.max_empty_frames}.")
+        check_support_planes("depth.support_planes", self.support_planes)
         self._read_calibration()
 
     def _read_calibration(self) -> None:

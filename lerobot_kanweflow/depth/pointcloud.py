@@ -1,8 +1,9 @@
 """Depth maps -> DP3-style point clouds in torch, batched over frames, on the tensors' device.
 
     depth (*lead, 1, H, W) per camera --metres, back-project, camera_to_base--> (F, H*W, 3) base-frame xyz
-        [+ rgb from the aligned RGB image] --drop invalid pixels, crop to the box, merge cameras-->
-        valid points (F, M_f, D) --sample (`sampling.py`)--> (*lead, N, D)
+        [+ rgb from the aligned RGB image] --drop invalid pixels, crop to the box, merge cameras,
+        drop the support planes (`support_planes.py`; unless "keep")--> valid points (F, M_f, D)
+        --sample (`sampling.py`)--> (*lead, N, D)
 
 The one cloud pipeline of the plugin: the policy's depth step, the simulated envs (and so the
 recorder and the sim robot) and the depth tools all build clouds with `depth_to_pointcloud`. DP3's
@@ -33,6 +34,7 @@ from torch import Tensor
 
 from .calibration import CameraCalibration, DepthCalibration
 from .sampling import pack_valid, sample_points
+from .support_planes import check_support_planes, off_support_planes
 
 MM_PER_METRE = 1000.0
 # Absolute slack (metres) on the near-depth threshold: far below a millimetre, far above float32 rounding.
@@ -133,6 +135,7 @@ def depth_to_pointcloud(
     rgbs: Mapping[str, Tensor] | None = None,
     voxel_size_m: float = 0.01,
     min_valid_depth_m: float = DEFAULT_DEPTH_MIN,
+    support_planes: str = "remove",
 ) -> tuple[Tensor, Tensor]:
     """Build one merged cloud per frame from every calibrated depth camera.
 
@@ -147,6 +150,8 @@ def depth_to_pointcloud(
         voxel_size_m: voxel edge for "voxel" and "voxel_fps" sampling.
         min_valid_depth_m: pixels at or nearer than this are invalid (LeRobot stores a missing
             reading, 0, as its quantiser's depth_min, 0.01 m by default).
+        support_planes: "remove": also drop each frame's large horizontal surfaces (a table, a
+            platform; `support_planes.py`) from the merged cameras' points; "keep": the crop box alone.
 
     Returns:
         cloud (*lead, N, 3|6) float32 in the base frame, metres; counts (*lead,) the number of
@@ -184,6 +189,10 @@ def depth_to_pointcloud(
             xyz = torch.cat([xyz, _colours(rgb.to(xyz.device), camera.rgb_key)], dim=-1)
         points.append(xyz)
         valid.append(ok)
-    packed, counts = pack_valid(torch.cat(points, dim=1), torch.cat(valid, dim=1))
+    check_support_planes("support_planes", support_planes)
+    points, valid = torch.cat(points, dim=1), torch.cat(valid, dim=1)
+    if support_planes == "remove":
+        valid = off_support_planes(points[..., 2], valid, calibration.crop_min[2], calibration.crop_max[2])
+    packed, counts = pack_valid(points, valid)
     cloud = sample_points(packed, counts, num_points, sampling, voxel_size_m, calibration.crop_min)
     return cloud.reshape(*lead, num_points, cloud.shape[-1]), counts.reshape(lead)

@@ -21,6 +21,7 @@ from ..configuration_kanweflow import OBS_POINTCLOUD
 from .calibration import DepthCalibration, parse_calibration
 from .pointcloud import depth_to_pointcloud
 from .sampling import SAMPLING_METHODS
+from .support_planes import check_support_planes
 
 if TYPE_CHECKING:
     from ..configuration_kanweflow import KANWeFlowConfig
@@ -56,6 +57,9 @@ class DepthToPointCloudStep(ObservationProcessorStep):
     use_rgb: bool = False
     min_valid_depth_m: float = DEFAULT_DEPTH_MIN
     max_empty_frames: int = 3
+    # A step saved before support-plane removal existed has no such entry and keeps the crop box alone,
+    # as it was trained; `depth_step_from_config` passes the config's (by default "remove").
+    support_planes: str = "keep"
     key: str = OBS_POINTCLOUD
     _calibration: DepthCalibration | None = field(default=None, init=False, repr=False)
     _held: torch.Tensor | None = field(default=None, init=False, repr=False)
@@ -70,6 +74,7 @@ class DepthToPointCloudStep(ObservationProcessorStep):
             raise ValueError(f"`num_points` must be >= 1, got {self.num_points}.")
         if self.max_empty_frames < 0:
             raise ValueError(f"`max_empty_frames` must be >= 0, got {self.max_empty_frames}.")
+        check_support_planes("support_planes", self.support_planes)
         if self.use_rgb:
             uncoloured = [camera.name for camera in self._calibration.cameras if camera.rgb_key is None]
             if uncoloured:
@@ -93,6 +98,7 @@ class DepthToPointCloudStep(ObservationProcessorStep):
             rgbs=rgbs,
             voxel_size_m=self.voxel_size_m,
             min_valid_depth_m=self.min_valid_depth_m,
+            support_planes=self.support_planes,
         )
         observation = {k: v for k, v in observation.items() if k not in depths}
         observation[self.key] = self._fill_empty_frames(cloud, counts)
@@ -148,6 +154,7 @@ class DepthToPointCloudStep(ObservationProcessorStep):
             "use_rgb": self.use_rgb,
             "min_valid_depth_m": self.min_valid_depth_m,
             "max_empty_frames": self.max_empty_frames,
+            "support_planes": self.support_planes,
             "key": self.key,
         }
 
@@ -172,6 +179,7 @@ def depth_step_from_config(config: "KANWeFlowConfig") -> DepthToPointCloudStep:
         use_rgb=depth.use_rgb,
         min_valid_depth_m=depth.min_valid_m,
         max_empty_frames=depth.max_empty_frames,
+        support_planes=depth.support_planes,
     )
 
 

@@ -24,9 +24,11 @@ Either way the calibration is parsed by the policy's own parser (`depth/calibrat
 and checked against the new input features (`KANWeFlowConfig.validate_features`), and the network
 must read exactly what it read before (same observation features and shapes), else nothing is written.
 The depth step's settings come from the checkpoint's config and may be changed on the way with
-`--policy.depth.sampling`, `--policy.depth.voxel_size_m`, `--policy.depth.min_valid_m` and
-`--policy.depth.max_empty_frames`; for a cloud checkpoint the default `fps` sampling is the one
-`kanweflow-record` samples its clouds with. `train_config.json` (the training run, with its dataset
+`--policy.depth.sampling`, `--policy.depth.voxel_size_m`, `--policy.depth.min_valid_m`,
+`--policy.depth.max_empty_frames` and `--policy.depth.support_planes`; for a cloud checkpoint the default
+`fps` sampling is the one `kanweflow-record` samples its clouds with, and `support_planes` must be the
+`--env.support_planes` its dataset was recorded with ("keep" for a dataset recorded before that field;
+a depth checkpoint keeps its saved depth step's unless the flag is given). `train_config.json` (the training run, with its dataset
 and features) is not copied: the new directory is for acting; resume training from the original.
 """
 
@@ -64,7 +66,7 @@ PREPROCESSOR_FILE = f"{POLICY_PREPROCESSOR_DEFAULT_NAME}.json"
 _REWRITTEN = ("config.json", "train_config.json", PREPROCESSOR_FILE)
 # The depth step's settings (fields of `config.depth`), which change how depth becomes a cloud but not what
 # the network was trained on.
-STEP_SETTINGS = ("sampling", "voxel_size_m", "min_valid_m", "max_empty_frames")
+STEP_SETTINGS = ("sampling", "voxel_size_m", "min_valid_m", "max_empty_frames", "support_planes")
 # How far (metres) the training clouds may reach past the crop box before the warning: float rounding.
 CROP_TOLERANCE_M = 1e-6
 
@@ -129,6 +131,13 @@ def set_calibration(
     preprocessor = PolicyProcessorPipeline.from_pretrained(
         checkpoint, config_filename=PREPROCESSOR_FILE, to_transition=batch_to_transition, to_output=transition_to_batch
     )
+    saved_step = [step for step in preprocessor.steps if isinstance(step, DepthToPointCloudStep)]
+    if saved_step and config.depth.support_planes == saved.depth.support_planes:
+        # The saved step is how the checkpoint builds its clouds: a config.json written before the field
+        # existed reads as today's default, its step (without the field) as the crop box alone.
+        config = dataclasses.replace(
+            config, depth=dataclasses.replace(config.depth, support_planes=saved_step[0].support_planes)
+        )
     if config.depth.calibration is None:
         new_config = _cloud_to_depth(config, new_calibration, preprocessor, source)
     else:

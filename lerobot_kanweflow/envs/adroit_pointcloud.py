@@ -96,6 +96,7 @@ class AdroitPointCloudEnv(PointCloudEnv):
         include_pixels: bool = False,
         include_depth: bool = False,
         include_pointcloud: bool = True,
+        support_planes: str = "remove",
     ):
         self.task = resolve_adroit_task(task)
         super().__init__(
@@ -111,6 +112,7 @@ class AdroitPointCloudEnv(PointCloudEnv):
             include_pixels=include_pixels,
             include_depth=include_depth,
             include_pointcloud=include_pointcloud,
+            support_planes=support_planes,
         )
         self.task_description = ADROIT_TASK_DESCRIPTIONS[self.task]
         self.gym_id = ADROIT_TASKS[self.task]

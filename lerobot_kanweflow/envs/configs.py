@@ -30,6 +30,7 @@ from lerobot.envs.configs import EnvConfig
 from lerobot.processor import PolicyProcessorPipeline
 from lerobot.utils.constants import ACTION
 
+from lerobot_kanweflow.depth.support_planes import check_support_planes
 from lerobot_kanweflow.envs.depth_observation import DepthCameraFrameStep
 from lerobot_kanweflow.envs.adroit_pointcloud import (
     ADROIT_ACTION_DIMS,
@@ -110,6 +111,11 @@ class PointCloudEnvConfig(EnvConfig):
     include_pixels: bool = False  # also return the camera image (observation.image; see include_depth)
     crop_min: list[float] = field(default_factory=list)
     crop_max: list[float] = field(default_factory=list)
+    # "remove": each cloud also drops its large horizontal surfaces (a table, a platform such as
+    # sweep-into-v3's), so that the objects on them keep their share of the points; "keep": the crop
+    # box alone (DP3's and the paper's clouds, and those recorded before this field existed: evaluate
+    # a policy trained on them with "keep"). See `depth/support_planes.py`.
+    support_planes: str = "remove"
     agent_pos_dim: int = 0
     action_dim: int = 0
 
@@ -127,6 +133,7 @@ class PointCloudEnvConfig(EnvConfig):
         _check_positive("num_points", self.num_points)
         _check_positive("image_size", self.image_size)
         _check_box(self.crop_min, self.crop_max)
+        check_support_planes("env.support_planes", self.support_planes)
         if not (self.include_pointcloud or self.include_depth or self.include_pixels):
             raise ValueError(
                 "env.include_pointcloud, env.include_depth and env.include_pixels are all false: "
@@ -144,7 +151,8 @@ class PointCloudEnvConfig(EnvConfig):
     def observation_items(self) -> list[ObservationItem]:
         """The env's observation layout (`pointcloud_env.py`)."""
         spec = square_camera_spec(
-            self.camera_name, self.image_size, self.crop_min, self.crop_max, self.num_points, self.use_rgb
+            self.camera_name, self.image_size, self.crop_min, self.crop_max, self.num_points, self.use_rgb,
+            self.support_planes,
         )
         return observation_items(
             self.agent_pos_dim, spec, self.include_pointcloud, self.include_pixels, self.include_depth
@@ -237,6 +245,7 @@ class PointCloudEnvConfig(EnvConfig):
             "include_pixels": self.include_pixels,
             "include_depth": self.include_depth,
             "include_pointcloud": self.include_pointcloud,
+            "support_planes": self.support_planes,
         }
 
 

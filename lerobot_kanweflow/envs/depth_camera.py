@@ -37,6 +37,7 @@ class CloudSpec:
     camera: MuJoCo camera name. height/width: render size in pixels. box_min/box_max: world-frame
     workspace box (metres) kept by the crop. num_points: N after farthest point sampling.
     use_rgb: append per-point rgb in [0, 1] (cloud shape (N, 6) instead of (N, 3)).
+    support_planes: "remove" or "keep" the large horizontal surfaces (`depth/support_planes.py`).
     """
 
     camera: str
@@ -46,6 +47,7 @@ class CloudSpec:
     box_max: tuple[float, float, float]
     num_points: int
     use_rgb: bool = False
+    support_planes: str = "remove"
 
     @property
     def point_dim(self) -> int:
@@ -69,7 +71,11 @@ def _one_torch_thread():
 
 @_one_torch_thread()
 def frame_cloud(
-    depth_mm: np.ndarray, calibration: DepthCalibration, num_points: int, rgb: np.ndarray | None = None
+    depth_mm: np.ndarray,
+    calibration: DepthCalibration,
+    num_points: int,
+    rgb: np.ndarray | None = None,
+    support_planes: str = "remove",
 ) -> np.ndarray:
     """The cloud of one frame of a one-camera calibration, as the policy's depth step builds it.
 
@@ -78,6 +84,7 @@ def frame_cloud(
         calibration: the camera's calibration (its keys are not read, only its geometry).
         num_points: N.
         rgb: (H, W, 3) uint8 image pixel-aligned with the depth map, or None for no colour.
+        support_planes: the depth step's `support_planes`.
 
     Returns:
         (N, 3) or (N, 6) float32 world-frame xyz (+ rgb in [0, 1]): farthest point sampled, a short
@@ -88,7 +95,9 @@ def frame_cloud(
     rgbs = None
     if rgb is not None:
         rgbs = {camera.rgb_key: torch.from_numpy(np.ascontiguousarray(rgb)).permute(2, 0, 1)[None]}
-    cloud, _ = depth_to_pointcloud({camera.depth_key: depth}, calibration, num_points, rgbs=rgbs)
+    cloud, _ = depth_to_pointcloud(
+        {camera.depth_key: depth}, calibration, num_points, rgbs=rgbs, support_planes=support_planes
+    )
     return cloud[0].numpy()
 
 
@@ -176,7 +185,13 @@ class DepthCamera:
             rgb = self.render_rgb(data)
         rgb_key = f"observation.images.{self.spec.camera}" if self.spec.use_rgb else None
         calibration = parse_calibration(self.calibration(data, rgb_key=rgb_key), f"camera {self.spec.camera!r}")
-        return frame_cloud(to_millimetres(depth), calibration, self.spec.num_points, rgb if self.spec.use_rgb else None)
+        return frame_cloud(
+            to_millimetres(depth),
+            calibration,
+            self.spec.num_points,
+            rgb if self.spec.use_rgb else None,
+            self.spec.support_planes,
+        )
 
     def close(self) -> None:
         self._renderer.close()

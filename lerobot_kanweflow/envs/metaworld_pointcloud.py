@@ -126,6 +126,7 @@ class MetaworldPointCloudEnv(PointCloudEnv):
         include_depth: bool = False,
         include_pointcloud: bool = True,
         include_object_position: bool = False,
+        support_planes: str = "remove",
     ):
         self.include_object_position = include_object_position
         super().__init__(
@@ -141,6 +142,7 @@ class MetaworldPointCloudEnv(PointCloudEnv):
             include_pixels=include_pixels,
             include_depth=include_depth,
             include_pointcloud=include_pointcloud,
+            support_planes=support_planes,
         )
         from lerobot.envs.metaworld import TASK_DESCRIPTIONS  # imports metaworld: after the check above
 

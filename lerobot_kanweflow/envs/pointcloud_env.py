@@ -79,9 +79,16 @@ class ObservationItem:
 
 
 def square_camera_spec(
-    camera_name: str, image_size: int, crop_min, crop_max, num_points: int, use_rgb: bool
+    camera_name: str,
+    image_size: int,
+    crop_min,
+    crop_max,
+    num_points: int,
+    use_rgb: bool,
+    support_planes: str = "remove",
 ) -> CloudSpec:
-    """The camera spec of an env: square `image_size` renders, clouds cropped to the box."""
+    """The camera spec of an env: square `image_size` renders, clouds cropped to the box (and without
+    their support planes unless `support_planes` is "keep")."""
     return CloudSpec(
         camera=camera_name,
         height=image_size,
@@ -90,6 +97,7 @@ def square_camera_spec(
         box_max=tuple(crop_max),
         num_points=num_points,
         use_rgb=use_rgb,
+        support_planes=support_planes,
     )
 
 
@@ -162,6 +170,7 @@ class PointCloudEnv(gym.Env):
         include_pixels: bool = False,
         include_depth: bool = False,
         include_pointcloud: bool = True,
+        support_planes: str = "remove",
     ):
         super().__init__()
         require_modules(self.env_type, self.required_modules)
@@ -170,7 +179,9 @@ class PointCloudEnv(gym.Env):
         self.include_pixels = include_pixels
         self.include_depth = include_depth
         self.include_pointcloud = include_pointcloud
-        self.cloud_spec = square_camera_spec(camera_name, image_size, crop_min, crop_max, num_points, use_rgb)
+        self.cloud_spec = square_camera_spec(
+            camera_name, image_size, crop_min, crop_max, num_points, use_rgb, support_planes
+        )
         self.observation_items = observation_items(
             agent_pos_dim, self.cloud_spec, include_pointcloud, include_pixels, include_depth
         )

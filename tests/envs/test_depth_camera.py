@@ -68,16 +68,17 @@ def test_unknown_camera_name_lists_the_available_ones(scene):
         _camera(model, camera="top")
 
 
+@pytest.mark.parametrize("support_planes", ["remove", "keep"])
 @pytest.mark.parametrize("flipped", [False, True])
 @pytest.mark.parametrize("use_rgb", [False, True])
-def test_a_short_cloud_is_the_depth_steps_cloud_of_the_emitted_frame(scene, flipped, use_rgb):
+def test_a_short_cloud_is_the_depth_steps_cloud_of_the_emitted_frame(scene, flipped, use_rgb, support_planes):
     """The one cloud pipeline: the env's cloud (what it stores and the recorder writes) is the cloud the
     policy's depth step builds from the depth frame the env emits, with the env's calibration. A box
     around the cube's top keeps fewer points than N, so the padding is part of the comparison."""
     model, data = scene
     num_points = 200
     camera = _camera(model, flipped, box_min=(0.2, 0.1, 0.15), box_max=(0.4, 0.3, 0.3), num_points=num_points,
-                     use_rgb=use_rgb)
+                     use_rgb=use_rgb, support_planes=support_planes)
     rgb_key = "observation.images.tilted"
     try:
         cloud = camera.point_cloud(data)
@@ -88,7 +89,8 @@ def test_a_short_cloud_is_the_depth_steps_cloud_of_the_emitted_frame(scene, flip
             observation[rgb_key] = torch.from_numpy(camera.render_rgb(data)).permute(2, 0, 1)[None]
     finally:
         camera.close()
-    step = DepthToPointCloudStep(calibration=calibration, num_points=num_points, use_rgb=use_rgb)
+    step = DepthToPointCloudStep(calibration=calibration, num_points=num_points, use_rgb=use_rgb,
+                                 support_planes=support_planes)
     from_step = step.observation(observation)["observation.pointcloud"][0].numpy()
     assert cloud.dtype == np.float32 and cloud.shape == (num_points, 6 if use_rgb else 3)
     np.testing.assert_array_equal(cloud, from_step)
