@@ -23,9 +23,13 @@ from .depth.config import DepthConfig
 from .model.flow_matching import LOSS_REDUCTIONS, TIME_SAMPLINGS
 from .model.unet_inputs import check_horizon
 from .optim import FusedAdamWConfig
+from .policy.task_vocabulary import check_task_vocabulary
 
 OBS_POINTCLOUD = "observation.pointcloud"
 """Dataset / env key of the point cloud, (N, 3) xyz or (N, 6) xyz + rgb (the key DP3's LeRobot port uses)."""
+OBS_TASK_INDEX = "observation.task_index"
+"""What the network reads of the frame's task with `task_conditioning`: (1,) int64, the task string's
+position in `tasks` (set by the preprocessor from the batch's `task`, never stored in a dataset)."""
 
 BACKBONES = ("rwkv_kan", "unet")
 MIXERS = ("rwkv", "conv", "attention")
@@ -239,6 +243,15 @@ class KANWeFlowConfig(PreTrainedConfig, LegacyFlatFields):
     # The projection Pi_a onto the action space (Section III-E, after Eq. 26): clip normalised actions to [-1, 1].
     clip_actions: bool = True
 
+    # --- One policy for several tasks (policy/task_conditioning.py; not in the paper, which trains one
+    # policy per task). Off: the task string of a frame is ignored, as in the paper.
+    task_conditioning: bool = False
+    # The task strings the policy tells apart, in the training dataset's task_index order; None until
+    # `lerobot-train` fills it from the dataset (saved in config.json, so acting knows the vocabulary).
+    tasks: list[str] | None = None
+    # Width of the learned task vector appended to the global condition the velocity network reads.
+    task_embedding_dim: int = 32
+
     # --- Depth cameras as the cloud input (see `DepthConfig`).
     depth: DepthConfig = field(default_factory=DepthConfig)
 
@@ -301,6 +314,13 @@ class KANWeFlowConfig(PreTrainedConfig, LegacyFlatFields):
                     raise ValueError(
                         f"Every width in `down_dims` {tuple(self.down_dims)} must be divisible by `{name}`={divisor}."
                     )
+        if self.task_conditioning:
+            if self.task_embedding_dim < 1:
+                raise ValueError(f"`task_embedding_dim` must be >= 1, got {self.task_embedding_dim}.")
+            if self.tasks is not None:
+                check_task_vocabulary(self.tasks)
+        elif self.tasks is not None:
+            raise ValueError("`tasks` is the vocabulary of `task_conditioning`; set --policy.task_conditioning=true to use it.")
         if not self.time_eps <= self.inference.rtc_start_time <= 1.0 - self.delta_t:
             raise ValueError(
                 "`inference.rtc_start_time` must lie in the trained time range [time_eps, 1 - delta_t] = "
@@ -367,12 +387,15 @@ class KANWeFlowConfig(PreTrainedConfig, LegacyFlatFields):
 
     @property
     def observation_features(self) -> dict[str, PolicyFeature]:
-        """What the network reads, i.e. the observations after the preprocessor: state, cloud, images."""
+        """What the network reads, i.e. the observations after the preprocessor: state, cloud, images, and
+        the task's index with `task_conditioning`."""
         features = {}
         if OBS_STATE in (self.input_features or {}):
             features[OBS_STATE] = self.input_features[OBS_STATE]
         if self.pointcloud_feature is not None:
             features[OBS_POINTCLOUD] = self.pointcloud_feature
+        if self.task_conditioning:
+            features[OBS_TASK_INDEX] = PolicyFeature(FeatureType.STATE, (1,))
         return {**features, **self.image_features}
 
     def validate_features(self) -> None:

@@ -24,18 +24,20 @@ from lerobot.policies.pretrained import PreTrainedPolicy
 from lerobot.policies.utils import populate_queues
 from lerobot.utils.constants import ACTION
 
-from .configuration_kanweflow import KANWeFlowConfig
+from .configuration_kanweflow import OBS_TASK_INDEX, KANWeFlowConfig
 from .model.conditional_unet1d import ConditionalUnet1D
 from .model.ema import update_ema_
 from .model.flow_matching import ConsistencyFlowMatching
 from .model.observation_encoder import ObservationEncoder
 from .model.rwkv_kan_unet import RWKVKANUNet
+from .model.task_embedding import TaskEmbedding
 from .observation_checks import check_observations
 from .policy import real_time_chunking
 from .policy.backends import make_chunk_backend
 from .policy.checkpoint import EMA_UPDATES_KEY, load_policy_weights, save_policy_weights, writes_checkpoints
 from .policy.model_card import add_section_to_lerobot_cards, with_plugin_section
 from .policy.no_grad_thread import on_no_grad_thread, split_threads, submit_without_grad
+from .policy.task_vocabulary import dataset_task_vocabulary
 
 # Normalised observations are clamped to [-B, B]. Training data lie in [-1, 1] (min-max) or within a
 # few std (mean-std), so this changes nothing the network was trained on; it stops a raw value far
@@ -99,7 +101,7 @@ def build_velocity_net(config: KANWeFlowConfig, action_dim: int, global_cond_dim
 
 
 class KANWeFlowModel(nn.Module):
-    """Observation encoder + velocity network."""
+    """Observation encoder (+ task embedding with `task_conditioning`) + velocity network."""
 
     def __init__(self, config: KANWeFlowConfig):
         super().__init__()
@@ -117,11 +119,24 @@ class KANWeFlowModel(nn.Module):
             image_backbone=config.image_backbone,
         )
         global_cond_dim = config.n_obs_steps * self.observation_encoder.feature_dim
+        self.task_embedding = None
+        if config.task_conditioning:
+            if not config.tasks:
+                raise ValueError(
+                    "task_conditioning needs `tasks`, the task strings to tell apart: lerobot-train fills it from the "
+                    "dataset; elsewhere pass --policy.tasks='[\"...\", ...]'."
+                )
+            self.task_embedding = TaskEmbedding(len(config.tasks), config.task_embedding_dim)
+            global_cond_dim += config.task_embedding_dim
         self.velocity_net = build_velocity_net(config, config.action_feature.shape[0], global_cond_dim)
 
     def encode(self, observations: dict[str, Tensor]) -> Tensor:
-        """observations with (B, n_obs, ...) tensors -> global condition (B, n_obs * feature_dim)."""
-        return self.observation_encoder(observations)
+        """observations with (B, n_obs, ...) tensors -> global condition (B, n_obs * feature_dim), followed
+        by the task's vector (B, task_embedding_dim) with task conditioning."""
+        condition = self.observation_encoder(observations)
+        if self.task_embedding is None:
+            return condition
+        return torch.cat([condition, self.task_embedding(observations[OBS_TASK_INDEX])], dim=-1)
 
     def velocity(self, actions: Tensor, time: Tensor, condition: Tensor) -> Tensor:
         """v(a_t, t | obs): actions (B, T, A), time (B,) in [0, 1], condition (B, D) -> (B, T, A)."""
@@ -162,8 +177,12 @@ class KANWeFlowPolicy(PreTrainedPolicy):
     # The weight averages' update `update()` left running on the no-grad thread, if any.
     _pending_averages: Future | None = None
 
-    def __init__(self, config: KANWeFlowConfig, **kwargs):
+    def __init__(self, config: KANWeFlowConfig, dataset_meta=None, **kwargs):
+        """dataset_meta: the training dataset's metadata, which LeRobot's `make_policy` passes; with
+        `task_conditioning` and no `tasks` yet, its task list becomes the policy's vocabulary."""
         super().__init__(config)
+        if config.task_conditioning and config.tasks is None and dataset_meta is not None:
+            config.tasks = dataset_task_vocabulary(dataset_meta)
         config.validate_features()
         self.config = config
         # The online network, trained by the optimizer.
@@ -473,7 +492,18 @@ class KANWeFlowPolicy(PreTrainedPolicy):
 
     def _checked(self, batch: dict[str, Tensor], leading_dims: int) -> dict[str, Tensor]:
         observations = {key: batch[key] for key in self.observation_keys if key in batch}
+        task_index = observations.get(OBS_TASK_INDEX)
+        if task_index is not None and leading_dims == 2 and task_index.ndim == 2:
+            # The preprocessor gives one index per batch element, (B, 1); a window repeats it per step.
+            steps = next((v.shape[1] for k, v in observations.items() if k != OBS_TASK_INDEX), 1)
+            observations[OBS_TASK_INDEX] = task_index.unsqueeze(1).expand(-1, steps, -1)
         checked = check_observations(observations, self.observation_features, leading_dims)
+        task_index = checked.get(OBS_TASK_INDEX)
+        if task_index is not None and (task_index.is_floating_point() or not bool(((task_index >= 0) & (task_index < len(self.config.tasks))).all())):
+            raise ValueError(
+                f"`{OBS_TASK_INDEX}` must hold integer positions in `tasks` (0..{len(self.config.tasks) - 1}); the "
+                "preprocessor sets it from the batch's `task` strings."
+            )
         return {
             key: value.clamp(-NORMALISED_INPUT_BOUND, NORMALISED_INPUT_BOUND) if value.is_floating_point() else value
             for key, value in checked.items()

@@ -24,20 +24,22 @@ from typing import Any
 import numpy as np
 import torch
 
-from lerobot.configs.types import PipelineFeatureType, PolicyFeature
+from lerobot.configs.types import FeatureType, PipelineFeatureType, PolicyFeature
 from lerobot.processor import (
     ObservationProcessorStep,
     PolicyAction,
     PolicyProcessorPipeline,
     ProcessorStepRegistry,
+    TransitionKey,
 )
 from lerobot.processor.factory import make_default_policy_processor_steps, make_policy_processor_pipelines
 
-from .configuration_kanweflow import OBS_POINTCLOUD, KANWeFlowConfig, is_image_key
+from .configuration_kanweflow import OBS_POINTCLOUD, OBS_TASK_INDEX, KANWeFlowConfig, is_image_key
 # Importing the depth step registers it (`kanweflow_depth_to_pointcloud`), so that saved
 # preprocessors that contain it load.
 from .depth.processor import check_depth_units, crop_box_cloud_stats, depth_step_from_config
 from .observation_checks import check_trailing_shapes
+from .policy.task_vocabulary import check_task_vocabulary, task_indices
 
 
 def pointcloud_stats_per_coordinate(
@@ -230,6 +232,43 @@ class PointCloudNormalizerStep(ObservationProcessorStep):
         return features
 
 
+@ProcessorStepRegistry.register(name="kanweflow_task_index")
+@dataclass
+class TaskIndexStep(ObservationProcessorStep):
+    """The batch's `task` strings (LeRobot's complementary data) -> `observation.task_index` (B, 1) int64,
+    their positions in the checkpoint's `tasks` (policy/task_vocabulary.py); an unknown string is refused."""
+
+    tasks: list[str] = field(default_factory=list)
+
+    def __post_init__(self):
+        check_task_vocabulary(self.tasks)
+
+    def observation(self, observation: dict[str, Any]) -> dict[str, Any]:
+        complementary = self.transition.get(TransitionKey.COMPLEMENTARY_DATA) or {}
+        task = complementary.get("task")
+        if task is None:
+            raise ValueError(
+                f"This policy is conditioned on the task (one of {self.tasks}): the batch needs its `task` string."
+            )
+        tensors = [value for value in observation.values() if isinstance(value, torch.Tensor)]
+        batch_size = tensors[0].shape[0] if tensors else None
+        indices = task_indices(task, self.tasks, batch_size)
+        device = tensors[0].device if tensors else None
+        observation = dict(observation)
+        observation[OBS_TASK_INDEX] = torch.tensor(indices, dtype=torch.long, device=device).unsqueeze(-1)
+        return observation
+
+    def get_config(self) -> dict[str, Any]:
+        return {"tasks": list(self.tasks)}
+
+    def transform_features(
+        self, features: dict[PipelineFeatureType, dict[str, PolicyFeature]]
+    ) -> dict[PipelineFeatureType, dict[str, PolicyFeature]]:
+        observation = dict(features.get(PipelineFeatureType.OBSERVATION, {}))
+        observation[OBS_TASK_INDEX] = PolicyFeature(FeatureType.STATE, (1,))
+        return {**features, PipelineFeatureType.OBSERVATION: observation}
+
+
 def make_kanweflow_pre_post_processors(
     config: KANWeFlowConfig,
     dataset_stats: dict[str, dict[str, torch.Tensor]] | None = None,
@@ -241,13 +280,15 @@ def make_kanweflow_pre_post_processors(
 
     Pre: rename -> [flat cloud -> (N, D), for a cloud input] -> add batch dim (cloud included) -> shape
     check -> device -> [depth maps -> cloud, with a depth calibration] -> normalise state/images
-    (LeRobot) -> normalise cloud.
+    (LeRobot) -> normalise cloud [-> task string -> index, with task conditioning].
     Post: unnormalise action -> cpu.
     """
     other_stats = {k: v for k, v in (dataset_stats or {}).items() if k != OBS_POINTCLOUD}
     steps = make_default_policy_processor_steps(config, other_stats if dataset_stats is not None else None)
     cloud_stats = (dataset_stats or {}).get(OBS_POINTCLOUD)
-    steps.normalize.normalize_observation_keys = {k for k in config.observation_features if k != OBS_POINTCLOUD}
+    steps.normalize.normalize_observation_keys = {
+        k for k in config.observation_features if k not in (OBS_POINTCLOUD, OBS_TASK_INDEX)
+    }
     stored_cloud = (config.input_features or {}).get(OBS_POINTCLOUD)
     unflatten = [] if stored_cloud is None else [PointCloudUnflattenStep(shape=list(stored_cloud.shape))]
     input_steps = [
@@ -271,7 +312,12 @@ def make_kanweflow_pre_post_processors(
         normalize_cloud = PointCloudNormalizerStep()  # a dataset's cloud that the policy does not read
     else:
         normalize_cloud = PointCloudNormalizerStep(stats=cloud_stats, point_dim=cloud.shape[-1])
+    task_steps = []
+    if config.task_conditioning:
+        if not config.tasks:
+            raise ValueError("task_conditioning: `tasks` is not set; build the policy from the dataset first (make_policy).")
+        task_steps.append(TaskIndexStep(tasks=list(config.tasks)))
     return make_policy_processor_pipelines(
-        input_steps=[*input_steps, steps.normalize, normalize_cloud],
+        input_steps=[*input_steps, steps.normalize, normalize_cloud, *task_steps],
         output_steps=[steps.unnormalize, steps.to_cpu],
     )

@@ -39,6 +39,8 @@ def export_metadata(policy) -> dict[str, str]:
         "clip_actions": str(config.clip_actions),
         "time_eps": repr(float(config.time_eps)),
         "weights_sha256": weights_digest(policy.acting_model),
+        # The vocabulary of a task-conditioned policy: the task index input is a position in it.
+        **({"tasks": json.dumps(list(config.tasks))} if config.task_conditioning else {}),
     }
 
 

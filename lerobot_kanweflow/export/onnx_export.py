@@ -35,7 +35,7 @@ from lerobot.configs import parser
 from lerobot.configs.policies import PreTrainedConfig
 from lerobot.utils.utils import init_logging
 
-from lerobot_kanweflow.configuration_kanweflow import OBS_POINTCLOUD
+from lerobot_kanweflow.configuration_kanweflow import OBS_POINTCLOUD, OBS_TASK_INDEX
 from lerobot_kanweflow.export.act_graph import ActGraph
 from lerobot_kanweflow.export.format import (
     ACTIONS_OUTPUT,
@@ -81,14 +81,28 @@ _DECOMPOSITIONS = {
 }
 
 
+def sample_observations(
+    shapes: dict[str, list[int]], n_obs: int, batch_size: int, generator: torch.Generator, num_tasks: int = 0
+) -> dict[str, torch.Tensor]:
+    """Normalised observations {key: (B, n_obs, *shape)}: uniform in [-1, 1], the task index (with task
+    conditioning, `num_tasks` known tasks) an int64 uniform over the vocabulary."""
+    return {
+        key: (
+            torch.randint(num_tasks, (batch_size, 1, 1), generator=generator).expand(batch_size, n_obs, 1)
+            if key == OBS_TASK_INDEX
+            else torch.rand(batch_size, n_obs, *shape, generator=generator) * 2 - 1
+        )
+        for key, shape in shapes.items()
+    }
+
+
 def example_inputs(policy, batch_size: int = _TRACE_BATCH) -> tuple[torch.Tensor, ...]:
     """Random normalised observations (in `observation_keys` order), noise and start times for tracing."""
     config = policy.config
     generator = torch.Generator().manual_seed(0)
-    inputs = [
-        torch.rand(batch_size, config.n_obs_steps, *config.observation_features[key].shape, generator=generator) * 2 - 1
-        for key in policy.observation_keys
-    ]
+    shapes = {key: list(config.observation_features[key].shape) for key in policy.observation_keys}
+    observations = sample_observations(shapes, config.n_obs_steps, batch_size, generator, len(config.tasks or ()))
+    inputs = [observations[key] for key in policy.observation_keys]
     inputs.append(torch.randn(batch_size, config.horizon, config.action_feature.shape[0], generator=generator))
     inputs.append(torch.full((batch_size,), config.time_eps))
     return tuple(inputs)
@@ -185,17 +199,17 @@ def quantize_onnx(float_path: str | Path, output: str | Path, tolerance: float =
 
 def int8_deviation(float_path: str | Path, quantized_path: str | Path, seed: int = 0) -> float:
     """Largest |action difference| between two exports of one policy, run on this CPU on `_CHECK_BATCH`
-    sample inputs built from the float file's metadata: observations uniform in the normalised range
-    [-1, 1] (B, n_obs, ...), standard normal noise (B, horizon, A), the flow started at `time_eps`."""
+    sample inputs built from the float file's metadata (`sample_observations`), standard normal noise
+    (B, horizon, A), the flow started at `time_eps`."""
     reference = OnnxRuntimeChunk(float_path)
     quantized = OnnxRuntimeChunk(quantized_path)
     metadata = reference.metadata
     shapes = json.loads(metadata["observation_shapes"])
     n_obs = int(metadata["n_obs_steps"])
     generator = torch.Generator().manual_seed(seed)
-    observations = {
-        key: torch.rand(_CHECK_BATCH, n_obs, *shapes[key], generator=generator) * 2 - 1 for key in reference.observation_keys
-    }
+    shapes = {key: shapes[key] for key in reference.observation_keys}
+    num_tasks = len(json.loads(metadata.get("tasks", "[]")))
+    observations = sample_observations(shapes, n_obs, _CHECK_BATCH, generator, num_tasks)
     noise = torch.randn(_CHECK_BATCH, int(metadata["horizon"]), int(metadata["action_dim"]), generator=generator)
     return (quantized(observations, noise) - reference(observations, noise)).abs().max().item()
 

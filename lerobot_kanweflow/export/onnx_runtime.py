@@ -127,13 +127,15 @@ class OnnxRuntimeChunk:
     def __call__(self, observations: dict[str, Tensor], noise: Tensor, start_time: float | None = None) -> Tensor:
         """observations {key: (B, n_obs, ...)}, noise (B, horizon, A) at `start_time` (None: time_eps, pure
         noise) -> chunk (B, horizon, A)."""
-        feeds = {key: _as_float32(observations[key]) for key in self.observation_keys}
-        feeds[NOISE_INPUT] = _as_float32(noise)
+        feeds = {key: _as_graph_input(observations[key]) for key in self.observation_keys}
+        feeds[NOISE_INPUT] = _as_graph_input(noise)
         start = self.time_eps if start_time is None else start_time
         feeds[START_TIME_INPUT] = np.full((noise.shape[0],), start, dtype=np.float32)
         (actions,) = self.session.run([ACTIONS_OUTPUT], feeds)
         return torch.from_numpy(actions).to(device=noise.device, dtype=noise.dtype)
 
 
-def _as_float32(tensor: Tensor) -> np.ndarray:
-    return tensor.detach().to("cpu", torch.float32).contiguous().numpy()
+def _as_graph_input(tensor: Tensor) -> np.ndarray:
+    """float32, or int64 for an integer input (the task index), as the graph was traced."""
+    dtype = torch.float32 if tensor.is_floating_point() else torch.int64
+    return tensor.detach().to("cpu", dtype).contiguous().numpy()

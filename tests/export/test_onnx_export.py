@@ -245,3 +245,30 @@ def test_an_export_of_the_old_layout_is_refused_with_the_advice_to_re_export(che
     policy = load(checkpoint, "onnxruntime", onnx_path=str(old))
     with pytest.raises(ValueError, match=r"older kanweflow-export .*Real-Time Chunking.*re-run `kanweflow-export"):
         policy.predict_action_chunk(observations(1), noise=noise(1))
+
+
+def test_a_task_conditioned_policy_exports_with_its_task_index(tmp_path):
+    """The task index is a graph input: the exported chunks follow the task as eager ones do, and the
+    file records the vocabulary, so the int8 check samples known tasks."""
+    from lerobot_kanweflow.configuration_kanweflow import OBS_TASK_INDEX
+    from lerobot_kanweflow.export.onnx_export import export_onnx
+
+    torch.manual_seed(0)
+    config = KANWeFlowConfig(**TINY_POLICY_KWARGS, task_conditioning=True, tasks=["a", "b", "c"])
+    config.input_features = {k: FEATURES[k] for k in ("observation.state", "observation.pointcloud")}
+    config.output_features = {"action": PolicyFeature(FeatureType.ACTION, (4,))}
+    directory = tmp_path / "pretrained_model"
+    KANWeFlowPolicy(config).save_pretrained(directory)
+    export_onnx(load(directory, "torch"), directory / "model.onnx")
+    eager, exported = load(directory, "torch"), load(directory, "onnxruntime")
+    obs = {k: v for k, v in observations(3).items() if k in config.input_features}
+    chunks = []
+    for task in range(3):
+        obs[OBS_TASK_INDEX] = torch.full((3, 1), task)
+        got = exported.predict_action_chunk(obs, noise=noise(3))
+        torch.testing.assert_close(got, eager.predict_action_chunk(obs, noise=noise(3)), atol=TOLERANCE, rtol=0)
+        chunks.append(got)
+    assert (chunks[1] - chunks[0]).abs().max() > 1e-3 and (chunks[2] - chunks[1]).abs().max() > 1e-3
+    assert exported.chunk_backend.runtime.metadata["tasks"] == '["a", "b", "c"]'
+    quantized = quantize_onnx(directory / "model.onnx", tmp_path / "model.int8.onnx")
+    assert 0 < float(OnnxRuntimeChunk(quantized).metadata["int8_max_deviation"]) < 0.2
