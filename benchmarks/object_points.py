@@ -11,8 +11,12 @@ is filled by repeating points, which adds no information:
 
 Beside the counts, the largest share of a frame's distinct points within any `--band` of height (at
 reset): a scene whose cloud lies mostly on one flat surface above the table, such as sweep-into-v3's
-raised platform, puts most points there and few on the object; `--crop_min` can then raise the
-crop's floor above it.
+raised platform, puts most points there and few on the object. The env's default cloud drops such
+surfaces (`--support_planes=remove`, `lerobot_kanweflow/depth/support_planes.py`); `--support_planes=keep`
+counts on the crop box alone (DP3's clouds, and every cloud recorded before the field), whose floor
+`--crop_min` can raise above the platform instead:
+
+    python -m benchmarks.object_points --tasks=sweep-into-v3 --support_planes=keep
 
 With `--checkpoint` (a trained policy's pretrained_model directory, one task, its cloud size), also
 how many of its point encoder's max-pooled channels the object's points win on those frames: the
@@ -25,6 +29,8 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 
 import numpy as np
+
+from lerobot_kanweflow.depth.support_planes import SUPPORT_PLANE_MODES
 
 from .cli import comma_list
 from .saved_policy import load_saved_policy, observation_batch
@@ -49,6 +55,7 @@ def object_point_counts(
     use_rgb: bool = False,
     crop_min: Sequence[float] | None = None,
     band: float = 0.025,
+    support_planes: str | None = None,
 ) -> dict:
     """{"per_frame": [distinct points within `radius` of the object, every frame], "at_reset": [one per
     episode], "distinct": [distinct points of the whole cloud, every frame], "densest_band_at_reset":
@@ -56,7 +63,8 @@ def object_point_counts(
     (observation -> (F,) index of each channel's winning point in its cloud) also "channels_won":
     [channels whose winner lies within `radius` of the object, every frame]. `use_rgb`: clouds with
     each point's colour, (N, 6), for a policy trained on them (the counts use the positions). `crop_min`:
-    the crop box's lower corner in metres (`--env.crop_min`), else the env's."""
+    the crop box's lower corner in metres (`--env.crop_min`), else the env's. `support_planes`: "remove"
+    or "keep" (`--env.support_planes`), else the env's."""
     from lerobot_kanweflow.envs.metaworld_pointcloud import (
         OBJECT_POSITION,
         MetaworldPointCloudEnv,
@@ -64,6 +72,8 @@ def object_point_counts(
     )
 
     crop = {} if crop_min is None else {"crop_min": tuple(crop_min)}
+    if support_planes is not None:
+        crop["support_planes"] = support_planes
     env = MetaworldPointCloudEnv(task, episode_length=episode_length, num_points=num_points, use_rgb=use_rgb, **crop)
     expert = metaworld_expert(task)
     per_frame, at_reset, distinct, channels_won, densest_band = [], [], [], [], []
@@ -128,6 +138,9 @@ def main(argv: list[str] | None = None) -> list[dict]:
     parser.add_argument("--use_rgb", action="store_true", help="clouds with colour, for a --checkpoint trained on them")
     parser.add_argument("--crop_min", help="x,y,z: the crop box's lower corner in metres (--env.crop_min), "
                         "else the env's; for a --checkpoint trained on such clouds")
+    parser.add_argument("--support_planes", choices=SUPPORT_PLANE_MODES, help="drop the clouds' support planes "
+                        "or keep them (--env.support_planes), else the env's; \"keep\" for a --checkpoint trained on "
+                        "clouds recorded with it or before the field")
     args = parser.parse_args(argv)
     crop_min = comma_list(args.crop_min, "--crop_min", float)
     if crop_min is not None and len(crop_min) != 3:
@@ -152,7 +165,7 @@ def main(argv: list[str] | None = None) -> list[dict]:
     for task in tasks:
         for num_points in sizes:
             counts = object_point_counts(task, num_points, args.episodes, args.episode_length, args.radius, winners,
-                                         args.use_rgb, crop_min, args.band)
+                                         args.use_rgb, crop_min, args.band, args.support_planes)
             frames = np.asarray(counts["per_frame"])
             row = {
                 "task": task,

@@ -1,5 +1,7 @@
 """`python -m benchmarks.object_points`: cloud points near a Meta-World task's object."""
 
+import functools
+
 import numpy as np
 import pytest
 
@@ -51,20 +53,26 @@ def test_the_puck_is_in_the_cloud_and_more_points_find_more_of_it():
     assert 0 < small["at_reset"][0] < large["at_reset"][0] < 1024
 
 
-def test_a_crop_floor_above_sweep_intos_platform_puts_more_of_the_points_on_the_puck():
-    # sweep-into-v3's puck lies on a raised platform (top near z = 0.05) that the default floor keeps;
-    # without it the same number of points is drawn from the rest of the scene.
-    default = object_points.object_point_counts("sweep-into-v3", 1024, episodes=1, episode_length=1, radius=0.03)
-    cropped = object_points.object_point_counts("sweep-into-v3", 1024, episodes=1, episode_length=1, radius=0.03,
-                                                crop_min=(-0.68, 0.22, 0.065))
-    assert cropped["distinct"] == default["distinct"] == [1024]
-    assert cropped["at_reset"][0] > 2 * default["at_reset"][0] > 0
-    # Most of the default crop's cloud is the platform; push-wall-v3's table scene spreads over heights.
+def test_a_crop_floor_above_sweep_intos_platform_or_the_default_cloud_puts_more_of_the_points_on_the_puck():
+    # sweep-into-v3's puck lies on a raised platform (top near z = 0.05) that the crop box alone keeps;
+    # without it (a floor above it, or the default cloud without its support planes) the same number of
+    # points is drawn from the rest of the scene.
+    counts = functools.partial(object_points.object_point_counts, "sweep-into-v3", 1024, episodes=1, episode_length=1,
+                               radius=0.03)
+    plain = counts(support_planes="keep")
+    cropped = counts(crop_min=(-0.68, 0.22, 0.065), support_planes="keep")
+    default = counts()
+    assert cropped["distinct"] == plain["distinct"] == [1024]
+    assert cropped["at_reset"][0] > 2 * plain["at_reset"][0] > 0
+    assert default["at_reset"][0] > 2 * plain["at_reset"][0]
+    # Most of the plain crop's cloud is the platform; push-wall-v3's table scene spreads over heights.
     push_wall = object_points.object_point_counts("push-wall-v3", 1024, episodes=1, episode_length=1, radius=0.03)
-    assert default["densest_band_at_reset"][0] > 0.6 > 0.3 > push_wall["densest_band_at_reset"][0]
-    assert cropped["densest_band_at_reset"][0] < 0.6
+    assert plain["densest_band_at_reset"][0] > 0.6 > 0.3 > push_wall["densest_band_at_reset"][0]
+    assert cropped["densest_band_at_reset"][0] < 0.6 and default["densest_band_at_reset"][0] < 0.6
     with pytest.raises(SystemExit, match="--crop_min"):
         object_points.main(["--tasks=sweep-into-v3", "--crop_min=0,0.2"])
+    with pytest.raises(SystemExit):
+        object_points.main(["--tasks=sweep-into-v3", "--support_planes=drop"])
 
 
 def test_the_cli_counts_under_the_crop_it_is_given_with_a_checkpoint(tmp_path):
@@ -72,11 +80,13 @@ def test_the_cli_counts_under_the_crop_it_is_given_with_a_checkpoint(tmp_path):
 
     save_checkpoint(tmp_path)
     crop = (-0.68, 0.22, 0.065)
-    reference = object_points.object_point_counts("sweep-into-v3", POINTS, 1, 1, radius=0.05, crop_min=crop)
-    default = object_points.object_point_counts("sweep-into-v3", POINTS, 1, 1, radius=0.05)
-    assert reference["at_reset"] != default["at_reset"]
+    reference = object_points.object_point_counts("sweep-into-v3", POINTS, 1, 1, radius=0.05, crop_min=crop,
+                                                  support_planes="keep")
+    plain = object_points.object_point_counts("sweep-into-v3", POINTS, 1, 1, radius=0.05, support_planes="keep")
+    assert reference["at_reset"] != plain["at_reset"]
     rows = object_points.main(["--tasks=sweep-into-v3", f"--points={POINTS}", "--episodes=1", "--episode_length=1",
-                               "--radius=0.05", "--crop_min=-0.68,0.22,0.065", f"--checkpoint={tmp_path}"])
+                               "--radius=0.05", "--crop_min=-0.68,0.22,0.065", "--support_planes=keep",
+                               f"--checkpoint={tmp_path}"])
     assert rows[0]["at_reset"] == reference["at_reset"] and "won_median" in rows[0]
 
 
