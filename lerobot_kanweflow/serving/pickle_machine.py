@@ -15,7 +15,10 @@ or bytes argument before anything can charge it. `PickleMachine` reads the opcod
   most `max_entries_per_container`: no key takes long to hash, and colliding keys cost little;
 - objects are charged to a `Budget` before they are made: a string, bytes or long argument at its
   largest size (a str takes up to 4 bytes per byte of UTF-8) before it is read, then at its own;
-- decoding stops at `max_cpu_s` of the thread's CPU time, however long the opcode stream;
+- decoding stops at `max_cpu_s` of the thread's CPU time, however long the opcode stream, and gives
+  up the interpreter every `CPU_CHECK_OPCODES` opcodes: a thread waiting for the GIL (another
+  client's RPC, back from a torch op or a socket) gets it at once rather than after Python's switch
+  interval, once per busy decoder, at each of the many times its RPC takes it back;
 - the result is walked once: no cycles, containers nested at most `max_depth` deep, nothing of the
   decoder's own left in it, and nothing reached twice but an immutable atom (str, bytes, number,
   None, enum member ...: `shareable_types`) or a flat tuple of atoms (a shape). A container shared
@@ -41,8 +44,8 @@ SLOT_BYTES = 8
 # Charged per dict or set insertion, memo entry and MARK: a hash table entry (or an empty list) and its growth.
 ENTRY_BYTES = 64
 INT64 = 1 << 63
-# How often (in opcodes) the decoder looks at its CPU time: often enough to stop within a millisecond.
-CPU_CHECK_OPCODES = 512
+# How often (in opcodes) the decoder looks at its CPU time and lets other threads run: every ~0.05 ms.
+CPU_CHECK_OPCODES = 128
 # Opcode name -> (bytes of its length prefix, whether the length is signed, the type it builds,
 # the most bytes that object takes per byte of the argument, and per object).
 SIZED_ARGUMENTS = {
@@ -103,8 +106,10 @@ class Budget:
             )
 
     def check_time(self) -> None:
+        """Refuse the message past its CPU deadline; else let any thread waiting for the GIL take it."""
         if time.thread_time() > self.cpu_deadline:
             raise RefusedMessage(f"decoding the message took more than {self.max_cpu_s} s of CPU time (--decode.max_cpu_s)")
+        time.sleep(0)
 
     def count_entry(self) -> None:
         self.entries += 1
