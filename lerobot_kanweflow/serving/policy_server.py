@@ -11,19 +11,24 @@ LeRobot's own `robot_client` drives it (`--policy_type=kanweflow`). What differs
   client's state, plus the observation history the policy needs: the last `n_obs_steps` frames by
   the client's control step (`ObservationHistory`). Sessions share the loaded weights. A client that
   disconnects mid-episode leaves its session behind; the next client starts a fresh one on `Ready`.
-- Observations are mapped to policy features as `lerobot-rollout` maps them (LeRobot's
-  `build_dataset_frame` + `prepare_observation_for_inference`: depth frames stay uint16, no resizing),
-  and a robot's `pointcloud` observation is forwarded as `observation.pointcloud`.
+- Observations are mapped to the features the checkpoint reads, and checked against them (keys,
+  dtypes, shapes, point count, image size) before numpy, torch or a processor touches them
+  (`observation_spec`); a checked frame then goes through LeRobot's
+  `prepare_observation_for_inference` as in `lerobot-rollout` (depth frames stay uint16, no resizing),
+  and a robot's `pointcloud` observation is forwarded as `observation.pointcloud`. A session keeps
+  only preprocessed frames, never the raw observation.
 - Chunk action i of an observation taken after action t is labelled t + 1 + i: the policy's first
   action is the one to take next (LeRobot labels it t, which its client then drops as already done).
 - A new observation is planned for unless its control step was planned for already (LeRobot also
   skips observations whose state moved less than 1 unit, which is every step for a state in metres).
 - Client messages are decoded by `restricted_pickle`, not `pickle`: only LeRobot's message types,
   numpy arrays of numeric dtypes and tensors rebuilt from checked bytes, plain containers, within
-  `DecodeLimits` (`--decode.*`). Anything else is answered `INVALID_ARGUMENT` and the server goes on.
+  `DecodeLimits` (`--decode.*`, CPU time included), outside the policy lock. Anything else is
+  answered `INVALID_ARGUMENT` and the server goes on.
 - Clients are bounded (`ServerLimits`, `--limits.*`): bytes and seconds per observation stream, RPCs
-  in flight per host and in all (each with its own worker thread), sessions per host and in all; a
-  `Ready` makes room only by ending an idle session (`sessions`).
+  in flight per host and in all (each with its own worker thread), sessions per host and in all (a
+  host is its normalised address: every loopback address is one host); a `Ready` makes room only by
+  ending an idle session (`sessions`).
 - The client names the checkpoint (LeRobot's protocol), so the server loads only a checkpoint
   directory under `--checkpoint_root` whose processors consist of registered steps, on a device it
   has (`checkpoint_access`), and keeps a bounded number loaded (`policy_cache`).
@@ -42,7 +47,6 @@ from pathlib import Path
 
 import draccus
 import grpc
-import numpy as np
 import torch
 from lerobot.async_inference.configs import PolicyServerConfig
 from lerobot.async_inference.helpers import RemotePolicyConfig, TimedAction, TimedObservation
@@ -51,7 +55,6 @@ from lerobot.policies.factory import make_pre_post_processors
 from lerobot.policies.utils import prepare_observation_for_inference
 from lerobot.transport import services_pb2, services_pb2_grpc  # type: ignore
 from lerobot.transport.utils import MAX_MESSAGE_SIZE
-from lerobot.utils.feature_utils import build_dataset_frame
 from lerobot.utils.import_utils import register_third_party_plugins
 from torch import Tensor
 
@@ -66,6 +69,7 @@ from lerobot_kanweflow.serving.checkpoint_access import (
 )
 from lerobot_kanweflow.serving.chunked_receiver import StreamRefused, StreamTooLarge, receive_message
 from lerobot_kanweflow.serving.limits import DecodeLimits, ServerLimits
+from lerobot_kanweflow.serving.observation_spec import ObservationRefused, ObservationSpec, task_of
 from lerobot_kanweflow.serving.policy_cache import LoadedPolicy, PolicyCache
 from lerobot_kanweflow.serving.sessions import SessionRegistry, SessionsExhausted
 from lerobot_kanweflow.serving.stream_deadlines import StreamDeadlines
@@ -74,8 +78,6 @@ from lerobot_kanweflow.serving.transport_security import TokenInterceptor, read_
 logger = logging.getLogger(__name__)
 
 SERVED_POLICY = KANWeFlowPolicy.name
-# The raw observation key of a robot's point cloud (`kanweflow_sim_metaworld` with `--robot.pointcloud=true`).
-ROBOT_POINTCLOUD_KEY = "pointcloud"
 # Frames kept per client: the window reaches back n_obs_steps - 1 control steps from the planned one,
 # which may be a little older than the newest frame received.
 HISTORY_FRAMES_PER_OBS_STEP = 4
@@ -125,6 +127,7 @@ class ObservationHistory:
 
     def __init__(self, n_obs_steps: int):
         self.n_obs_steps = n_obs_steps
+        self.max_frames = HISTORY_FRAMES_PER_OBS_STEP * n_obs_steps
         self._frames: OrderedDict[int, dict[str, Tensor]] = OrderedDict()
         self._lock = threading.Lock()
 
@@ -132,7 +135,7 @@ class ObservationHistory:
         with self._lock:
             self._frames[step] = frame  # a later frame of the same step replaces the earlier one
             self._frames = OrderedDict(sorted(self._frames.items()))
-            while len(self._frames) > HISTORY_FRAMES_PER_OBS_STEP * self.n_obs_steps:
+            while len(self._frames) > self.max_frames:
                 self._frames.popitem(last=False)
 
     def window(self, step: int) -> dict[str, Tensor]:
@@ -193,14 +196,25 @@ class ClientSession(PolicyServer):
         loaded = self._load(specs, device, context.peer())
         if loaded is None:
             context.abort(grpc.StatusCode.INVALID_ARGUMENT, REFUSED_CHECKPOINT)
-        checkpoint, self._shared, (self.preprocessor, self.postprocessor) = loaded
-        self.policy = self._shared.policy
+        checkpoint, shared, processors = loaded
+        try:
+            spec = observation_spec(shared.policy.config, specs)
+        except ObservationRefused as error:
+            context.abort(grpc.StatusCode.INVALID_ARGUMENT, f"policy instructions: {error}")
+        self._shared, (self.preprocessor, self.postprocessor) = shared, processors
+        self.policy = shared.policy
         self.device = device
         self.policy_type = specs.policy_type
-        self.lerobot_features = specs.lerobot_features
         self.actions_per_chunk = specs.actions_per_chunk
+        self.observation_spec = spec
         self.history = ObservationHistory(self.policy.config.n_obs_steps)
-        self.logger.info(f"{context.peer()}: serving {checkpoint} on {device}")
+        session_bytes = self.history.max_frames * spec.frame_bytes
+        self.logger.info(
+            f"{context.peer()}: serving {checkpoint} on {device}; an observation's checked values take at most "
+            f"{spec.raw_bytes} bytes, the session's {self.history.max_frames} preprocessed frames {session_bytes}, "
+            f"a host with every session on this checkpoint at most "
+            f"{host_memory_bound(self.config.limits, self.config.decode, session_bytes)}"
+        )
         return services_pb2.Empty()
 
     def _load(self, specs: RemotePolicyConfig, device: str, peer: str):
@@ -234,14 +248,21 @@ class ClientSession(PolicyServer):
         if data is None:  # cancelled: the stream's time limit, or the client went away
             return services_pb2.Empty()
         observation = decode(data, TimedObservation, context, self.config.decode)
+        step = observation.get_timestep()
         try:
             frame = self._policy_frame(observation.get_observation())
-        except Exception as error:  # whatever the robot's values make numpy, torch or the processors raise
-            refusal = f"observation #{observation.get_timestep()}: {type(error).__name__}: {str(error)[:200]}"
+        except ObservationRefused as error:
+            refusal = f"observation #{step}: {error}"
+        except Exception as error:  # whatever checked values still make torch or the processors raise
+            refusal = f"observation #{step}: {type(error).__name__}: {str(error)[:200]}"
         else:
-            self.history.add(observation.get_timestep(), frame)
-            self._enqueue_observation(observation)
+            self.history.add(step, frame)
+            # The planner needs only the step and time; the raw values stay out of the session's queue.
+            self._enqueue_observation(
+                TimedObservation(observation.get_timestamp(), step, {}, must_go=observation.must_go)
+            )
             return services_pb2.Empty()
+        logger.warning("%s: refused %s", context.peer(), refusal)
         context.abort(grpc.StatusCode.INVALID_ARGUMENT, refusal)
 
     def _receive(self, request_iterator, context) -> bytes | None:
@@ -266,12 +287,10 @@ class ClientSession(PolicyServer):
             return obs.get_timestep() not in self._predicted_timesteps
 
     def _policy_frame(self, raw: dict) -> dict[str, Tensor]:
-        """A robot observation as one preprocessed (1, ...) frame, mapped as `lerobot-rollout` maps it."""
-        frame = build_dataset_frame(self.lerobot_features, raw, prefix="observation")
-        if OBS_POINTCLOUD in self.policy.config.input_features and ROBOT_POINTCLOUD_KEY in raw:
-            frame[OBS_POINTCLOUD] = np.asarray(raw[ROBOT_POINTCLOUD_KEY], dtype=np.float32)
-        task = raw.get("task") if isinstance(raw.get("task"), str) else ""
-        frame = prepare_observation_for_inference(frame, torch.device(self.device), task)
+        """A robot observation as one preprocessed (1, ...) frame, mapped as `lerobot-rollout` maps it once
+        `observation_spec` has checked it; raises `ObservationRefused` naming the key."""
+        frame = self.observation_spec.frame(raw)
+        frame = prepare_observation_for_inference(frame, torch.device(self.device), task_of(raw))
         with torch.inference_mode():
             processed = self.preprocessor(frame)
         return {key: processed[key] for key in self.policy.observation_keys if key in processed}
@@ -288,6 +307,24 @@ class ClientSession(PolicyServer):
             list(actions),
             observation_t.get_timestep() + 1,
         )
+
+
+def host_memory_bound(limits: ServerLimits, decode_limits: DecodeLimits, session_bytes: int) -> int:
+    """Bytes one host's clients may make the server hold, for sessions that keep `session_bytes` each: the
+    frames of its sessions, and for each RPC it may have in flight a stream (its chunks, then joined) and
+    what decoding it may build."""
+    message = limits.max_message_bytes
+    per_rpc = 2 * message + decode_limits.allocation_budget(message)
+    return limits.max_sessions_per_host * session_bytes + limits.max_rpcs_per_host * per_rpc
+
+
+def observation_spec(config, specs: RemotePolicyConfig) -> ObservationSpec:
+    """What the checkpoint of `config` reads from the client's robot; raises `ObservationRefused`."""
+    # With a depth calibration the policy builds its cloud from depth and ignores a stored one.
+    ignored = frozenset({OBS_POINTCLOUD}) if config.depth.calibration is not None else frozenset()
+    return ObservationSpec(
+        config.input_features, config.observation_features, specs.rename_map, specs.lerobot_features, ignored
+    )
 
 
 def load_policy(checkpoint: Path, device: str) -> KANWeFlowPolicy:

@@ -8,6 +8,7 @@ client (LeRobot's messages, its own session) must still get its actions and the 
 """
 
 import pickle
+import random
 import shutil
 import socket
 import subprocess
@@ -403,6 +404,136 @@ def test_a_checkpoint_path_that_is_not_a_str_is_invalid_argument(server, path):
     server.assert_serving()
 
 
+# 8. Expansion after decoding: what numpy, torch or LeRobot's frame builder would make of a small message.
+EXPANSION_KEYS = ["extra", "pointcloud", STATE_NAMES[0]]
+
+
+@pytest.mark.parametrize("key", EXPANSION_KEYS)
+def test_a_zero_stride_tensor_is_refused_wherever_it_is(server, key):
+    """(2**25, 3) float32 with stride (0, 0) over one element: well under a kilobyte of message, 384 MiB kept
+    by the session once copied into its frame. Refused by the decoder whatever key holds it."""
+    hostile = payloads.observation_pickle({**normal_observation(), key: payloads.zero_stride_tensor()})
+    before = server.reset_peak_memory()
+    refused = refusal(server.attacker.send_bytes, hostile)
+    assert refused.code() == grpc.StatusCode.INVALID_ARGUMENT, refused
+    assert "more elements than its storage" in refused.details(), refused.details()
+    assert server.peak_memory() - before < MEMORY_SLACK_BYTES
+    server.assert_serving()
+
+
+@pytest.mark.parametrize("key", EXPANSION_KEYS)
+def test_a_memo_shared_structure_is_refused_at_once(server, key):
+    """A list of 10 references to the level below, 13 deep (675 bytes): 10**13 paths for np.asarray or
+    LeRobot's build_dataset_frame, which froze every client. Refused by the decoder whatever key holds it."""
+    hostile = payloads.observation_pickle({**normal_observation(), key: payloads.shared_nested_list(13, 10)})
+    refused = refusal(server.attacker.send_bytes, hostile, timeout=5)
+    assert refused.code() == grpc.StatusCode.INVALID_ARGUMENT, refused
+    assert "twice" in refused.details(), refused.details()
+    server.assert_serving()
+
+
+def test_feature_names_are_as_many_as_the_checkpoints_and_distinct(server):
+    """One state name listed 2000 times, then a 512 KiB array under that name: LeRobot's frame builder copies
+    the array once per listed name (+1 GB). The instructions are refused naming the feature; the array under
+    a name of the checkpoint's state is refused naming the key, its memory never multiplied."""
+    names = [STATE_NAMES[0]] * 2000
+    features = {"observation.state": {"dtype": "float32", "shape": (len(names),), "names": names}}
+    specs = RemotePolicyConfig("kanweflow", str(server.root / "cloud"), features, 3, "cpu")
+    refused = refusal(server.attacker.instructions, pickle.dumps(specs))
+    assert refused.code() == grpc.StatusCode.INVALID_ARGUMENT, refused
+    assert "observation.state" in refused.details(), refused.details()
+    for duplicated in (STATE_NAMES[:-1] + STATE_NAMES[:1], STATE_NAMES + STATE_NAMES[:1]):
+        features = {"observation.state": {"dtype": "float32", "shape": (len(duplicated),), "names": duplicated}}
+        specs = RemotePolicyConfig("kanweflow", str(server.root / "cloud"), features, 3, "cpu")
+        assert refusal(server.attacker.instructions, pickle.dumps(specs)).code() == grpc.StatusCode.INVALID_ARGUMENT
+    hostile = payloads.observation_pickle({**normal_observation(), STATE_NAMES[0]: np.ones(1 << 17, np.float32)})
+    before = server.reset_peak_memory()
+    refused = refusal(server.attacker.send_bytes, hostile)
+    assert refused.code() == grpc.StatusCode.INVALID_ARGUMENT, refused
+    assert repr(STATE_NAMES[0]) in refused.details(), refused.details()
+    assert server.peak_memory() - before < MEMORY_SLACK_BYTES
+    server.assert_serving()
+
+
+@pytest.mark.parametrize("shape", [(1 << 18, 3), (SIM_POINTS + 1, 3), (SIM_POINTS - 1, 3), (SIM_POINTS, 6), (SIM_POINTS,)])
+def test_a_cloud_of_another_size_than_the_checkpoints_is_refused(server, shape):
+    """A 256 K-point cloud (3 MiB) was kept as a frame and took seconds of GetActions under the policy lock
+    every client of the checkpoint shares; any cloud but the checkpoint's (N, 3) is refused naming the key."""
+    hostile = payloads.observation_pickle({**normal_observation(), "pointcloud": np.zeros(shape, np.float32)})
+    refused = refusal(server.attacker.send_bytes, hostile)
+    assert refused.code() == grpc.StatusCode.INVALID_ARGUMENT, refused
+    assert "'pointcloud'" in refused.details() and f"({SIM_POINTS}, 3)" in refused.details(), refused.details()
+    server.assert_serving()
+
+
+def test_keys_the_checkpoint_does_not_read_are_neither_converted_nor_kept(server):
+    """A 3 MiB camera frame the cloud checkpoint does not read, with every observation: served, and the
+    session keeps none of it (LeRobot's server queues the raw observation)."""
+    before = server.reset_peak_memory()
+    for _ in range(6):
+        server.attacker.step += 1
+        observation = {**normal_observation(), "front": np.zeros((1024, 1024, 3), np.uint8)}
+        server.attacker.send_bytes(payloads.observation_pickle(observation, step=server.attacker.step))
+    assert server.peak_memory() - before < MEMORY_SLACK_BYTES
+    server.assert_serving()
+
+
+def test_one_hosts_memory_stays_within_the_bound_the_server_states(server):
+    """The server logs what one host may make it hold (docs/deploy.md: its sessions' frames, and per RPC
+    in flight a stream and what decoding may build); --limits.max_rpcs_per_host observations of nearly
+    --limits.max_message_bytes at once, each building all its decoder allows, stay within it."""
+    import re
+
+    from lerobot_kanweflow.serving.limits import DecodeLimits, ServerLimits
+    from lerobot_kanweflow.serving.policy_server import host_memory_bound
+
+    stated = [int(n) for n in re.findall(r"a host with every session on this checkpoint at most (\d+)", server.log())]
+    limits = ServerLimits(max_message_bytes=MAX_MESSAGE_BYTES, max_rpcs_per_host=MAX_RPCS_PER_HOST,
+                          max_sessions_per_host=MAX_SESSIONS)
+    frame_bytes = 4 * (len(STATE_NAMES) + SIM_POINTS * 3)
+    assert stated and set(stated) == {host_memory_bound(limits, DecodeLimits(), 8 * frame_bytes)}, stated
+    # Big-endian, so that the decoder builds a new array from the bytes it read (its largest allocation).
+    observation = {**normal_observation(), "extra": np.ones(MAX_MESSAGE_BYTES // 2 - (64 << 10), ">u2")}
+    clients = [Client(server.address) for _ in range(MAX_RPCS_PER_HOST - 2)]  # the normal client's two RPCs
+    codes = []
+    before = server.reset_peak_memory()
+    try:
+        for client in clients:
+            client.setup(str(server.root / "cloud"))
+        messages = [payloads.observation_pickle(observation, step=1) for _ in clients]
+        threads = [threading.Thread(target=lambda c=c, m=m: codes.append(refusal_or_ok(c.send_bytes, m)))
+                   for c, m in zip(clients, messages, strict=True)]
+        for thread in threads:
+            thread.start()
+        server.assert_serving()
+        for thread in threads:
+            thread.join(timeout=DEADLINE_S * 3)
+    finally:
+        for client in clients:
+            client.close()
+    assert codes == [grpc.StatusCode.OK] * len(clients), codes
+    assert server.peak_memory() - before < stated[-1]
+    server.assert_serving()
+
+
+def refusal_or_ok(call, *args) -> grpc.StatusCode:
+    try:
+        call(*args)
+        return grpc.StatusCode.OK
+    except grpc.RpcError as error:
+        return error.code()
+
+
+def test_decoding_stops_at_its_cpu_deadline(server):
+    """A stream of opcodes that build nothing took seconds of pure-Python decoding (16 MiB: ~6 s), outside
+    every deadline; cut at --decode.max_cpu_s."""
+    hostile = payloads.cpu_heavy_stream(MAX_MESSAGE_BYTES - (64 << 10))
+    refused = refusal(server.attacker.send_bytes, hostile)
+    assert refused.code() == grpc.StatusCode.INVALID_ARGUMENT, refused
+    assert "max_cpu_s" in refused.details(), refused.details()
+    server.assert_serving()
+
+
 # Random mutations of a valid observation.
 def test_mutated_observations_are_each_answered_and_the_server_keeps_serving(server):
     """300 seeded mutations (byte flips, truncations, insertions, repeated slices) of a robot client's
@@ -419,6 +550,116 @@ def test_mutated_observations_are_each_answered_and_the_server_keeps_serving(ser
         assert code in (grpc.StatusCode.OK, grpc.StatusCode.INVALID_ARGUMENT), (kind, code, mutated)
         answers[code.name] = answers.get(code.name, 0) + 1
     assert answers.get("INVALID_ARGUMENT", 0) > 100, answers
+    server.assert_serving()
+
+
+def test_structure_aware_mutations_are_each_answered_as_expected(server):
+    """200 seeded observations, each a valid one with a value mutated (memo sharing, tensor strides, cloud
+    sizes and dtypes, missing, renamed and extra keys, values of other types): each answered within the
+    deadline, INVALID_ARGUMENT where the checkpoint cannot take it and OK where it can, with the server's
+    peak memory bounded; then 40 mutated policy instructions, each refused."""
+    server.attacker.setup(str(server.root / "cloud"))
+    valid = normal_observation(0.3)
+    started = time.monotonic()
+    before = server.reset_peak_memory()
+    answers: dict[str, int] = {}
+    for kind, must_be_refused, observation in payloads.mutated_observations(
+        valid, STATE_NAMES, (SIM_POINTS, 3), count=200, seed=1
+    ):
+        server.attacker.step += 1
+        try:
+            server.attacker.send_bytes(payloads.observation_pickle(observation, step=server.attacker.step), timeout=5)
+            code = grpc.StatusCode.OK
+        except grpc.RpcError as error:
+            code = error.code()
+        expected = grpc.StatusCode.INVALID_ARGUMENT if must_be_refused else grpc.StatusCode.OK
+        assert code == expected, (kind, code, {k: type(v).__name__ for k, v in observation.items()})
+        answers[kind] = answers.get(kind, 0) + 1
+        assert time.monotonic() - started < 120, "the fuzz ran past its time bound"
+    assert server.peak_memory() - before < MEMORY_SLACK_BYTES
+    assert len(answers) == 5, answers
+    rng = random.Random(2)
+    cloud = str(server.root / "cloud")
+    for _ in range(40):
+        names = list(STATE_NAMES)
+        mutation = rng.randrange(5)
+        if mutation == 0:
+            names = names[: rng.randrange(len(names))] + names[rng.randrange(len(names)) + 1:] * rng.randint(0, 50)
+        elif mutation == 1:
+            names[rng.randrange(len(names))] = rng.choice([3, None, "", b"x", ("a",), "x" * 1000])
+        elif mutation == 2:
+            names[rng.randrange(len(names))] = names[rng.randrange(len(names))]
+            if len(set(names)) == len(names):
+                names[0] = names[1]
+        state = {"dtype": "float32", "shape": (len(names),), "names": names}
+        if mutation == 3:
+            features = {"observation.state": state, "observation.other": state}  # one dict reached twice
+        elif mutation == 4:
+            features = {"observation.state": {**state, "names": names * rng.randint(2, 200)}}
+        else:
+            features = {"observation.state": state}
+        specs = RemotePolicyConfig("kanweflow", cloud, features, 3, "cpu")
+        refused = refusal(server.attacker.instructions, pickle.dumps(specs))
+        assert refused.code() == grpc.StatusCode.INVALID_ARGUMENT, (mutation, names[:12], refused)
+    server.assert_serving()
+
+
+# Four clients of the attacker's host decoding at once, within --limits.max_rpcs_per_host with the normal
+# client's RPCs (loopback: one host).
+HOSTILE_STREAMS = 4
+# What a normal client's round trip (an observation, then its actions) may take with them at work: the
+# hostile decoders share the interpreter with it, each message cut at --decode.max_cpu_s.
+HOSTILE_LATENCY_BOUND_S = 1.0
+
+
+@pytest.mark.slow
+def test_a_normal_clients_latency_under_a_hostile_neighbour(server):
+    """A normal client's round trips, alone and while HOSTILE_STREAMS clients send streams that decode for
+    as long as they may (each refused at --decode.max_cpu_s), back to back. Prints the figures
+    (docs/deploy.md); the bound on the 90th percentile is the feature's, well above them."""
+    def round_trips(count: int) -> list[float]:
+        seconds = []
+        for _ in range(count):
+            started = time.monotonic()
+            server.normal.assert_served()
+            seconds.append(time.monotonic() - started)
+        return seconds
+
+    def summary(seconds: list[float]) -> str:
+        ordered = sorted(seconds)
+        return (f"median {1000 * ordered[len(ordered) // 2]:.0f} ms, p90 {1000 * ordered[int(0.9 * len(ordered))]:.0f} "
+                f"ms, max {1000 * ordered[-1]:.0f} ms")
+
+    alone = round_trips(40)
+    hostile = payloads.cpu_heavy_stream(MAX_MESSAGE_BYTES - (64 << 10))
+    stop = threading.Event()
+    answers: list[grpc.StatusCode] = []
+
+    def attack():
+        client = Client(server.address)
+        try:
+            client.setup(str(server.root / "cloud"))
+            for _ in range(1000):
+                if stop.is_set():
+                    break
+                answers.append(refusal(client.send_bytes, hostile).code())
+        finally:
+            client.close()
+
+    threads = [threading.Thread(target=attack, daemon=True) for _ in range(HOSTILE_STREAMS)]
+    for thread in threads:
+        thread.start()
+    try:
+        time.sleep(2)  # the attack under way
+        loaded = round_trips(40)
+    finally:
+        stop.set()
+        for thread in threads:
+            thread.join(timeout=60)
+    print(f"\nnormal round trip alone: {summary(alone)}\nwith {HOSTILE_STREAMS} hostile streams: {summary(loaded)}; "
+          f"{len(answers)} hostile messages refused meanwhile")
+    assert set(answers) == {grpc.StatusCode.INVALID_ARGUMENT}, set(answers)
+    assert sorted(loaded)[int(0.9 * len(loaded))] < HOSTILE_LATENCY_BOUND_S, summary(loaded)
     server.assert_serving()
 
 
