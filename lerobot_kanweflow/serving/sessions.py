@@ -2,16 +2,21 @@
 
 LeRobot's protocol has no identity but the connection: a client calls `Ready` once, then sends its
 policy instructions, observations and `GetActions` calls on the same channel (one gRPC peer, "ipv4:
-host:port"). The registry keeps one session per peer, at most `max_sessions_per_host` per host and
-`max_sessions` in all. A `Ready` beyond a limit makes room only by ending a session that is idle: no
-RPC in flight and none for `session_idle_s` (LeRobot's `robot_client` always has a `GetActions` in
-flight or just finished, so a working client is never idle); with none idle the `Ready` is refused.
+host:port"). A host is the peer's normalised address (`peer_host`): an IPv4-mapped IPv6 address is
+its IPv4 address, and every loopback address (127.0.0.0/8, ::1: a server bound to `localhost`
+listens on both) is one host, this machine. The registry keeps one session per peer, at most
+`max_sessions_per_host` per host and `max_sessions` in all. A `Ready` beyond a limit makes room only
+by ending a session that is idle: no RPC in flight and none for `session_idle_s` (LeRobot's
+`robot_client` always has a `GetActions` in flight or just finished, so a working client is never
+idle); with none idle the `Ready` is refused.
 A peer's own `Ready` replaces its session. `admit()` admits an RPC only while its host has fewer than
 `max_rpcs_per_host` in flight, so held-open streams from one host cannot take every worker thread.
 """
 
+import ipaddress
 import threading
 import time
+import urllib.parse
 from collections.abc import Callable
 
 from lerobot_kanweflow.serving.limits import ServerLimits
@@ -21,11 +26,23 @@ class SessionsExhausted(RuntimeError):
     """A `Ready` or RPC refused because its host or the server is at a limit; the text says which."""
 
 
+LOOPBACK_HOST = "loopback"
+
+
 def peer_host(peer: str) -> str:
-    """The host part of a gRPC peer ("ipv4:127.0.0.1:5000" -> "ipv4:127.0.0.1"; "unix:..." stays whole)."""
-    if peer.startswith(("ipv4:", "ipv6:")):
+    """The host of a gRPC peer, normalised: "ipv4:10.0.0.1:5000" -> "10.0.0.1", "ipv6:[::ffff:10.0.0.1]:5"
+    -> "10.0.0.1", "ipv6:[2001:DB8::1]:5" -> "2001:db8::1", any loopback address -> "loopback";
+    "unix:..." and other forms stay whole."""
+    if not peer.startswith(("ipv4:", "ipv6:")):
+        return peer
+    host = urllib.parse.unquote(peer[5:].rsplit(":", 1)[0]).removeprefix("[").removesuffix("]")
+    try:
+        address = ipaddress.ip_address(host)
+    except ValueError:
         return peer.rsplit(":", 1)[0]
-    return peer
+    if isinstance(address, ipaddress.IPv6Address) and address.ipv4_mapped is not None:
+        address = address.ipv4_mapped
+    return LOOPBACK_HOST if address.is_loopback else str(address)
 
 
 class _Slot:

@@ -10,6 +10,7 @@ machine through an SSH tunnel to the server's 127.0.0.1 port instead.
 """
 
 import hmac
+import stat
 from pathlib import Path
 
 import grpc
@@ -19,7 +20,14 @@ TOKEN_SCHEME = "Bearer "
 
 
 def read_token(path: str) -> bytes:
-    """The shared token in the file `path` (surrounding whitespace dropped); ValueError if it is empty."""
+    """The shared token in the file `path` (surrounding whitespace dropped); ValueError if it is empty or
+    readable by its group or others (anyone who can read it can drive the robot)."""
+    mode = stat.S_IMODE(Path(path).stat().st_mode)
+    if mode & (stat.S_IRWXG | stat.S_IRWXO):
+        raise ValueError(
+            f"auth_token_file={path!r} is open to its group or others (mode {mode:o}): whoever reads the token can "
+            "drive the robot; make it readable by its owner only (chmod 600)"
+        )
     token = Path(path).read_bytes().strip()
     if not token:
         raise ValueError(f"auth_token_file={path!r} is empty")

@@ -306,6 +306,32 @@ def test_binds_to_loopback_by_default_and_warns_elsewhere(lerobot_async, caplog)
     assert "not a loopback address" in caplog.text
 
 
+def test_a_server_bound_to_localhost_counts_this_machine_as_one_host(lerobot_async, checkpoint_root):
+    """`--host=localhost` listens on 127.0.0.1 and ::1: clients through either are one host, so they share
+    --limits.max_sessions_per_host (counted by address spelling, one machine got twice the sessions)."""
+    import socket
+
+    module, pb2, stubs = lerobot_async["server"], lerobot_async["pb2"], lerobot_async["grpc"]
+    if not socket.has_ipv6:
+        pytest.skip("no IPv6 on this machine")
+    from lerobot_kanweflow.serving.limits import ServerLimits
+
+    limits = ServerLimits(max_sessions=8, max_sessions_per_host=1)
+    config = module.KANWeFlowPolicyServerConfig(host="localhost", checkpoint_root=str(checkpoint_root), limits=limits)
+    grpc_server, _, port = module.start_server(config, port=0)
+    channels = [grpc.insecure_channel(f"{address}:{port}") for address in ("127.0.0.1", "[::1]")]
+    try:
+        stubs.AsyncInferenceStub(channels[0]).Ready(pb2.Empty(), timeout=DEADLINE_S)
+        with pytest.raises(grpc.RpcError) as refused:
+            stubs.AsyncInferenceStub(channels[1]).Ready(pb2.Empty(), timeout=DEADLINE_S)
+        assert refused.value.code() == grpc.StatusCode.RESOURCE_EXHAUSTED, refused.value
+        assert "host loopback" in refused.value.details()
+    finally:
+        for channel in channels:
+            channel.close()
+        grpc_server.stop(grace=None)
+
+
 def test_observation_history_windows_follow_the_control_steps(lerobot_async):
     history = lerobot_async["server"].ObservationHistory(n_obs_steps=2)
     frames = {step: {"x": torch.full((1, 1), float(step))} for step in (0, 1, 3)}
@@ -391,6 +417,11 @@ def test_a_token_and_tls_when_configured(lerobot_async, checkpoint_root, tmp_pat
     def start(**security):
         config = module.KANWeFlowPolicyServerConfig(checkpoint_root=str(checkpoint_root), **security)
         return module.start_server(config, port=0)
+
+    token_file.chmod(0o644)  # readable by every local user: whoever reads it could drive the robot
+    with pytest.raises(ValueError, match="group or others"):
+        start(auth_token_file=str(token_file))
+    token_file.chmod(0o600)
 
     def ready(channel, **call):
         try:

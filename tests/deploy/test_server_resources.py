@@ -97,7 +97,7 @@ def test_ready_calls_end_only_idle_sessions():
     working = registry.open("ipv4:10.0.0.1:1000")
     other = registry.open("ipv4:10.0.0.1:1001")
     # The host is full and neither session is idle: a third peer of that host is refused.
-    with pytest.raises(SessionsExhausted, match="host ipv4:10.0.0.1"):
+    with pytest.raises(SessionsExhausted, match="host 10.0.0.1 "):
         registry.open("ipv4:10.0.0.1:1002")
     # Another host has its own allowance.
     registry.open("ipv4:10.0.0.2:1000")
@@ -133,7 +133,38 @@ def test_rpcs_in_flight_are_bounded_per_host():
         pass  # ends: one more may come in
     with registry.admit("ipv4:10.0.0.1:3"), second:
         pass
-    assert peer_host("ipv6:[::1]:5") == "ipv6:[::1]" and peer_host("unix:/tmp/s") == "unix:/tmp/s"
+    assert peer_host("unix:/tmp/s") == "unix:/tmp/s"
+
+
+def test_hosts_are_counted_by_normalised_address():
+    """One machine is one host however its address is spelled: a server bound to `localhost` listens on
+    127.0.0.1 and ::1, and a dual-stack socket reports IPv4 peers as IPv4-mapped IPv6."""
+    loopback = ["ipv4:127.0.0.1:5000", "ipv6:[::1]:5001", "ipv6:%5B::1%5D:5002", "ipv6:[::ffff:127.0.0.1]:5003",
+                "ipv4:127.0.0.2:5004"]
+    assert {peer_host(peer) for peer in loopback} == {"loopback"}
+    assert peer_host("ipv6:[::ffff:10.0.0.1]:1") == peer_host("ipv4:10.0.0.1:2") == "10.0.0.1"
+    assert peer_host("ipv6:[2001:DB8:0::1]:1") == peer_host("ipv6:[2001:db8::1]:2") == "2001:db8::1"
+    assert peer_host("ipv4:10.0.0.1:1") != peer_host("ipv4:10.0.0.2:1")
+    registry = SessionRegistry(ServerLimits(max_sessions_per_host=2, session_idle_s=10), FakeSession, Clock())
+    registry.open(loopback[0])
+    registry.open(loopback[1])
+    with pytest.raises(SessionsExhausted, match="host loopback has 2 sessions"):
+        registry.open(loopback[3])
+
+
+def test_a_token_file_open_to_group_or_others_is_refused(tmp_path):
+    from lerobot_kanweflow.serving.transport_security import read_token
+
+    token = tmp_path / "token"
+    token.write_text("s3cret\n")
+    for mode in (0o644, 0o640, 0o604, 0o660, 0o620):
+        token.chmod(mode)
+        with pytest.raises(ValueError, match="group or others"):
+            read_token(str(token))
+    token.chmod(0o600)
+    assert read_token(str(token)) == b"s3cret"
+    token.chmod(0o400)
+    assert read_token(str(token)) == b"s3cret"
 
 
 def chunks_of(data: bytes):
@@ -235,3 +266,79 @@ def test_stream_deadlines_cancel_only_the_rpcs_still_open():
     assert time.monotonic() - started >= 0.2
     time.sleep(0.3)
     assert not quick.cancelled.is_set()
+
+
+def image_spec(**overrides):
+    """The observation spec of a state + RGB camera + depth camera checkpoint (a robot client's features)."""
+    from lerobot.configs.types import FeatureType, PolicyFeature
+
+    from lerobot_kanweflow.serving.observation_spec import ObservationSpec
+
+    inputs = {
+        "observation.state": PolicyFeature(FeatureType.STATE, (3,)),
+        "observation.image": PolicyFeature(FeatureType.VISUAL, (3, 4, 5)),
+        "observation.images.wrist_depth": PolicyFeature(FeatureType.VISUAL, (1, 4, 5)),
+    }
+    client = {"observation.state": {"dtype": "float32", "shape": (3,), "names": ["a", "b", "c"]}}
+    arguments = dict(
+        input_features=inputs, processed=inputs, rename_map={"observation.images.front": "observation.image"},
+        client_features=client,
+    ) | overrides
+    return ObservationSpec(**arguments)
+
+
+def test_observations_are_checked_against_the_checkpoints_features():
+    """Keys, dtypes and shapes come from the checkpoint; a value is checked before anything copies it, and
+    every refusal names the key."""
+    import numpy as np
+
+    from lerobot_kanweflow.serving.observation_spec import ObservationRefused
+
+    spec = image_spec()
+    good = {
+        "a": 1.0, "b": np.float32(2.0), "c": 3, "front": np.zeros((4, 5, 3), np.uint8),
+        "wrist_depth": np.zeros((4, 5, 1), np.uint16), "ignored": np.zeros((4000, 4000), np.uint8),
+    }
+    frame = spec.frame(good)
+    # LeRobot's dataset keys, as its frame builder gives them: the preprocessor renames them.
+    assert sorted(frame) == ["observation.images.front", "observation.images.wrist_depth", "observation.state"]
+    np.testing.assert_array_equal(frame["observation.state"], np.array([1, 2, 3], np.float32))
+    assert frame["observation.images.front"] is good["front"]  # checked, not copied
+    assert spec.frame_bytes == 4 * (3 + 3 * 4 * 5 + 4 * 5)
+    assert spec.raw_bytes == 4 * 3 + 4 * (3 * 4 * 5) + 4 * (4 * 5)
+    bad = {
+        "a": [np.zeros(1 << 17, np.float32)] * 2,  # a state entry that is not a number
+        "b": True,
+        "c": "3",
+        "front": np.zeros((480, 640, 3), np.uint8),  # another image size
+        "wrist_depth": np.zeros((4, 5, 1), np.float64),
+    }
+    for key, value in bad.items():
+        with pytest.raises(ObservationRefused, match=repr(key)):
+            spec.frame({**good, key: value})
+        missing = dict(good)
+        del missing[key]
+        with pytest.raises(ObservationRefused, match=f"no {key!r}"):
+            spec.frame(missing)
+    with pytest.raises(ObservationRefused, match="'front' must be a numpy array"):
+        spec.frame({**good, "front": [[0] * 3] * 20})
+
+
+def test_policy_instructions_are_checked_against_the_checkpoint():
+    """The client names the state's entries (the checkpoint stores no names), but exactly as many as the
+    checkpoint's state has, distinct; everything else about the features is the checkpoint's."""
+    from lerobot_kanweflow.serving.observation_spec import ObservationRefused
+
+    state = {"dtype": "float32", "shape": (2000,)}
+    refused_names = [["a"] * 2000, ["a"] * 3, ["a", "b"], ["a", "b", "c", "d"], ["a", "b", 3], ["a", "b", ""],
+                     "abc", None, ["a", "b", "x" * 300]]
+    for names in refused_names:
+        with pytest.raises(ObservationRefused, match="observation.state"):
+            image_spec(client_features={"observation.state": {**state, "names": names}})
+    for client in [{}, None, {"observation.state": "names"}, {"observation.state": {"shape": (3,)}}]:
+        with pytest.raises(ObservationRefused, match="observation.state"):
+            image_spec(client_features=client)
+    with pytest.raises(ObservationRefused, match="observation.image, which no robot camera gives"):
+        image_spec(rename_map={})
+    with pytest.raises(ObservationRefused, match="maps both"):
+        image_spec(rename_map={"observation.images.front": "observation.image", "observation.images.side": "observation.image"})
