@@ -65,8 +65,9 @@ class WeightEMAConfig:
     updates. This is not the consistency target theta^- (`target_ema_decay`, a fixed 0.95), which only
     provides regression targets in training.
 
-    LeRobot releases after 0.6.1 add a trainer-side `--ema.enable`; with it on, turn this one off
-    (`--policy.ema.enable=false`), or the weights would be averaged twice.
+    LeRobot releases after 0.6.1 add a trainer-side `--ema.enable`, an EMA of the online weights only;
+    with this one on as well it saves the same acting weights twice (docs/design.md, "LeRobot's main
+    branch"), so use one of the two.
     """
 
     enable: bool = True
