@@ -5,9 +5,10 @@
 `kanweflow-record` stores `observation.pointcloud` flat: a (N*D,) float32 feature, point after point
 (x y z, or x y z r g b), whose `info.cloud_shape` is [N, D]. LeRobot reads a 1-D feature as a
 fixed-size list, which becomes a tensor about twice as fast as the nested lists of a 2-D (`Array2D`)
-feature (docs/speed.md: data path). The policy reads the cloud as (N, D) either way: its config takes
-(N, D) from `info.cloud_shape` (`KANWeFlowConfig.set_dataset_feature_metadata`) and its preprocessor
-reshapes flat clouds (`PointCloudUnflattenStep`). Datasets with (N, D) cloud features train unchanged.
+feature (docs/speed.md: clouds stored flat). The policy reads the cloud as (N, D) either way: its
+config takes (N, D) from `info.cloud_shape` (`KANWeFlowConfig.set_dataset_feature_metadata`) and its
+preprocessor reshapes flat batches (`ObservationShapeCheckStep`). Datasets with (N, D) cloud features
+train unchanged.
 
 The converter writes the source with its (N, D) cloud rewritten flat to `--output_root`: every other
 file is copied, each data file's cloud column holds the same float32 values point after point, the

@@ -1,15 +1,16 @@
 """Pre/post-processing pipelines of KAN-We-Flow, saved and loaded with every checkpoint.
 
 LeRobot's default pipeline (rename -> batch -> device -> normalise; unnormalise -> cpu) with three
-changes. A cloud stored flat ((N*D,), as `kanweflow-record` writes it: `cloud_layout.py`) is reshaped
-to the (N, D) the network reads (`PointCloudUnflattenStep`). The point cloud is normalised per x/y/z
-coordinate (and per colour channel) with statistics over frames *and points*, as DP3 does. LeRobot
-reduces a flat cloud's statistics over frames only, which gives one min/max per point slot and
-coordinate; farthest-point-sampled clouds have no meaningful slot order, so those per-slot numbers are
-folded into per-coordinate ones and applied by a step of our own (`PointCloudNormalizerStep`); an
-(N, D) feature's statistics LeRobot already pools per coordinate. LeRobot's normaliser is told to
-normalise only what the network reads, skipping the cloud and any depth map
-(`normalize_observation_keys`), a setting that survives LeRobot's stats overrides when fine-tuning.
+changes. A batch of clouds stored flat ((N*D,) per frame, as `kanweflow-record` writes them:
+`cloud_layout.py`) is reshaped to the (N, D) the network reads (`ObservationShapeCheckStep`). The
+point cloud is normalised per x/y/z coordinate (and per colour channel) with statistics over frames
+*and points*, as DP3 does. LeRobot reduces a flat cloud's statistics over frames only, which gives
+one min/max per point slot and coordinate; farthest-point-sampled clouds have no meaningful slot
+order, so those per-slot numbers are folded into per-coordinate ones and applied by a step of our
+own (`PointCloudNormalizerStep`); an (N, D) feature's statistics LeRobot already pools per
+coordinate. LeRobot's normaliser is told to normalise only what the network reads, skipping the
+cloud and any depth map (`normalize_observation_keys`), a setting that survives LeRobot's stats
+overrides when fine-tuning.
 
 With a depth calibration, `DepthToPointCloudStep` (`depth/processor.py`) builds the cloud from the
 depth maps right after the device step (so on the policy's device, before normalisation). Its cloud
@@ -78,45 +79,6 @@ def pointcloud_stats_per_coordinate(
     return {k: v.float() for k, v in folded.items()}
 
 
-@ProcessorStepRegistry.register(name="kanweflow_pointcloud_unflatten")
-@dataclass
-class PointCloudUnflattenStep(ObservationProcessorStep):
-    """Reshape a cloud stored flat, (..., N*D) point after point (`cloud_layout.py`), to (..., N, D).
-
-    `shape` is the policy's (N, D). Clouds that are (..., N, D) already (an env's, a dataset's 2-D cloud
-    feature) pass unchanged; with N = 1 the two layouts cannot be told apart and nothing is reshaped.
-    """
-
-    key: str = OBS_POINTCLOUD
-    shape: list[int] = field(default_factory=list)
-
-    def observation(self, observation: dict[str, Any]) -> dict[str, Any]:
-        num_points, point_dim = self.shape
-        cloud = observation.get(self.key)
-        if not isinstance(cloud, torch.Tensor) or num_points == 1 or cloud.dim() == 0:
-            return observation
-        if cloud.shape[-1] != num_points * point_dim:
-            return observation
-        observation = dict(observation)
-        observation[self.key] = cloud.unflatten(-1, (num_points, point_dim))
-        return observation
-
-    def get_config(self) -> dict[str, Any]:
-        return {"key": self.key, "shape": list(self.shape)}
-
-    def transform_features(
-        self, features: dict[PipelineFeatureType, dict[str, PolicyFeature]]
-    ) -> dict[PipelineFeatureType, dict[str, PolicyFeature]]:
-        observations = features.get(PipelineFeatureType.OBSERVATION, {})
-        cloud = observations.get(self.key)
-        if cloud is None or tuple(cloud.shape) != (self.shape[0] * self.shape[1],):
-            return features
-        return {
-            **features,
-            PipelineFeatureType.OBSERVATION: {**observations, self.key: PolicyFeature(cloud.type, tuple(self.shape))},
-        }
-
-
 @ProcessorStepRegistry.register(name="kanweflow_pointcloud_add_batch_dim")
 @dataclass
 class AddPointCloudBatchDimStep(ObservationProcessorStep):
@@ -148,6 +110,11 @@ class ObservationShapeCheckStep(ObservationProcessorStep):
     Without it a mismatched env (say a 4-d state for a 9-d checkpoint) fails inside LeRobot's
     normaliser with a bare broadcasting error that names no feature. Images (`image_keys`) may have
     any height and width, as the image encoder resizes them; their channel count must match.
+
+    Clouds stored flat, (..., N*D) point after point (`cloud_layout.py`), are first reshaped to the
+    checkpoint's (..., N, D) (a single frame, (N*D,), to (1, N, D)): this step is in every checkpoint that has a shape check, so one
+    saved before the flat layout trains on a flat dataset too. With N = 1 the two layouts cannot be
+    told apart and nothing is reshaped.
     """
 
     shapes: dict[str, list[int]] = field(default_factory=dict)
@@ -155,6 +122,12 @@ class ObservationShapeCheckStep(ObservationProcessorStep):
     image_keys: list[str] | None = None
 
     def observation(self, observation: dict[str, Any]) -> dict[str, Any]:
+        cloud, shape = observation.get(OBS_POINTCLOUD), self.shapes.get(OBS_POINTCLOUD)
+        if isinstance(cloud, torch.Tensor) and shape is not None and shape[0] > 1 and cloud.dim() >= 1:
+            if cloud.shape[-1] == shape[0] * shape[1]:
+                cloud = cloud.unflatten(-1, tuple(shape))
+                # A single frame: the batch dim `AddPointCloudBatchDimStep` gives an (N, D) one.
+                observation = {**observation, OBS_POINTCLOUD: cloud.unsqueeze(0) if cloud.dim() == 2 else cloud}
         image_keys = self.image_keys if self.image_keys is not None else [k for k in self.shapes if is_image_key(k)]
         check_trailing_shapes(observation, {k: tuple(v) for k, v in self.shapes.items()}, image_keys)
         return observation
@@ -278,8 +251,8 @@ def make_kanweflow_pre_post_processors(
 ]:
     """Build the pipelines from `dataset_stats` as LeRobot computes them (`dataset.meta.stats`).
 
-    Pre: rename -> [flat cloud -> (N, D), for a cloud input] -> add batch dim (cloud included) -> shape
-    check -> device -> [depth maps -> cloud, with a depth calibration] -> normalise state/images
+    Pre: rename -> add batch dim (cloud included) -> flat cloud batches to (..., N, D), shape check ->
+    device -> [depth maps -> cloud, with a depth calibration] -> normalise state/images
     (LeRobot) -> normalise cloud [-> task string -> index, with task conditioning].
     Post: unnormalise action -> cpu.
     """
@@ -289,11 +262,8 @@ def make_kanweflow_pre_post_processors(
     steps.normalize.normalize_observation_keys = {
         k for k in config.observation_features if k not in (OBS_POINTCLOUD, OBS_TASK_INDEX)
     }
-    stored_cloud = (config.input_features or {}).get(OBS_POINTCLOUD)
-    unflatten = [] if stored_cloud is None else [PointCloudUnflattenStep(shape=list(stored_cloud.shape))]
     input_steps = [
         steps.rename_observations,
-        *unflatten,
         steps.add_batch_dim,
         AddPointCloudBatchDimStep(),
         ObservationShapeCheckStep(

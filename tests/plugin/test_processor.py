@@ -1,5 +1,7 @@
 """Processors: per-coordinate cloud normalisation, state/action min-max, save/load round trip."""
 
+import json
+
 import numpy as np
 import pytest
 import torch
@@ -146,3 +148,21 @@ def test_a_cloud_stored_flat_is_preprocessed_as_the_same_cloud_n_by_3():
     single = flat_pre({**frame, "observation.pointcloud": frame["observation.pointcloud"].reshape(-1)})
     torch.testing.assert_close(single["observation.pointcloud"], pre(dict(frame))["observation.pointcloud"])
     torch.testing.assert_close(flat_pre({"observation.pointcloud": batch})["observation.pointcloud"], expected)
+
+
+def test_a_saved_preprocessor_reads_flat_clouds_with_the_steps_checkpoints_already_have(tmp_path):
+    """No new step: a checkpoint saved before the flat layout, with the same steps, reads flat batches."""
+    stats, (cloud, _, _) = _stats()
+    pre, _ = make_kanweflow_pre_post_processors(_config(), stats)
+    pre.save_pretrained(tmp_path)
+    steps = json.loads((tmp_path / "policy_preprocessor.json").read_text())["steps"]
+    shape_check = next(step for step in steps if step["registry_name"] == "kanweflow_observation_shape_check")
+    assert set(shape_check["config"]) == {"shapes", "image_keys"}
+    loaded = PolicyProcessorPipeline.from_pretrained(
+        tmp_path, config_filename="policy_preprocessor.json",
+        to_transition=batch_to_transition, to_output=transition_to_batch,
+    )
+    batch = torch.tensor(cloud[:4], dtype=torch.float32).reshape(2, 2, 32, 3)
+    expected = pre({"observation.pointcloud": batch})["observation.pointcloud"]
+    got = loaded({"observation.pointcloud": batch.reshape(2, 2, 96)})["observation.pointcloud"]
+    torch.testing.assert_close(got, expected)
