@@ -155,6 +155,14 @@ COMMANDS: dict[str, Run | Covered] = {
     '--batch_size=128 --steps=20000 --output_dir=outputs/train/reach_kanweflow --policy.push_to_hub=false': Run(),
     'lerobot-eval --policy.path=outputs/train/reach_kanweflow/checkpoints/last/pretrained_model '
     '--env.type=metaworld_pointcloud --env.task=reach-v3 --eval.n_episodes=20': Run(),
+    'kanweflow-record --env.type=metaworld_pointcloud --env.task=reach-v3,button-press-v3 '
+    '--dataset.repo_id=local/two_tasks --dataset.root=data/two_tasks --dataset.num_episodes=10': Run(),
+    'lerobot-train --policy.type=kanweflow --policy.task_conditioning=true --dataset.repo_id=local/two_tasks '
+    '--dataset.root=data/two_tasks --batch_size=128 --steps=20000 --output_dir=outputs/train/two_tasks '
+    '--policy.push_to_hub=false': Run(),
+    'lerobot-eval --policy.path=outputs/train/two_tasks/checkpoints/last/pretrained_model '
+    '--env.type=metaworld_pointcloud --env.task=reach-v3,button-press-v3 --eval.n_episodes=20': Run(
+        expect=r"Press a button|button-press-v3"),
     "kanweflow-record --env.type=metaworld_pointcloud --env.task=reach-v3 --env.include_depth=true "
     "--env.include_pointcloud=false --dataset.repo_id=local/reach_depth --dataset.root=data/reach_depth "
     "--dataset.num_episodes=10": Run(creates=("data/reach_depth/meta/depth_calibration.json",)),
