@@ -9,8 +9,9 @@ is filled by repeating points, which adds no information:
 
     python -m benchmarks.object_points --tasks=sweep-into-v3,push-wall-v3 --points=1024,2048
 
-Beside the counts, the largest share of a frame's distinct points within any `--band` of height (at
-reset): a scene whose cloud lies mostly on one flat surface above the table, such as sweep-into-v3's
+Beside the counts, the same count at reset among every valid point of the crop, before sampling (what
+the sampling has to choose from), and the largest share of a frame's distinct points within any
+`--band` of height (at reset): a scene whose cloud lies mostly on one flat surface above the table, such as sweep-into-v3's
 raised platform, puts most points there and few on the object. The env's default cloud drops such
 surfaces (`--support_planes=remove`, `lerobot_kanweflow/depth/support_planes.py`); `--support_planes=keep`
 counts on the crop box alone (DP3's clouds, and every cloud recorded before the field), whose floor
@@ -58,6 +59,7 @@ def object_point_counts(
     support_planes: str | None = None,
 ) -> dict:
     """{"per_frame": [distinct points within `radius` of the object, every frame], "at_reset": [one per
+    episode], "in_crop_at_reset": [the same among every valid point of the crop, before sampling, one per
     episode], "distinct": [distinct points of the whole cloud, every frame], "densest_band_at_reset":
     [`densest_height_share` of the distinct points with `band`, one per episode]}; with `channel_winners`
     (observation -> (F,) index of each channel's winning point in its cloud) also "channels_won":
@@ -75,11 +77,17 @@ def object_point_counts(
     if support_planes is not None:
         crop["support_planes"] = support_planes
     env = MetaworldPointCloudEnv(task, episode_length=episode_length, num_points=num_points, use_rgb=use_rgb, **crop)
+    # A cloud of one point per pixel holds every valid point (a short cloud is not sampled).
+    pixels = env.cloud_spec.height * env.cloud_spec.width
+    whole_crop = MetaworldPointCloudEnv(task, episode_length=episode_length, num_points=pixels, **crop)
     expert = metaworld_expert(task)
-    per_frame, at_reset, distinct, channels_won, densest_band = [], [], [], [], []
+    per_frame, at_reset, in_crop, distinct, channels_won, densest_band = [], [], [], [], [], []
     try:
         for seed in range(episodes):
             observation, _ = env.reset(seed=seed)
+            every_point = np.unique(whole_crop.reset(seed=seed)[0]["pointcloud"], axis=0)
+            centre = env.raw_observation[OBJECT_POSITION]
+            in_crop.append(int((np.linalg.norm(every_point - centre, axis=1) < radius).sum()))
             for step in range(episode_length):
                 centre = env.raw_observation[OBJECT_POSITION]
                 cloud = observation["pointcloud"][:, :3]
@@ -99,7 +107,9 @@ def object_point_counts(
                     break
     finally:
         env.close()
-    counts = {"per_frame": per_frame, "at_reset": at_reset, "distinct": distinct, "densest_band_at_reset": densest_band}
+        whole_crop.close()
+    counts = {"per_frame": per_frame, "at_reset": at_reset, "in_crop_at_reset": in_crop, "distinct": distinct,
+              "densest_band_at_reset": densest_band}
     return counts if channel_winners is None else {**counts, "channels_won": channels_won}
 
 
@@ -159,9 +169,9 @@ def main(argv: list[str] | None = None) -> list[dict]:
     rows = []
     won_header = f" | encoder channels won by the object (of {channels}): median | 10th percentile | frames with none won" if winners else ""
     print("| task | points | on the object, per frame: median | 10th percentile | frames with none | at reset "
-          f"| distinct points in the cloud: median | in the densest {100 * args.band:g} cm of height, at reset: "
-          f"median share{won_header} |")
-    print("|---|---:|---:|---:|---:|---|---:|---:|" + ("---:|---:|---:|" if winners else ""))
+          "| at reset, of the whole crop: median | distinct points in the cloud: median "
+          f"| in the densest {100 * args.band:g} cm of height, at reset: median share{won_header} |")
+    print("|---|---:|---:|---:|---:|---|---:|---:|---:|" + ("---:|---:|---:|" if winners else ""))
     for task in tasks:
         for num_points in sizes:
             counts = object_point_counts(task, num_points, args.episodes, args.episode_length, args.radius, winners,
@@ -174,11 +184,13 @@ def main(argv: list[str] | None = None) -> list[dict]:
                 "p10": float(np.percentile(frames, 10)),
                 "none": float((frames == 0).mean()),
                 "at_reset": counts["at_reset"],
+                "in_crop": float(np.median(counts["in_crop_at_reset"])),
                 "distinct": float(np.median(counts["distinct"])),
                 "densest_band": float(np.median(counts["densest_band_at_reset"])),
             }
             line = (f"| {task} | {num_points} | {row['median']:.0f} | {row['p10']:.0f} | {100 * row['none']:.0f}% "
-                    f"| {', '.join(map(str, row['at_reset']))} | {row['distinct']:.0f} | {100 * row['densest_band']:.0f}% |")
+                    f"| {', '.join(map(str, row['at_reset']))} | {row['in_crop']:g} | {row['distinct']:.0f} "
+                    f"| {100 * row['densest_band']:.0f}% |")
             if winners:
                 won = np.asarray(counts["channels_won"])
                 row.update(won_median=float(np.median(won)), won_p10=float(np.percentile(won, 10)),

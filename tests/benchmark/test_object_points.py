@@ -22,6 +22,14 @@ def test_counts_span_none_to_every_point():
     assert tall["densest_band_at_reset"] == [1.0]
 
 
+def test_the_whole_crop_holds_the_sampled_object_points_and_all_of_them_in_a_cloud_of_every_pixel():
+    sampled = object_points.object_point_counts("push-wall-v3", 256, episodes=2, episode_length=1, radius=0.03)
+    every_pixel = object_points.object_point_counts("push-wall-v3", 128 * 128, episodes=2, episode_length=1,
+                                                    radius=0.03)
+    assert sampled["in_crop_at_reset"] == every_pixel["in_crop_at_reset"] == every_pixel["at_reset"]
+    assert all(0 < n < whole for n, whole in zip(sampled["at_reset"], sampled["in_crop_at_reset"], strict=True))
+
+
 def test_densest_height_share_is_the_largest_fraction_in_any_band():
     heights = np.array([0.10, 0.0, 0.02, 0.01, 0.5])
     assert object_points.densest_height_share(heights, 0.025) == 3 / 5  # 0, 0.01, 0.02
