@@ -89,6 +89,18 @@ def image_checkpoint() -> Path:
 
 
 @functools.cache
+def task_conditioned_image_checkpoint() -> Path:
+    """`image_checkpoint`'s training with `--policy.task_conditioning=true`: its vocabulary is the dataset's
+    one task, "reach"."""
+    dataset = make_tiny_image_dataset(_WORKDIR / "image_data")
+    return _train(
+        dataset,
+        "task_image_policy",
+        [f"--policy.image_resize_shape=[{SIM_IMAGE_SIZE},{SIM_IMAGE_SIZE}]", "--policy.task_conditioning=true"],
+    )
+
+
+@functools.cache
 def cloud_checkpoint() -> Path:
     """A tiny KAN-We-Flow checkpoint trained on `observation.state` + `observation.pointcloud` (64, 3)."""
     dataset = make_tiny_pointcloud_dataset(_WORKDIR / "cloud_data")

@@ -33,7 +33,7 @@ def test_lerobot_rollout_rtc(tmp_path):
     assert "RTC inference error" not in log and "Fatal error in RTC thread" not in log, log[-6000:]
 
 
-def rollout_context(checkpoint, tmp_path, inference):
+def rollout_context(checkpoint, tmp_path, inference, task: str = ""):
     from deploy_helpers import sim_robot_config
 
     from lerobot.configs import PreTrainedConfig
@@ -42,7 +42,12 @@ def rollout_context(checkpoint, tmp_path, inference):
     policy_config = PreTrainedConfig.from_pretrained(checkpoint)
     policy_config.pretrained_path = str(checkpoint)
     cfg = RolloutConfig(
-        robot=sim_robot_config(tmp_path, use_depth=False), policy=policy_config, inference=inference, fps=10, device="cpu"
+        robot=sim_robot_config(tmp_path, use_depth=False),
+        policy=policy_config,
+        inference=inference,
+        fps=10,
+        device="cpu",
+        task=task,
     )
     return build_rollout_context(cfg, Event())
 
@@ -106,6 +111,22 @@ def test_rtc_inference_evaluates_the_network_once_per_chunk(tmp_path):
     run_ticks(ctx, ticks=15)
     assert counts["chunks"] >= 2 and counts["actions"] >= 5, counts
     assert counts["network"] == counts["chunks"], counts
+
+
+def test_a_task_conditioned_policy_acts_on_the_rollout_task_and_refuses_another(tmp_path):
+    """`lerobot-rollout --task=...` reaches the policy's task step: the trained task acts, another is refused."""
+    from deploy_helpers import task_conditioned_image_checkpoint
+
+    from lerobot.rollout.inference import SyncInferenceConfig
+
+    checkpoint = task_conditioned_image_checkpoint()
+    ctx = rollout_context(checkpoint, tmp_path / "known", SyncInferenceConfig(), task="reach")
+    counts = count_calls(ctx)
+    run_ticks(ctx, ticks=4)
+    assert counts["actions"] == 4 and counts["network"] >= 1, counts
+    ctx = rollout_context(checkpoint, tmp_path / "unknown", SyncInferenceConfig(), task="push")
+    with pytest.raises(ValueError, match=r"'push' is not one this policy was trained on; it knows \['reach'\]"):
+        run_ticks(ctx, ticks=1)
 
 
 @pytest.mark.slow
