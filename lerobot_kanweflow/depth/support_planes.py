@@ -59,9 +59,9 @@ def off_support_planes(heights: Tensor, valid: Tensor, floor_m: float, ceiling_m
     frames = heights.shape[0]
     num_bins = int((ceiling_m - floor_m) / _BIN_M) + 1
     window = min(round(SUPPORT_PLANE_THICKNESS_M / _BIN_M), num_bins)
-    # Invalid heights may be NaN or infinite: they go to bin 0 with no weight.
-    position = torch.where(valid, (heights - floor_m) / _BIN_M, 0.0).floor()
-    bins = position.clamp(0, num_bins - 1).to(torch.int64)
+    # Invalid heights (any value, NaN and infinities included) land in some bin and are never counted;
+    # truncation is the floor of the clamped, non-negative positions.
+    bins = ((heights - floor_m) / _BIN_M).nan_to_num_(0.0).clamp_(0, num_bins - 1).to(torch.int64)
     total = valid.sum(dim=1)
     keep = valid.clone()
     for _ in range(_MAX_PLANES):
@@ -73,6 +73,8 @@ def off_support_planes(heights: Tensor, valid: Tensor, floor_m: float, ceiling_m
         most, start = in_window.max(dim=1)
         # float32 holds these counts exactly (< 2**24 points per frame).
         is_plane = most.to(torch.float32) >= SUPPORT_PLANE_SHARE * total.to(torch.float32)
+        if not bool(is_plane.any()):
+            break
         start = start.unsqueeze(1)
         on_plane = (bins >= start) & (bins < start + window) & is_plane.unsqueeze(1)
         keep &= ~on_plane
