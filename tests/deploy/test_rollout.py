@@ -114,16 +114,21 @@ def test_rtc_inference_evaluates_the_network_once_per_chunk(tmp_path):
 
 
 def test_a_task_conditioned_policy_acts_on_the_rollout_task_and_refuses_another(tmp_path):
-    """`lerobot-rollout --task=...` reaches the policy's task step: the trained task acts, another is refused."""
+    """`lerobot-rollout --task=...` reaches the policy's task step, sync and RTC: the trained task acts, another
+    is refused."""
     from deploy_helpers import task_conditioned_image_checkpoint
 
-    from lerobot.rollout.inference import SyncInferenceConfig
+    from lerobot.rollout.inference import RTCInferenceConfig, SyncInferenceConfig
 
     checkpoint = task_conditioned_image_checkpoint()
     ctx = rollout_context(checkpoint, tmp_path / "known", SyncInferenceConfig(), task="reach")
     counts = count_calls(ctx)
     run_ticks(ctx, ticks=4)
     assert counts["actions"] == 4 and counts["network"] >= 1, counts
+    ctx = rollout_context(checkpoint, tmp_path / "rtc", RTCInferenceConfig(queue_threshold=1), task="reach")
+    counts = count_calls(ctx)
+    run_ticks(ctx, ticks=8)
+    assert counts["network"] >= 1 and counts["actions"] >= 3, counts
     ctx = rollout_context(checkpoint, tmp_path / "unknown", SyncInferenceConfig(), task="push")
     with pytest.raises(ValueError, match=r"'push' is not one this policy was trained on; it knows \['reach'\]"):
         run_ticks(ctx, ticks=1)
