@@ -533,6 +533,17 @@ COMMANDS: dict[str, Run | Covered] = {
     '--checkpoint=outputs/curves/sweep-into-v3-crop/train/seed0/checkpoints/002000/pretrained_model': Covered(
         "tests/benchmark/test_object_points.py::test_the_cli_counts_under_the_crop_it_is_given_with_a_checkpoint",
         "it needs the curves' checkpoints; the test runs the command on a saved tiny policy"),
+    # docs/benchmarks.md: the object's points with and without the support planes.
+    'python -m benchmarks.object_points --tasks=basketball-v3,bin-picking-v3,box-close-v3,coffee-pull-v3,coffee-push-v3,'
+    'hammer-v3,peg-insert-side-v3,push-wall-v3,soccer-v3,sweep-v3,sweep-into-v3 --points=1024 --episodes=10 '
+    '--episode_length=1 --support_planes=keep': Run(expect=r"\| sweep-into-v3 \| 64 \|"),
+    'python -m benchmarks.object_points --tasks=basketball-v3,bin-picking-v3,box-close-v3,coffee-pull-v3,coffee-push-v3,'
+    'hammer-v3,peg-insert-side-v3,push-wall-v3,soccer-v3,sweep-v3,sweep-into-v3 --points=1024 --episodes=10 '
+    '--episode_length=1 --support_planes=remove': Run(expect=r"\| sweep-into-v3 \| 64 \|"),
+    'python -m benchmarks.object_points --tasks=sweep-into-v3 --points=1024 --episodes=5 --episode_length=200 '
+    '--support_planes=keep': Run(expect=r"\| sweep-into-v3 \| 64 \|"),
+    'python -m benchmarks.object_points --tasks=sweep-into-v3 --points=1024 --episodes=5 --episode_length=200 '
+    '--support_planes=remove': Run(expect=r"\| sweep-into-v3 \| 64 \|"),
     # docs/benchmarks.md: the encoder channels the object wins.
     'python -m benchmarks.object_points --tasks=sweep-into-v3 --points=1024 --checkpoint=outputs/curves/sweep-into-v3/'
     'train/sweep-into-v3/kanweflow_paper_widths/seed0/checkpoints/008000/pretrained_model': Covered(
