@@ -5,6 +5,8 @@ import pytest
 import torch
 from scenes import DEPTH_KEY, LOOKING_DOWN, calibration, camera, pinhole_point
 
+from lerobot.configs.types import FeatureType, PolicyFeature
+
 from lerobot_kanweflow.depth.calibration import parse_calibration
 from lerobot_kanweflow.depth.config import DepthConfig
 from lerobot_kanweflow.depth.pointcloud import depth_to_pointcloud
@@ -163,3 +165,42 @@ def test_sweep_into_the_platform_leaves_the_default_cloud_and_the_object_gains_p
         near_object[mode] = int((np.linalg.norm(points - centre, axis=1) < 0.03).sum())
     assert on_platform["keep"] > 0.5 and on_platform["remove"] < 0.02
     assert near_object["remove"] > 2 * near_object["keep"]
+
+
+@pytest.mark.parametrize("saved_before_the_field", [True, False])
+def test_recalibrating_a_depth_checkpoint_keeps_how_it_builds_its_clouds(tmp_path, saved_before_the_field):
+    import json
+
+    from conftest import TINY_POLICY_KWARGS
+    from scenes import depth_features
+
+    from lerobot_kanweflow import KANWeFlowConfig, KANWeFlowPolicy, make_kanweflow_pre_post_processors
+    from lerobot_kanweflow.depth.set_calibration import PREPROCESSOR_FILE, set_calibration
+
+    calib = calibration()
+    config = KANWeFlowConfig(**TINY_POLICY_KWARGS, depth=DepthConfig(calibration=calib, num_points=32))
+    config.input_features = depth_features()
+    config.output_features = {"action": PolicyFeature(FeatureType.ACTION, (4,))}
+    checkpoint = tmp_path / "depth_policy"
+    KANWeFlowPolicy(config).save_pretrained(checkpoint)
+    state = {"min": np.full(9, -1.0), "max": np.full(9, 1.0)}
+    for pipeline in make_kanweflow_pre_post_processors(config, {"observation.state": state, "action": state}):
+        pipeline.save_pretrained(checkpoint)
+
+    def depth_entries(directory):
+        config_json = json.loads((directory / "config.json").read_text())
+        pipeline = json.loads((directory / PREPROCESSOR_FILE).read_text())
+        (step,) = [s for s in pipeline["steps"] if s["registry_name"] == "kanweflow_depth_to_pointcloud"]
+        return config_json, pipeline, step
+
+    if saved_before_the_field:
+        config_json, pipeline, step = depth_entries(checkpoint)
+        del config_json["depth"]["support_planes"], step["config"]["support_planes"]
+        (checkpoint / "config.json").write_text(json.dumps(config_json))
+        (checkpoint / PREPROCESSOR_FILE).write_text(json.dumps(pipeline))
+    moved = calibration()
+    moved["cameras"]["top"]["cx"] += 0.5
+    config_json, _, step = depth_entries(set_calibration(checkpoint, moved, tmp_path / "recalibrated"))
+    expected = "keep" if saved_before_the_field else "remove"
+    assert step["config"]["support_planes"] == config_json["depth"]["support_planes"] == expected
+    assert step["config"]["calibration"]["cameras"]["top"]["cx"] == moved["cameras"]["top"]["cx"]
