@@ -124,6 +124,7 @@ OVERRIDES: dict[str, dict[str, str]] = {
     "python -m benchmarks.training_step": {"--quick": ""},
     # HEAD: a commit every checkout has (a shallow clone may lack the docs' baseline).
     "python -m benchmarks.train_throughput": {"--quick": "", "--baseline": "HEAD"},
+    "python -m benchmarks.data_path": {"--quick": ""},
     "python -m benchmarks.object_points": {"--episodes": "1", "--episode_length": "2", "--points": "64"},
     # Beyond smoke, the benchmark's success stage runs for hours: these run its scale selection and the
     # efficiency stage (paper widths) for one arm; the success stage is the smoke test's.
@@ -344,6 +345,10 @@ COMMANDS: dict[str, Run | Covered] = {
     # docs/recording.md
     'kanweflow-record --env.type=metaworld_pointcloud --env.task=reach-v3 --dataset.repo_id=local/reach_pc '
     '--dataset.root=outputs/datasets/reach_pc --dataset.num_episodes=10': Run(),
+    'python -m lerobot_kanweflow.cloud_layout --root=outputs/datasets/reach_pc_old '
+    '--output_root=outputs/datasets/reach_pc_flat': Covered(
+        "tests/plugin/test_cloud_layout.py::test_the_converted_dataset_yields_the_same_clouds_frame_for_frame",
+        "needs a dataset with (N, D) clouds, which the recorder no longer writes; the test converts one written so"),
     'kanweflow-view-cloud --repo_id=local/reach_pc --root=outputs/datasets/reach_pc --episode=0 --frame=0 '
     '--output=outputs/reach_cloud.png': Run(creates=("outputs/reach_cloud.png",)),
     "kanweflow-record --env.type=metaworld_pointcloud --env.task=sweep-into-v3 --env.crop_min='[-0.68,0.22,0.065]' "
@@ -397,6 +402,9 @@ COMMANDS: dict[str, Run | Covered] = {
     'outputs/speed/quick.json': Run(),
     'python -m benchmarks.training_step': Run(expect=r"no_grad_chunks"),
     'python -m benchmarks.train_throughput --baseline=f85cbf1': Run(expect=r"quick/current/1 +: .* the baseline's"),
+    'python -m benchmarks.train_throughput --baseline=f85cbf1 --widths=demo': Run(
+        expect=r"quick/current_array2d/default +: .* the baseline's"),
+    'python -m benchmarks.data_path': Run(expect=r"streaming_samples_per_s +: Array2D .* flat"),
     'make benchmark-gpu': Covered(
         "tests/benchmark/test_speed.py::test_quick_run_reports_every_figure_and_the_backends_agree",
         "needs a GPU; its two commands run at --quick sizes on the CPU there and in "
