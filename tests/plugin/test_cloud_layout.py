@@ -124,3 +124,20 @@ def test_a_policy_trains_on_a_flat_dataset_as_on_the_same_data_stored_n_by_3(lay
     # The cloud normalised per coordinate with the same statistics: within [-1, 1] over the whole dataset.
     assert flat_batch[CLOUD].abs().max() <= 1 + 1e-6
     torch.testing.assert_close(flat_loss, old_loss, rtol=1e-5, atol=1e-6)
+
+
+def test_input_features_given_with_the_stored_flat_shape_become_n_by_d():
+    """`lerobot-train --policy.input_features=...` copied from a flat dataset's info (benchmarks.arms does)."""
+    from lerobot.configs.types import FeatureType, PolicyFeature
+
+    from lerobot_kanweflow.cloud_layout import flat_cloud_feature
+
+    config = KANWeFlowConfig(**TINY_POLICY_KWARGS)
+    config.input_features = {CLOUD: PolicyFeature(FeatureType.STATE, (POINTS * 3,))}
+    config.set_dataset_feature_metadata({CLOUD: flat_cloud_feature((POINTS, 3))})
+    assert config.input_features[CLOUD] == PolicyFeature(FeatureType.STATE, (POINTS, 3))
+    config.set_dataset_feature_metadata({CLOUD: {"dtype": "float32", "shape": (POINTS, 3), "names": None}})
+    assert config.input_features[CLOUD].shape == (POINTS, 3)
+    config.input_features = {CLOUD: PolicyFeature(FeatureType.STATE, (POINTS * 3,))}
+    with pytest.raises(ValueError, match=r"`observation.pointcloud` has shape \(48,\) but info.cloud_shape=\[16, 6\]"):
+        config.set_dataset_feature_metadata({CLOUD: {"dtype": "float32", "shape": (48,), "info": {"cloud_shape": [16, 6]}}})
