@@ -100,6 +100,8 @@ def flatten_cloud_dataset(root: str | Path, output_root: str | Path, key: str = 
     root, output_root = Path(root), Path(output_root)
     if output_root.exists():
         raise FileExistsError(f"--output_root {output_root} exists; choose a new folder (nothing was written).")
+    if output_root.resolve().is_relative_to(root.resolve()):
+        raise ValueError(f"--output_root {output_root} lies inside --root {root}; choose a folder outside it.")
     info = load_info(root)
     feature = info.features.get(key)
     if feature is None:

@@ -80,11 +80,15 @@ def test_a_conversion_failing_midway_leaves_the_source_and_no_output(layouts, tm
     assert _tree_digest(old) == digest
 
 
-def test_the_converter_refuses_an_existing_output_a_flat_source_and_a_dataset_without_cloud(layouts, tmp_path):
+def test_the_converter_refuses_an_existing_output_an_output_inside_the_source_a_flat_source_and_no_cloud(
+    layouts, tmp_path
+):
     old, flat, _ = layouts
     (tmp_path / "taken").mkdir()
     with pytest.raises(FileExistsError, match="taken exists"):
         cloud_layout.main([f"--root={old}", f"--output_root={tmp_path / 'taken'}"])
+    with pytest.raises(ValueError, match="lies inside --root"):
+        flatten_cloud_dataset(old, old / "converted")
     with pytest.raises(ValueError, match="stored flat already"):
         flatten_cloud_dataset(flat, tmp_path / "out")
     with pytest.raises(ValueError, match="has no `observation.images.front`"):
