@@ -38,6 +38,7 @@ from .config import DepthConfig
 from .calibration import load_calibration_file
 from .processor import DepthToPointCloudStep, check_depth_units, depth_step_from_config
 from .sampling import SAMPLING_METHODS
+from .support_planes import SUPPORT_PLANE_MODES
 
 CONVERSION_FILE = "meta/depth_conversion.json"
 
@@ -146,6 +147,8 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--depth_voxel_size_m", type=float, default=0.01, help="as --policy.depth.voxel_size_m")
     parser.add_argument("--depth_use_rgb", action="store_true", help="(N, 6) clouds, as --policy.depth.use_rgb=true")
     parser.add_argument("--depth_min_valid_m", type=float, default=DEFAULT_DEPTH_MIN, help="as --policy.depth.min_valid_m")
+    parser.add_argument("--depth_support_planes", default="remove", choices=SUPPORT_PLANE_MODES,
+                        help="as --policy.depth.support_planes")
     parser.add_argument("--batch_size", type=int, default=64, help="frames per call of the step")
     parser.add_argument("--num_workers", type=int, default=0, help="data-loading processes")
     args = parser.parse_args(argv)
@@ -163,6 +166,7 @@ def main(argv: list[str] | None = None) -> None:
         voxel_size_m=args.depth_voxel_size_m,
         use_rgb=args.depth_use_rgb,
         min_valid_m=args.depth_min_valid_m,
+        support_planes=args.depth_support_planes,
     )
     shape = tuple(converted.meta.features[OBS_POINTCLOUD]["shape"])
     print(f"wrote {converted.root}: {converted.num_episodes} episodes, {converted.num_frames} frames, "
