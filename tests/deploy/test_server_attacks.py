@@ -512,7 +512,9 @@ def test_one_hosts_memory_stays_within_the_bound_the_server_states(server):
         for client in clients:
             client.close()
     assert codes == [grpc.StatusCode.OK] * len(clients), codes
-    assert server.peak_memory() - before < stated[-1]
+    grown = server.peak_memory() - before
+    print(f"\npeak memory growth {grown / (1 << 20):.0f} MiB, stated bound {stated[-1] / (1 << 20):.0f} MiB")
+    assert grown < stated[-1]
     server.assert_serving()
 
 
