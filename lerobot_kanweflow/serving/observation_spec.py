@@ -59,7 +59,9 @@ class VectorFeature:
             if name not in raw:
                 raise ObservationRefused(f"the observation has no {name!r}, an entry of {self.frame_key}")
             if not _scalar(raw[name]):
-                raise ObservationRefused(f"{name!r} (an entry of {self.frame_key}) must be a number, got {type(raw[name]).__name__}")
+                raise ObservationRefused(
+                    f"{name!r} (an entry of {self.frame_key}) must be a number, got {type(raw[name]).__name__}"
+                )
         return np.array([raw[name] for name in self.names], dtype=np.float32)
 
     @property
@@ -95,8 +97,8 @@ class ArrayFeature:
 
 
 def _names(client_features, frame_key: str, size: int) -> tuple[str, ...]:
-    feature = client_features.get(frame_key) if type(client_features) is dict else None
-    names = feature.get("names") if type(feature) is dict else None
+    feature = client_features.get(frame_key) if isinstance(client_features, dict) else None
+    names = feature.get("names") if isinstance(feature, dict) else None
     if type(names) not in (list, tuple) or len(names) != size:
         raise ObservationRefused(
             f"the checkpoint reads {frame_key} ({size},): lerobot_features[{frame_key!r}]['names'] must list the "

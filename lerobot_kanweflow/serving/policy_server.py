@@ -177,6 +177,7 @@ class ClientSession(PolicyServer):
         self._checkpoint_root = checkpoint_root
         self._deadlines = deadlines
         self._shared: LoadedPolicy | None = None
+        self.observation_spec: ObservationSpec | None = None
         self.history: ObservationHistory | None = None
 
     def SendPolicyInstructions(self, request, context):  # noqa: N802
