@@ -263,7 +263,9 @@ def mutated_observations(valid: dict, state_names: list[str], cloud_shape: tuple
     def dtype():
         typestr = rng.choice(FUZZ_DTYPES)
         if rng.random() < 0.5:
-            return np.dtype(typestr) != np.float64, {**valid, "pointcloud": valid["pointcloud"].astype(typestr)}
+            # numpy pickles an array's bytes in its own byte order and the decoder builds it in the native one.
+            native = np.dtype(typestr).newbyteorder("=")
+            return native not in (np.float32, np.float64), {**valid, "pointcloud": valid["pointcloud"].astype(typestr)}
         value = np.array(1, dtype=typestr)[()] if rng.random() < 0.5 else np.ones(3, dtype=typestr)
         refused = not isinstance(value, np.generic) or value.dtype.kind not in "iuf"
         return refused, {**valid, rng.choice(state_names): value}
