@@ -295,6 +295,44 @@ def test_lerobot_robot_client_drives_the_sim_robot(lerobot_async, server, checkp
     assert len(performed) >= 5 and set(performed[0]) == set(ACTION_NAMES)
 
 
+@pytest.mark.slow
+def test_a_depth_checkpoint_is_served_from_the_robots_depth_frames(lerobot_async, tmp_path):
+    """A depth checkpoint reads the robot's `corner2_depth` (H, W, 1) uint16 frames and builds its cloud in
+    its own preprocessor; the robot's RGB frame, which it does not read, is left alone, and a depth frame of
+    another size is refused naming the key."""
+    import shutil
+
+    from deploy_helpers import SIM_IMAGE_SIZE, depth_checkpoint
+    from lerobot.robots import make_robot_from_config
+
+    module = lerobot_async["server"]
+    root = tmp_path / "root"
+    shutil.copytree(depth_checkpoint(), root / "depth")
+    config = module.KANWeFlowPolicyServerConfig(
+        fps=10, inference_latency=0.0, obs_queue_timeout=1.0, checkpoint_root=str(root)
+    )
+    grpc_server, _, port = module.start_server(config, port=0)
+    robot = make_robot_from_config(sim_robot_config(tmp_path, use_rgb=True, use_depth=True))
+    robot.connect()
+    client = Client(lerobot_async, f"127.0.0.1:{port}")
+    try:
+        client.setup(robot, root / "depth")
+        for step in range(3):
+            observation = robot.get_observation()
+            assert observation["corner2_depth"].shape == (SIM_IMAGE_SIZE, SIM_IMAGE_SIZE, 1)
+            client.send(observation, step=step)
+            assert len(client.actions()) == 3
+        observation["corner2_depth"] = np.zeros((2 * SIM_IMAGE_SIZE, SIM_IMAGE_SIZE, 1), np.uint16)
+        with pytest.raises(grpc.RpcError) as refused:
+            client.send(observation, step=3)
+        assert refused.value.code() == grpc.StatusCode.INVALID_ARGUMENT
+        assert "'corner2_depth'" in refused.value.details(), refused.value.details()
+    finally:
+        client.close()
+        robot.disconnect()
+        grpc_server.stop(grace=None)
+
+
 def test_binds_to_loopback_by_default_and_warns_elsewhere(lerobot_async, caplog):
     module = lerobot_async["server"]
     assert module.KANWeFlowPolicyServerConfig().host == "127.0.0.1"
