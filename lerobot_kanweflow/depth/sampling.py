@@ -88,29 +88,37 @@ def farthest_point_indices(xyz: Tensor, counts: Tensor, num_samples: int, form: 
 def _farthest_point_loop(planes: np.ndarray, counts: np.ndarray, num_samples: int) -> np.ndarray:
     """The greedy loop, for numba: planes (F, 3, K) float32 coordinates, counts (F,) -> (F, num_samples) int64.
 
-    The arithmetic of the torch forms, ((dx^2 + dy^2) + dz^2) in float32, in that order, and a strict
-    `>` for the lowest column among equal distances. numba compiles without fastmath, so neither
-    contraction into fused multiply-adds nor reordering changes a rounding: the same bits on any CPU.
-    One plane per coordinate and the update apart from the search, so that the update vectorises.
+    The arithmetic of the torch forms, ((dx^2 + dy^2) + dz^2) in float32, in that order, and the first
+    column at the largest distance. numba compiles without fastmath, so neither contraction into fused
+    multiply-adds nor reordering changes a rounding: the same bits on any CPU. The distances are kept as
+    their int32 bits, which order like the float32 values >= 0: the minimum and the running maximum then
+    vectorise, which over floats they do only under fastmath. One plane per coordinate, for the same reason.
     """
     frames = planes.shape[0]
     chosen = np.zeros((frames, num_samples), dtype=np.int64)
     for f in range(frames):
         x, y, z = planes[f, 0], planes[f, 1], planes[f, 2]
         count = counts[f]
-        distance = np.full(count, np.inf, dtype=np.float32)
+        if count == 0:
+            continue
+        squared = np.empty(count, dtype=np.float32)
+        squared_bits = squared.view(np.int32)
+        distance_bits = np.full(count, np.inf, dtype=np.float32).view(np.int32)
         farthest = 0
         for step in range(num_samples):
             chosen[f, step] = farthest
             cx, cy, cz = x[farthest], y[farthest], z[farthest]
             for i in range(count):
                 dx, dy, dz = x[i] - cx, y[i] - cy, z[i] - cz
-                distance[i] = min(distance[i], (dx * dx + dy * dy) + dz * dz)
-            best = np.float32(-1.0)
-            farthest = 0
+                squared[i] = (dx * dx + dy * dy) + dz * dz
+            largest = np.int32(-1)
             for i in range(count):
-                if distance[i] > best:
-                    best, farthest = distance[i], i
+                nearest = min(distance_bits[i], squared_bits[i])
+                distance_bits[i] = nearest
+                largest = max(largest, nearest)
+            farthest = 0
+            while distance_bits[farthest] != largest:
+                farthest += 1
     return chosen
 
 
