@@ -123,6 +123,7 @@ class DepthCamera:
         # Shadows and reflections only change colours, and make CPU (llvmpipe) rendering several times slower.
         self._renderer.scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = False
         self._renderer.scene.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = False
+        self._parsed: tuple[tuple, DepthCalibration] | None = None  # (camera placement, its parsed calibration)
 
     @property
     def fovy(self) -> float:
@@ -184,7 +185,7 @@ class DepthCamera:
         if self.spec.use_rgb and rgb is None:
             rgb = self.render_rgb(data)
         rgb_key = f"observation.images.{self.spec.camera}" if self.spec.use_rgb else None
-        calibration = parse_calibration(self.calibration(data, rgb_key=rgb_key), f"camera {self.spec.camera!r}")
+        calibration = self._parsed_calibration(data, rgb_key)
         return frame_cloud(
             to_millimetres(depth),
             calibration,
@@ -192,6 +193,16 @@ class DepthCamera:
             rgb if self.spec.use_rgb else None,
             self.spec.support_planes,
         )
+
+    def _parsed_calibration(self, data: mujoco.MjData, rgb_key: str | None) -> DepthCalibration:
+        """`calibration` parsed, parsed again only when the camera moved: building and checking it costs
+        more than sampling the cloud, and a fixed camera's never changes."""
+        cam_pos, cam_mat = self.pose(data)
+        placement = (cam_pos.tobytes(), cam_mat.tobytes(), self.fovy, rgb_key)
+        if self._parsed is None or self._parsed[0] != placement:
+            calibration = self.calibration(data, rgb_key=rgb_key)
+            self._parsed = placement, parse_calibration(calibration, f"camera {self.spec.camera!r}")
+        return self._parsed[1]
 
     def close(self) -> None:
         self._renderer.close()
