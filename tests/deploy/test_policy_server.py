@@ -350,8 +350,11 @@ def test_a_server_bound_to_localhost_counts_this_machine_as_one_host(lerobot_asy
     import socket
 
     module, pb2, stubs = lerobot_async["server"], lerobot_async["pb2"], lerobot_async["grpc"]
-    if not socket.has_ipv6:
-        pytest.skip("no IPv6 on this machine")
+    try:
+        with socket.socket(socket.AF_INET6) as probe:
+            probe.bind(("::1", 0))
+    except OSError:
+        pytest.skip("no IPv6 loopback on this machine")
     from lerobot_kanweflow.serving.limits import ServerLimits
 
     limits = ServerLimits(max_sessions=8, max_sessions_per_host=1)
