@@ -530,6 +530,18 @@ COMMANDS: dict[str, Run | Covered] = {
     'python -m benchmarks.curves table': Run(expect=r"\| push-wall-v3 \| kanweflow \| 0 \| 20000 \| 20/20"),
     'python -m benchmarks.curves plot': Run(overrides={"--out": "outputs/curves.png"}, creates=("outputs/curves.png",)),
     # docs/benchmarks.md: the object's points in the cloud.
+    # docs/benchmarks.md: sweep-into-v3 trained on the default clouds (support planes removed).
+    'kanweflow-record --env.type=metaworld_pointcloud --env.task=sweep-into-v3 --dataset.repo_id=local/sweep-into-v3 '
+    '--dataset.root=outputs/tier/sweep-into-v3/datasets/sweep-into-v3 --dataset.num_episodes=10 --dataset.seed=0': Run(),
+    'lerobot-train --dataset.repo_id=local/sweep-into-v3 --dataset.root=outputs/tier/sweep-into-v3/datasets/sweep-into-v3 '
+    '--output_dir=outputs/tier/sweep-into-v3/train/seed0 --steps=4000 --batch_size=32 --save_freq=2000 --log_freq=100 '
+    '--env_eval_freq=0 --num_workers=1 --dataset.streaming=true --seed=0 --policy.device=cpu --policy.push_to_hub=false '
+    '--wandb.enable=false --policy.type=kanweflow --policy.down_dims=[128,256,512] --policy.blocks_per_stage=1 '
+    '--policy.pointcloud_hidden_dims=[32,64,128]': Run(overrides={"--dataset.streaming": "false"}),
+    'lerobot-eval --policy.path=outputs/tier/sweep-into-v3/train/seed0/checkpoints/002000/pretrained_model '
+    '--env.type=metaworld_pointcloud --env.task=sweep-into-v3 --eval.n_episodes=20 --eval.batch_size=1 '
+    '--policy.device=cpu --seed=1000 --env.episode_length=200 --output_dir=outputs/tier/sweep-into-v3/eval/step002000': Run(
+        overrides={"--policy.path": "outputs/tier/sweep-into-v3/train/seed0/checkpoints/last/pretrained_model"}),
     'python -m benchmarks.object_points --tasks=sweep-into-v3,push-wall-v3 --points=1024,2048': Run(
         expect=r"\| sweep-into-v3 \| 64 \|"),
     'python -m benchmarks.object_points --tasks=basketball-v3,bin-picking-v3,box-close-v3,coffee-pull-v3,hammer-v3,'
