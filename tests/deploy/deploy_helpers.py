@@ -107,6 +107,14 @@ def cloud_checkpoint() -> Path:
     return _train(dataset, "cloud_policy", [])
 
 
+@functools.cache
+def task_conditioned_cloud_checkpoint() -> Path:
+    """`cloud_checkpoint`'s training with `--policy.task_conditioning=true`: its vocabulary is the dataset's
+    one task, "reach the point"."""
+    dataset = make_tiny_pointcloud_dataset(_WORKDIR / "cloud_data")
+    return _train(dataset, "task_cloud_policy", ["--policy.task_conditioning=true"])
+
+
 @pytest.fixture(scope="module")
 def checkpoint_root(tmp_path_factory) -> Path:
     """A policy server's --checkpoint_root holding a copy of the tiny cloud checkpoint as `cloud`."""

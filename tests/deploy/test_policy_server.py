@@ -7,6 +7,7 @@ import functools
 import logging
 import os
 import pickle
+import shutil
 import threading
 import time
 
@@ -93,9 +94,9 @@ class Client:
         chunks = self.m["transport"].send_bytes_in_chunks(data, self.m["pb2"].Observation)
         self.stub.SendObservations(chunks, timeout=DEADLINE_S)
 
-    def send(self, observation: dict, step: int):
+    def send(self, observation: dict, step: int, task: str = "reach"):
         timed = self.m["helpers"].TimedObservation(
-            timestamp=time.time(), timestep=step, observation={**observation, "task": "reach"}, must_go=True
+            timestamp=time.time(), timestep=step, observation={**observation, "task": task}, must_go=True
         )
         self.send_bytes(pickle.dumps(timed))
 
@@ -258,6 +259,30 @@ def test_the_server_serves_kanweflow_only(lerobot_async, server, robot, checkpoi
         assert refused.value.code() == grpc.StatusCode.INVALID_ARGUMENT and "kanweflow" in refused.value.details()
     finally:
         client.close()
+
+
+def test_a_task_conditioned_checkpoint_acts_on_the_clients_task_and_refuses_another(lerobot_async, robot, tmp_path):
+    from deploy_helpers import task_conditioned_cloud_checkpoint
+
+    module = lerobot_async["server"]
+    shutil.copytree(task_conditioned_cloud_checkpoint(), tmp_path / "root" / "cloud_task")
+    config = module.KANWeFlowPolicyServerConfig(
+        fps=10, inference_latency=0.0, obs_queue_timeout=1.0, checkpoint_root=str(tmp_path / "root")
+    )
+    grpc_server, _, port = module.start_server(config, port=0)
+    client = Client(lerobot_async, f"127.0.0.1:{port}")
+    try:
+        client.setup(robot, tmp_path / "root" / "cloud_task")
+        client.send(robot.get_observation(), 0, task="reach the point")
+        chunk = client.actions()
+        assert [a.get_timestep() for a in chunk] == [1, 2, 3]
+        with pytest.raises(grpc.RpcError) as refused:
+            client.send(robot.get_observation(), 1, task="push the block")
+        assert refused.value.code() == grpc.StatusCode.INVALID_ARGUMENT
+        assert "'push the block' is not one this policy was trained on" in refused.value.details()
+    finally:
+        client.close()
+        grpc_server.stop(grace=None)
 
 
 def test_lerobot_robot_client_drives_the_sim_robot(lerobot_async, server, checkpoint, tmp_path):
