@@ -8,6 +8,8 @@ Run from the repository root:
     python -m benchmarks --scale=paper --output_dir=outputs/benchmark_paper --device=cuda
     nohup python -m benchmarks --scale=curves --tasks=sweep-into-v3 --threads=1 \
         --output_dir=outputs/curves/sweep-into-v3 &                                        # docs/runs.md
+    nohup python -m benchmarks --scale=medium --skip_efficiency --threads=1 \
+        --output_dir=outputs/medium &                                                      # the medium tier
 
 1. Efficiency (Tables II, III): every arm built in this process, parameters, FLOPs, memory and
    batch-1 latency per chunk (CPU, and CUDA when present). Cached in `efficiency.json`.

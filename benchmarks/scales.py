@@ -2,8 +2,8 @@
 
 - `smoke`: minutes; one easy task, one seed, two arms with tiny widths, a handful of steps and episodes.
   It proves the chain record -> lerobot-train -> lerobot-eval per checkpoint -> report works.
-- `cpu`: a CPU-sized run: one task per Meta-World tier (the hard and very hard ones from Table III),
-  the two point-cloud arms at reduced widths (both backbones scaled down alike), 512-point clouds, 600
+- `cpu`: a CPU-sized run: one easy and one medium Meta-World task (the hard and very hard tiers are
+  kept for independent checks of the results: no scale trains on them but `paper`), the two point-cloud arms at reduced widths (both backbones scaled down alike), 512-point clouds, 600
   steps at batch 32 (about 15 epochs of 10 demos, 0.5% of the paper's 3000), 3 checkpoints of 10
   episodes of at most 200 steps. On a CPU, LeRobot's per-frame decoding of the clouds, not the network,
   bounds a training step, so two loader workers overlap it with the step. The efficiency tables still
@@ -28,6 +28,11 @@
   wall-clock. One run takes hours on a CPU: it is resumed from its
   last checkpoint when the same command is run again, and `--evaluate_saved` scores the checkpoints
   a run has saved so far. LeRobot's streaming reader with one worker feeds it (docs/speed.md).
+- `medium`: the whole Meta-World medium tier (LeRobot's `DIFFICULTY_TO_TASKS["medium"]`, eleven tasks,
+  against the paper's tier mean, Table I) under one recipe: the curves' demos, clouds, widths, reader
+  and evaluation, 12,000 steps for KAN-We-Flow and 6,000 for the FlowPolicy arm (the same wall-clock,
+  as in the curves), a checkpoint every 2,000 steps; seeds 0 and 1 (the FlowPolicy arm's seed 0 alone:
+  `--arms=flowpolicy --seeds=0`). Resumable like the curves.
 
 Step budgets given in epochs are converted with the recorded dataset's frame count (`steps_for`).
 """
@@ -143,10 +148,14 @@ class Scale:
         return replace(self, **changes)
 
 
-def _paper_tasks() -> tuple[str, ...]:
+def _tier_tasks(tier: str) -> tuple[str, ...]:
     from lerobot.envs.metaworld import DIFFICULTY_TO_TASKS
 
-    return tuple(task for tier in TIERS for task in DIFFICULTY_TO_TASKS[tier])
+    return tuple(DIFFICULTY_TO_TASKS[tier])
+
+
+def _paper_tasks() -> tuple[str, ...]:
+    return tuple(task for tier in TIERS for task in _tier_tasks(tier))
 
 
 def get_scale(name: str) -> Scale:
@@ -172,13 +181,7 @@ def get_scale(name: str) -> Scale:
     if name == "cpu":
         return Scale(
             name="cpu",
-            # One task per tier; the hard / very hard ones are Table III's.
-            tasks=(
-                "button-press-v3",
-                "hammer-v3",
-                "pick-out-of-hole-v3",
-                "stick-pull-v3",
-            ),
+            tasks=("button-press-v3", "hammer-v3"),
             seeds=(0,),
             arms=("kanweflow", "flowpolicy"),
             efficiency_arms=PAPER_ARMS,
@@ -251,7 +254,17 @@ def get_scale(name: str) -> Scale:
             # with one thread, against the demo widths' 0.34 (docs/benchmarks.md, "Learning curves").
             steps_by_arm={"flowpolicy": 10_000, "kanweflow_paper_widths": 8_000},
         )
+    if name == "medium":
+        return replace(
+            get_scale("curves"),
+            name="medium",
+            tasks=_tier_tasks("medium"),
+            arms=("kanweflow", "flowpolicy"),
+            seeds=(0, 1),
+            steps=12_000,
+            steps_by_arm={"flowpolicy": 6_000},
+        )
     raise ValueError(f"--scale: expected one of {', '.join(SCALES)}; got {name!r}")
 
 
-SCALES = ("smoke", "cpu", "paper", "objective", "curves")
+SCALES = ("smoke", "cpu", "paper", "objective", "curves", "medium")

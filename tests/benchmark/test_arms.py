@@ -106,6 +106,22 @@ def test_scales():
         get_scale("huge")
 
 
+def test_the_medium_scale_is_lerobots_medium_tier_and_no_scale_but_paper_trains_on_a_reserved_task():
+    from lerobot.envs.metaworld import DIFFICULTY_TO_TASKS
+
+    from benchmarks.scales import SCALES
+
+    medium = get_scale("medium")
+    assert set(medium.tasks) == set(DIFFICULTY_TO_TASKS["medium"]) and len(medium.tasks) == 11
+    assert medium.steps_for(500, "kanweflow") == (12_000, 2_000)
+    assert medium.steps_for(500, "flowpolicy") == (6_000, 2_000)
+    # door-open-v3 and the hard and very hard tiers are kept for independent checks of the results.
+    reserved = {"door-open-v3", *DIFFICULTY_TO_TASKS["hard"], *DIFFICULTY_TO_TASKS["very_hard"]}
+    for name in SCALES:
+        if name != "paper":
+            assert not reserved & set(get_scale(name).tasks), name
+
+
 def test_objective_scale_trains_every_arm_with_the_demos_budget():
     import importlib.util
     from pathlib import Path

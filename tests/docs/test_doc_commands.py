@@ -178,6 +178,7 @@ COMMANDS: dict[str, Run | Covered] = {
         "tests/benchmark/test_cli.py::test_smoke_scale_end_to_end",
         "the same command, into a tmp dir", slow=True),
     'nohup python -m benchmarks --scale=cpu --output_dir=outputs/benchmark_cpu &': Run(),
+    'nohup python -m benchmarks --scale=medium --skip_efficiency --threads=1 --output_dir=outputs/medium &': Run(),
     'python -m benchmarks --scale=paper --output_dir=outputs/benchmark_paper --device=cuda': Run(),
     'kanweflow-record --env.type=metaworld_pointcloud --env.task=button-press-v3 --env.num_points=512 '
     '--env.include_depth=true --env.include_pointcloud=true --dataset.repo_id=local/button_press_rgbd '
