@@ -113,8 +113,8 @@ def save_checkpoint_as_lerobot_main(checkpoint_dir: Path, policy, accelerator) -
     accelerator.wait_for_everyone()
 
 
-def trained_policy(steps: int = 2):
-    policy = tiny_policy.make_policy().train()
+def train(policy, steps: int, after_update=lambda: None):
+    """`steps` SGD steps of LeRobot's loop: the optimizer step, `policy.update()`, then `after_update()`."""
     optimizer = torch.optim.SGD(policy.get_optim_params(), lr=1e-2)
     for k in range(steps):
         torch.manual_seed(k)
@@ -123,7 +123,12 @@ def trained_policy(steps: int = 2):
         optimizer.step()
         optimizer.zero_grad()
         policy.update()
+        after_update()
     return policy
+
+
+def trained_policy(steps: int = 2):
+    return train(tiny_policy.make_policy().train(), steps)
 
 
 @pytest.mark.parametrize("rank", [1], indirect=True)
@@ -169,17 +174,9 @@ def train_with_lerobot_ema(policy, steps: int):
     then `EMAModel.step(policy.parameters())`. -> the EMA."""
     from diffusers.training_utils import EMAModel
 
-    optimizer = torch.optim.SGD(policy.get_optim_params(), lr=1e-2)
     ema = EMAModel(policy.parameters(), decay=0.9999, min_decay=0.0, update_after_step=0, use_ema_warmup=True,
                    inv_gamma=1.0, power=0.75)
-    for k in range(steps):
-        torch.manual_seed(k)
-        loss, _ = policy.forward(tiny_policy.training_batch(seed=k))
-        loss.backward()
-        optimizer.step()
-        optimizer.zero_grad()
-        policy.update()
-        ema.step(policy.parameters())
+    train(policy, steps, lambda: ema.step(policy.parameters()))
     return ema
 
 
