@@ -1,7 +1,7 @@
 """A Meta-World point-cloud env step and `lerobot-eval` with this checkout's plugin against an earlier commit's:
 
     python -m benchmarks.env_step --baseline=7f42e96                      # env steps at 512 and 1024 points
-    python -m benchmarks.env_step --baseline=7f42e96 --load=1             # the same beside a training's load
+    python -m benchmarks.env_step --baseline=7f42e96 --load=2             # the same beside two busy processes
     python -m benchmarks.env_step --baseline=7f42e96 --eval_episodes=20   # and lerobot-eval of 20 episodes
 
 The baseline commit's packages (`lerobot_kanweflow`, `lerobot_policy_kanweflow`) are unpacked into a
@@ -18,9 +18,9 @@ digest of their clouds shows whether they built the same clouds.
 the same env at `--eval_points`, one env at a time, on the CPU; the wall time of the command and
 LeRobot's own `eval_s` / `eval_ep_s`.
 
-`--load=K` runs K processes beside the measurement, each a loop of float32 matrix products on torch's
-default threads (what a `lerobot-train` on the same cores does to them). Every figure comes with the
-load average at its start; `--json PATH` keeps them all with the machine and both commits.
+`--load=K` runs K processes beside the measurement, each a loop of float32 matrix products that keeps
+about one core busy (K = 2 on two cores: what a `lerobot-train` beside does to them). Every figure
+comes with the load average at its start; `--json PATH` keeps them all with the machine and both commits.
 """
 
 from __future__ import annotations
@@ -40,7 +40,7 @@ from .report import hardware, source_revision, write_figures
 from .train_throughput import REPOSITORY, unpack_commit
 
 LEROBOT_EVAL = Path(sys.executable).parent / "lerobot-eval"
-# One matrix-product loop: a training's load on the cores beside the measurement.
+# One matrix-product loop: about one busy core beside the measurement.
 LOAD_LOOP = "import torch\na = torch.rand(512, 512)\nwhile True:\n    a = torch.tanh(a @ a)\n"
 
 
