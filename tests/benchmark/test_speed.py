@@ -91,9 +91,12 @@ def test_loader_rate_of_a_loader_with_known_batch_times(clock):
     # Map-style: the slow first batch is the untimed warm-up; five batches of 10 ms are timed.
     rate = data_path.loader_throughput(TimedLoader(clock, [], batch, first_ms, each_ms), batches, warmup_batches=1)
     assert rate == pytest.approx(batch * batches / (batches * each_ms / 1e3))
-    # Streaming: a training run waits for the buffer to fill, so the first batch is timed too.
-    rate = data_path.loader_throughput(TimedLoader(clock, Streaming(), batch, first_ms, each_ms), batches, warmup_batches=1)
+    # Streaming: a training run waits for the buffer to fill, so by default the first batch is timed too.
+    rate = data_path.loader_throughput(TimedLoader(clock, Streaming(), batch, first_ms, each_ms), batches)
     assert rate == pytest.approx(batch * batches / ((first_ms + (batches - 1) * each_ms) / 1e3))
+    # Its steady state: an explicit warm-up batch leaves the buffer's filling out.
+    rate = data_path.loader_throughput(TimedLoader(clock, Streaming(), batch, first_ms, each_ms), batches, warmup_batches=1)
+    assert rate == pytest.approx(batch * batches / (batches * each_ms / 1e3))
 
 
 def test_quick_run_reports_every_figure_and_the_backends_agree(tmp_path):
