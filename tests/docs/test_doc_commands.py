@@ -125,6 +125,9 @@ OVERRIDES: dict[str, dict[str, str]] = {
     # HEAD: a commit every checkout has (a shallow clone may lack the docs' baseline).
     "python -m benchmarks.train_throughput": {"--quick": "", "--baseline": "HEAD"},
     "python -m benchmarks.data_path": {"--quick": ""},
+    "python -m benchmarks.env_step": {"--baseline": "HEAD", "--steps": "3", "--warmup": "1", "--rounds": "1",
+                                      "--points": "64", "--eval_episodes": "1", "--eval_points": "64",
+                                      "--eval_episode_length": "3"},
     "python -m benchmarks.object_points": {"--episodes": "1", "--episode_length": "2", "--points": "64"},
     # Beyond smoke, the benchmark's success stage runs for hours: these run its scale selection and the
     # efficiency stage (paper widths) for one arm; the success stage is the smoke test's.
@@ -406,6 +409,12 @@ COMMANDS: dict[str, Run | Covered] = {
     'python -m benchmarks.train_throughput --baseline=f85cbf1 --widths=demo': Run(
         expect=r"quick/current_array2d/default +: .* the baseline's"),
     'python -m benchmarks.data_path': Run(expect=r"streaming_samples_per_s +: Array2D .* flat"),
+    'python -m benchmarks.env_step --baseline=7f42e96 --steps=150 --eval_episodes=20': Run(
+        expect=r"lerobot-eval: .* s per episode"),
+    'python -m benchmarks.env_step --baseline=7f42e96 --steps=150 --load=1 --eval_episodes=20': Run(
+        expect=r"lerobot-eval: .* s per episode"),
+    'python -m benchmarks.env_step --baseline=7f42e96 --steps=150 --rounds=1 --load=2': Run(
+        expect=r"1024 points: env step .* ms -> .* ms"),
     'make benchmark-gpu': Covered(
         "tests/benchmark/test_speed.py::test_quick_run_reports_every_figure_and_the_backends_agree",
         "needs a GPU; its two commands run at --quick sizes on the CPU there and in "
