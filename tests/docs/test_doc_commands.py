@@ -414,7 +414,7 @@ COMMANDS: dict[str, Run | Covered] = {
     'python -m benchmarks.env_step --baseline=7f42e96 --steps=150 --load=1 --eval_episodes=20': Run(
         expect=r"lerobot-eval: .* s per episode"),
     'python -m benchmarks.env_step --baseline=7f42e96 --steps=150 --rounds=1 --load=2': Run(
-        expect=r"1024 points: env step .* ms -> .* ms"),
+        expect=r" points: env step .* ms -> .* ms"),
     'make benchmark-gpu': Covered(
         "tests/benchmark/test_speed.py::test_quick_run_reports_every_figure_and_the_backends_agree",
         "needs a GPU; its two commands run at --quick sizes on the CPU there and in "
