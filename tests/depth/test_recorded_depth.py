@@ -29,6 +29,7 @@ from lerobot_cli import BIN, run, train_flags
 from lerobot.configs.video import DEPTH_QMAX
 from lerobot.datasets import LeRobotDataset
 
+from lerobot_kanweflow.cloud_layout import recorded_cloud_shape
 from lerobot_kanweflow.depth.calibration import load_calibration_file, parse_calibration
 from lerobot_kanweflow.depth.processor import DepthToPointCloudStep
 from lerobot_kanweflow.depth.sampling import sample_points
@@ -64,6 +65,11 @@ def corner_ray_length(camera) -> float:
         for u in (0, camera.width - 1)
         for v in (0, camera.height - 1)
     )
+
+
+def stored_cloud(dataset, frame) -> torch.Tensor:
+    """The frame's recorded env cloud as (N, 3): the recorder stores it flat, its (N, D) in the feature's info."""
+    return frame[CLOUD].reshape(recorded_cloud_shape(dataset.meta.features[CLOUD]))
 
 
 def distinct_points(cloud: torch.Tensor) -> torch.Tensor:
@@ -115,10 +121,10 @@ def test_the_step_cloud_of_a_stored_depth_map_is_the_env_cloud_within_the_quanti
     pairs = []
     for index in range(dataset.num_frames):
         frame = dataset[index]
-        ours = step.observation({DEPTH: frame[DEPTH][None]})[CLOUD][0]
+        ours, env = step.observation({DEPTH: frame[DEPTH][None]})[CLOUD][0], stored_cloud(dataset, frame)
         if unit == "mm":  # the millimetres the env built its cloud from
-            assert torch.equal(ours, frame[CLOUD])
-        pairs.append((distinct_points(ours), distinct_points(frame[CLOUD])))
+            assert torch.equal(ours, env)
+        pairs.append((distinct_points(ours), distinct_points(env)))
     assert dataset.num_frames > 60 and min(len(env) for _, env in pairs) > 100
     check_matches_the_env_cloud(pairs, calibration, delta_mm)
 
@@ -138,7 +144,7 @@ def test_farthest_point_samples_of_a_stored_depth_map_cover_the_env_cloud_like_i
     for index in range(0, dataset.num_frames, 8):
         frame = dataset[index]
         ours_all = distinct_points(everything.observation({DEPTH: frame[DEPTH][None]})[CLOUD][0])
-        env_all = distinct_points(frame[CLOUD])
+        env_all = distinct_points(stored_cloud(dataset, frame))
         ours = sampled.observation({DEPTH: frame[DEPTH][None]})[CLOUD][0]
         env = sample_points(env_all[None], torch.tensor([len(env_all)]), num_points)[0]
         cover = max(
