@@ -82,19 +82,27 @@ def _train(dataset, name: str, extra_flags: list[str]) -> Path:
 
 
 @functools.cache
+def _image_dataset():
+    return make_tiny_image_dataset(_WORKDIR / "image_data")
+
+
+@functools.cache
+def _cloud_dataset():
+    return make_tiny_pointcloud_dataset(_WORKDIR / "cloud_data")
+
+
+@functools.cache
 def image_checkpoint() -> Path:
     """A tiny KAN-We-Flow checkpoint trained on `observation.state` + `observation.images.corner2`."""
-    dataset = make_tiny_image_dataset(_WORKDIR / "image_data")
-    return _train(dataset, "image_policy", [f"--policy.image_resize_shape=[{SIM_IMAGE_SIZE},{SIM_IMAGE_SIZE}]"])
+    return _train(_image_dataset(), "image_policy", [f"--policy.image_resize_shape=[{SIM_IMAGE_SIZE},{SIM_IMAGE_SIZE}]"])
 
 
 @functools.cache
 def task_conditioned_image_checkpoint() -> Path:
     """`image_checkpoint`'s training with `--policy.task_conditioning=true`: its vocabulary is the dataset's
     one task, "reach"."""
-    dataset = make_tiny_image_dataset(_WORKDIR / "image_data")
     return _train(
-        dataset,
+        _image_dataset(),
         "task_image_policy",
         [f"--policy.image_resize_shape=[{SIM_IMAGE_SIZE},{SIM_IMAGE_SIZE}]", "--policy.task_conditioning=true"],
     )
@@ -103,16 +111,14 @@ def task_conditioned_image_checkpoint() -> Path:
 @functools.cache
 def cloud_checkpoint() -> Path:
     """A tiny KAN-We-Flow checkpoint trained on `observation.state` + `observation.pointcloud` (64, 3)."""
-    dataset = make_tiny_pointcloud_dataset(_WORKDIR / "cloud_data")
-    return _train(dataset, "cloud_policy", [])
+    return _train(_cloud_dataset(), "cloud_policy", [])
 
 
 @functools.cache
 def task_conditioned_cloud_checkpoint() -> Path:
     """`cloud_checkpoint`'s training with `--policy.task_conditioning=true`: its vocabulary is the dataset's
     one task, "reach the point"."""
-    dataset = make_tiny_pointcloud_dataset(_WORKDIR / "cloud_data")
-    return _train(dataset, "task_cloud_policy", ["--policy.task_conditioning=true"])
+    return _train(_cloud_dataset(), "task_cloud_policy", ["--policy.task_conditioning=true"])
 
 
 @pytest.fixture(scope="module")
