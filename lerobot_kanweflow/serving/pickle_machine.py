@@ -44,7 +44,8 @@ SLOT_BYTES = 8
 # Charged per dict or set insertion, memo entry and MARK: a hash table entry (or an empty list) and its growth.
 ENTRY_BYTES = 64
 INT64 = 1 << 63
-# How often (in opcodes) the decoder looks at its CPU time and lets other threads run: every ~0.05 ms.
+# How often (in opcodes) the decoder looks at its CPU time and lets other threads run: often enough that
+# another client's RPC gets the GIL back within a fraction of a millisecond, rarely enough to cost nothing.
 CPU_CHECK_OPCODES = 128
 # Opcode name -> (bytes of its length prefix, whether the length is signed, the type it builds,
 # the most bytes that object takes per byte of the argument, and per object).
