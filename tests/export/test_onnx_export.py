@@ -247,9 +247,10 @@ def test_an_export_of_the_old_layout_is_refused_with_the_advice_to_re_export(che
         policy.predict_action_chunk(observations(1), noise=noise(1))
 
 
+@pytest.mark.slow
 def test_a_task_conditioned_policy_exports_with_its_task_index(tmp_path):
     """The task index is a graph input: the exported chunks follow the task as eager ones do, and the
-    file records the vocabulary, so the int8 check samples known tasks."""
+    file records the vocabulary, so the int8 check samples known tasks. Slow: a second export."""
     from lerobot_kanweflow.configuration_kanweflow import OBS_TASK_INDEX
     from lerobot_kanweflow.export.onnx_export import export_onnx
 
