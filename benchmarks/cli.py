@@ -10,6 +10,8 @@ Run from the repository root:
         --output_dir=outputs/curves/sweep-into-v3 &                                        # docs/runs.md
     nohup python -m benchmarks --scale=medium --skip_efficiency --threads=1 \
         --output_dir=outputs/medium &                                                      # the medium tier
+    nohup python -m benchmarks --scale=medium --skip_efficiency --threads=1 --arms=kanweflow --seeds=0 \
+        --train_until=2000 --output_dir=outputs/medium &               # every task to its first checkpoint
 
 1. Efficiency (Tables II, III): every arm built in this process, parameters, FLOPs, memory and
    batch-1 latency per chunk (CPU, and CUDA when present). Cached in `efficiency.json`.
@@ -81,6 +83,12 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         action="store_true",
         help="train nothing: evaluate the checkpoints the runs have saved so far (a long run's curve so "
         "far, while it trains or between sessions)",
+    )
+    parser.add_argument(
+        "--train_until",
+        type=int,
+        help="stop each training at its checkpoint at this step and evaluate what it saved (every task's "
+        "early checkpoints before any task's late ones); the same command with a larger value resumes them",
     )
     parser.add_argument(
         "--skip_success",
@@ -226,7 +234,9 @@ def main(argv: list[str] | None = None) -> None:
 
     benchmark = None
     if not args.skip_success:
-        benchmark = SuccessBenchmark(scale, out, args.device, ledger, evaluate_saved=args.evaluate_saved)
+        benchmark = SuccessBenchmark(
+            scale, out, args.device, ledger, evaluate_saved=args.evaluate_saved, train_until=args.train_until
+        )
         with tqdm(
             total=benchmark.num_runs(tasks, arms),
             desc="success (Tables I/IV/V): runs",

@@ -14,6 +14,9 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
+# How often a run with a stopping point checks whether it has reached it.
+POLL_S = 5.0
+
 # Offline, headless, no experiment tracker: the environment every child command runs in.
 CHILD_ENV = {
     "HF_HUB_OFFLINE": "1",
@@ -33,19 +36,30 @@ class Run:
     command: tuple[str, ...]
     log: Path
     proof: Path  # exists only once the run has finished (LeRobot writes it last)
+    # True once the run has gone far enough for now (a training's intermediate checkpoint): the run is
+    # stopped there and stays not done, so a later benchmark resumes it.
+    stop_when: Callable[[], bool] | None = None
 
 
-def execute(command: tuple[str, ...], log: Path) -> int:
-    """Run `command` with its output in `log`; the exit status."""
+def execute(command: tuple[str, ...], log: Path, stop_when: Callable[[], bool] | None = None) -> int:
+    """Run `command` with its output in `log`; the exit status, or 0 if it was stopped by `stop_when`."""
     log.parent.mkdir(parents=True, exist_ok=True)
     with open(log, "w") as handle:
-        return subprocess.run(
-            command,
-            check=False,  # the caller reads the status and the log
-            stdout=handle,
-            stderr=subprocess.STDOUT,
-            env={**os.environ, **CHILD_ENV},
-        ).returncode
+        proc = subprocess.Popen(
+            command, stdout=handle, stderr=subprocess.STDOUT, env={**os.environ, **CHILD_ENV}
+        )
+        while True:
+            try:
+                return proc.wait(timeout=POLL_S if stop_when is not None else None)
+            except subprocess.TimeoutExpired:
+                if stop_when():
+                    proc.terminate()
+                    try:
+                        proc.wait(timeout=60)
+                    except subprocess.TimeoutExpired:
+                        proc.kill()
+                        proc.wait()
+                    return 0
 
 
 class Ledger:
@@ -62,14 +76,18 @@ class Ledger:
         return run.key in self.entries and run.proof.exists()
 
     def run(self, run: Run, before: Callable[[], None] | None = None) -> bool:
-        """Execute `run` unless it is done; True if it was executed. `before` clears a partial attempt."""
-        if self.is_done(run):
+        """Execute `run` unless it is done or has reached its stopping point; True if it was executed.
+        `before` clears a partial attempt. A run stopped at its stopping point is not recorded as done."""
+        if self.is_done(run) or (run.stop_when is not None and run.stop_when()):
             return False
         if before is not None:
             before()
         start = time.time()
-        status = self.executor(run.command, run.log)
+        extra = {} if run.stop_when is None else {"stop_when": run.stop_when}
+        status = self.executor(run.command, run.log, **extra)
         wall_s = time.time() - start
+        if status == 0 and run.stop_when is not None and run.stop_when() and not run.proof.exists():
+            return True
         if status != 0 or not run.proof.exists():
             tail = (
                 "\n".join(run.log.read_text().splitlines()[-30:])

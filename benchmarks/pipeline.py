@@ -166,6 +166,7 @@ class SuccessBenchmark:
         ledger: Ledger,
         progress: Callable[[str], None] = lambda key: None,
         evaluate_saved: bool = False,
+        train_until: int | None = None,
     ):
         self.scale = scale
         self.out = Path(output_dir)
@@ -174,6 +175,9 @@ class SuccessBenchmark:
         self.progress = progress
         # Train nothing; evaluate the checkpoints the runs have saved so far (a long run's curve so far).
         self.evaluate_saved = evaluate_saved
+        # Train each run only up to its checkpoint at this step, evaluating what it has saved, so every
+        # task's early checkpoints land before any task's late ones; a larger value later resumes them.
+        self.train_until = train_until
         # Filled run by run, so an interrupted benchmark still reports what it finished.
         self.results: dict = {}
 
@@ -258,7 +262,11 @@ class SuccessBenchmark:
         resume = last.exists()
         if resume:  # each attempt keeps its own log: together they time the whole run
             log = log.with_name(f"seed{seed}.resume{len(training_logs(self.out, task.name, arm.name, seed))}.log")
-        run = Run(key, resume_command(last) if resume else command, log, proof)
+        stop_when = None
+        if self.train_until is not None and self.train_until < steps:
+            def stop_when():
+                return last.exists() and int(last.parents[1].resolve().name) >= self.train_until
+        run = Run(key, resume_command(last) if resume else command, log, proof, stop_when)
 
         def clear_partial():
             if not resume:
@@ -267,11 +275,11 @@ class SuccessBenchmark:
                     stale.unlink()  # a resumed attempt of a run that is started over
 
         saved = checkpoint_steps(steps, save_freq)
-        if self.evaluate_saved:
+        if not self.evaluate_saved:
+            self.ledger.run(run, before=clear_partial)
+            self.progress(run.key)
+        if self.evaluate_saved or stop_when is not None:
             saved = [s for s in saved if (train_dir / "checkpoints" / step_id(s, steps) / "pretrained_model").is_dir()]
-            return train_dir, saved, steps
-        self.ledger.run(run, before=clear_partial)
-        self.progress(run.key)
         return train_dir, saved, steps
 
     def evaluate(

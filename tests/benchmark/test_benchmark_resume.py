@@ -6,13 +6,16 @@ runs unchanged; the tests count which commands are executed on a first run and o
 
 import json
 import shutil
+import sys
+import time
 from dataclasses import replace
 from pathlib import Path
 
 import pytest
 
 from benchmarks.arms import resolve_arms
-from benchmarks.ledger import Ledger, RunFailed
+from benchmarks import ledger as ledger_module
+from benchmarks.ledger import Ledger, RunFailed, execute
 from benchmarks.pipeline import (
     SuccessBenchmark,
     checkpoint_steps,
@@ -351,3 +354,77 @@ def test_checkpoint_records_add_up_the_attempts_to_their_last_checkpoints(tmp_pa
         4000: {"train_s": 1200.0, "loss": 0.025, "log10_acr_loss": -1.75},
         6000: {"train_s": 1830.0},  # no loss line in that attempt before its checkpoint
     }
+
+
+# --- `--train_until`: trainings stopped at an intermediate checkpoint, evaluated, and resumed later.
+
+
+class GradualTraining(FakeTools):
+    """A lerobot-train that saves its checkpoints one at a time, as LeRobot does (the checkpoint, then
+    the `last` link to it), and is stopped when the runner's `stop_when` says so."""
+
+    def __call__(self, command, log: Path, stop_when=None) -> int:
+        if Path(command[0]).name != "lerobot-train":
+            return super().__call__(command, log)
+        self.calls.append(command)
+        log.parent.mkdir(parents=True, exist_ok=True)
+        log.write_text("fake log line\n")
+        if any(arg.startswith("--resume") for arg in command):
+            checkpoints = Path(_flag(command, "config_path")).parents[2]
+            start = int(json.loads((checkpoints / "last" / "training_state" / "training_step.json").read_text())["step"])
+        else:
+            checkpoints, start = Path(_flag(command, "output_dir")) / "checkpoints", 0
+        for step in (s for s in (10, 20, 25) if s > start):
+            ckpt = checkpoints / f"{step:06d}"
+            (ckpt / "training_state").mkdir(parents=True)
+            (ckpt / "pretrained_model").mkdir()
+            (ckpt / "pretrained_model" / "train_config.json").write_text("{}")
+            (ckpt / "training_state" / "training_step.json").write_text(json.dumps({"step": step}))
+            last = checkpoints / "last"
+            last.unlink(missing_ok=True)
+            last.symlink_to(ckpt.name)
+            if stop_when is not None and stop_when():
+                return 0
+        return 0
+
+
+def _run_until(scale, out, tools, until):
+    benchmark = SuccessBenchmark(scale, out, "cpu", Ledger(out / "ledger.json", executor=tools), train_until=until)
+    results = benchmark.run([parse_task("reach-v3")], resolve_arms(["kanweflow"]))
+    return [c["step"] for c in results["reach-v3"]["arms"]["kanweflow"]["0"]["checkpoints"]]
+
+
+def test_a_run_stops_at_its_checkpoint_and_resumes_from_there(scale, tmp_path):
+    tools = GradualTraining()
+    assert _run_until(scale, tmp_path, tools, until=10) == [10]
+    assert tools.tools() == ["kanweflow-record", "lerobot-train", "lerobot-eval"]
+    assert not (tmp_path / "train" / "reach-v3" / "kanweflow" / "seed0" / "checkpoints" / "000020").exists()
+    entries = json.loads((tmp_path / "ledger.json").read_text())
+    assert "train/reach-v3/kanweflow/seed0" not in entries  # stopped, not done
+
+    tools = GradualTraining()
+    assert _run_until(scale, tmp_path, tools, until=10) == [10]  # already there: nothing runs again
+    assert tools.calls == []
+
+    assert _run_until(scale, tmp_path, tools, until=20) == [10, 20]
+    assert tools.tools() == ["lerobot-train", "lerobot-eval"]
+    assert any(arg.startswith("--resume") for arg in tools.calls[0])
+
+    tools = GradualTraining()
+    assert _run_until(scale, tmp_path, tools, until=None) == [10, 20, 25]
+    assert tools.tools() == ["lerobot-train", "lerobot-eval"]
+    assert "train/reach-v3/kanweflow/seed0" in json.loads((tmp_path / "ledger.json").read_text())
+
+
+def test_execute_terminates_the_command_once_its_stopping_point_is_reached(tmp_path, monkeypatch):
+    monkeypatch.setattr(ledger_module, "POLL_S", 0.05)
+    marker = tmp_path / "checkpoint"
+    script = f"import pathlib, time; pathlib.Path({str(marker)!r}).write_text('x'); time.sleep(60)"
+    start = time.monotonic()
+    status = execute((sys.executable, "-c", script), tmp_path / "log", stop_when=marker.exists)
+    assert status == 0
+    assert time.monotonic() - start < 30  # well before the command's own 60 s
+
+
+def test_execute_without_a_stopping_point_returns_the_exit_status(tmp_path):
+    assert execute((sys.executable, "-c", "raise SystemExit(3)"), tmp_path / "log") == 3
