@@ -4,6 +4,6 @@ Not part of the installed `lerobot_kanweflow` package (which never imports it); 
 
     python -m benchmarks --scale=smoke --output_dir=outputs/benchmark_smoke   # the paper's tables (cli.py)
     python -m benchmarks.speed --quick                                         # acting, training and data speed
-    python -m benchmarks.deploy_latency                                        # per-tick latency of the deploy paths
-    python -m benchmarks.depth_speed                                           # depth -> point cloud per frame
+    python -m benchmarks.speed.deploy_latency                                        # per-tick latency of the deploy paths
+    python -m benchmarks.speed.depth_speed                                           # depth -> point cloud per frame
 """

@@ -1,5 +1,5 @@
 """`python -m benchmarks`: the reproduction benchmark's command line (`cli.py`)."""
 
-from .cli import main
+from .paper.cli import main
 
 main()

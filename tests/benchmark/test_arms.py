@@ -11,8 +11,8 @@ from benchmarks.arms import (
     policy_flags,
     resolve_arms,
 )
-from benchmarks.efficiency import ACTION_FEATURE, METAWORLD_FEATURES
-from benchmarks.scales import CPU_WIDTHS, get_scale
+from benchmarks.paper.efficiency import ACTION_FEATURE, METAWORLD_FEATURES
+from benchmarks.paper.scales import CPU_WIDTHS, get_scale
 
 SHAPES = {key: tuple(ft.shape) for key, ft in METAWORLD_FEATURES.items()}
 
@@ -109,7 +109,7 @@ def test_scales():
 def test_the_medium_scale_is_lerobots_medium_tier_and_no_scale_but_paper_trains_on_a_reserved_task():
     from lerobot.envs.metaworld import DIFFICULTY_TO_TASKS
 
-    from benchmarks.scales import SCALES
+    from benchmarks.paper.scales import SCALES
 
     medium = get_scale("medium")
     assert set(medium.tasks) == set(DIFFICULTY_TO_TASKS["medium"]) and len(medium.tasks) == 11
@@ -126,7 +126,7 @@ def test_objective_scale_trains_every_arm_with_the_demos_budget():
     import importlib.util
     from pathlib import Path
 
-    from benchmarks.scales import DEMO_WIDTHS
+    from benchmarks.paper.scales import DEMO_WIDTHS
 
     scale = get_scale("objective")
     assert scale.tasks == ("button-press-v3", "sweep-into-v3") and scale.seeds == (0,)
@@ -160,7 +160,7 @@ def test_the_online_weights_variant_is_kanweflow_acting_without_its_ema(tmp_path
     from lerobot.policies.factory import make_policy_config
 
     from benchmarks.arms import training_arm
-    from benchmarks.scales import OBJECTIVE_ARMS, PAPER_ARMS
+    from benchmarks.paper.scales import OBJECTIVE_ARMS, PAPER_ARMS
 
     variant, base = ARMS["kanweflow_online_weights"], ARMS["kanweflow"]
     assert training_arm(variant) is base and training_arm(base) is base
@@ -180,7 +180,7 @@ def test_the_online_weights_variant_is_kanweflow_acting_without_its_ema(tmp_path
 def test_the_paper_widths_arm_ignores_the_scales_widths():
     from lerobot.policies.factory import make_policy_config
 
-    from benchmarks.scales import DEMO_WIDTHS, PAPER_ARMS
+    from benchmarks.paper.scales import DEMO_WIDTHS, PAPER_ARMS
 
     def config(name):
         return make_policy_config(

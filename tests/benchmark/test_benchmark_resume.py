@@ -14,14 +14,14 @@ from pathlib import Path
 import pytest
 
 from benchmarks.arms import resolve_arms
-from benchmarks import ledger as ledger_module
-from benchmarks.ledger import Ledger, RunFailed, execute
-from benchmarks.pipeline import (
+from benchmarks.paper import ledger as ledger_module
+from benchmarks.paper.ledger import Ledger, RunFailed, execute
+from benchmarks.paper.pipeline import (
     SuccessBenchmark,
     checkpoint_steps,
     parse_task,
 )
-from benchmarks.scales import get_scale
+from benchmarks.paper.scales import get_scale
 
 SUCCESS_BY_STEP = {10: 20.0, 20: 60.0, 25: 40.0}
 
@@ -230,7 +230,7 @@ def test_evaluate_saved_leaves_out_an_arm_without_a_checkpoint_yet(scale, tmp_pa
 
 
 def test_two_processes_sharing_a_ledger_keep_each_others_entries(tmp_path):
-    from benchmarks.ledger import Run
+    from benchmarks.paper.ledger import Run
 
     path = tmp_path / "ledger.json"
     training, evaluating = (Ledger(path, executor=lambda command, log: 0) for _ in range(2))
@@ -332,7 +332,7 @@ def test_a_variant_listed_alone_trains_its_base_arm_once_and_resumes(scale, tmp_
 
 
 def test_checkpoint_records_add_up_the_attempts_to_their_last_checkpoints(tmp_path):
-    from benchmarks.pipeline import checkpoint_records
+    from benchmarks.paper.pipeline import checkpoint_records
 
     first, resumed = tmp_path / "seed0.log", tmp_path / "seed0.resume1.log"
     first.write_text(

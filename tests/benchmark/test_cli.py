@@ -8,7 +8,7 @@ from pathlib import Path
 
 import pytest
 
-from benchmarks.cli import main
+from benchmarks.paper.cli import main
 
 REPO = Path(__file__).resolve().parents[2]
 
@@ -95,7 +95,7 @@ def test_smoke_scale_end_to_end(tmp_path):
 
 
 def test_efficiency_only_run_and_its_cache(tmp_path, monkeypatch):
-    from benchmarks import efficiency
+    from benchmarks.paper import efficiency
 
     calls = []
 

@@ -1,10 +1,10 @@
-"""The curves record in git (`benchmarks/curves.py`): merging a report, the docs table, the figure."""
+"""The curves record in git (`benchmarks/paper/curves.py`): merging a report, the docs table, the figure."""
 
 import json
 
 import pytest
 
-from benchmarks import curves
+from benchmarks.paper import curves
 
 
 def checkpoint(step, pc_success, **logged):
@@ -150,7 +150,7 @@ def test_equal_hours_pools_the_seeds_both_arms_ran_at_the_nearest_checkpoints():
 
 
 def test_the_docs_show_the_records_table():
-    # docs/benchmarks.md's learning-curve tables are `python -m benchmarks.curves table` pasted: they
+    # docs/benchmarks.md's learning-curve tables are `python -m benchmarks.paper.curves table` pasted: they
     # must change with the record.
     docs = (curves.RECORD.parents[1] / "benchmarks.md").read_text()
     assert "\n".join(curves.table(curves.load(curves.RECORD))) in docs

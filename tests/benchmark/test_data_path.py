@@ -10,7 +10,7 @@ from conftest import TINY_POLICY_KWARGS, make_tiny_pointcloud_dataset
 
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
-from benchmarks import data_path
+from benchmarks.speed import data_path
 from benchmarks.synthetic_dataset import write_synthetic_dataset
 from lerobot_kanweflow import KANWeFlowConfig
 

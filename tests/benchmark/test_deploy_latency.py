@@ -1,4 +1,4 @@
-"""`python -m benchmarks.deploy_latency`: its table states the raw samples' statistics, and a real run
+"""`python -m benchmarks.speed.deploy_latency`: its table states the raw samples' statistics, and a real run
 times what each row names (the sample counts follow from the ticks; a network tick costs more than a pop)."""
 
 import re
@@ -6,7 +6,7 @@ import re
 import numpy as np
 import pytest
 
-from benchmarks import deploy_latency
+from benchmarks.speed import deploy_latency
 
 ROW = re.compile(r"^  (.+?)\s+median\s+([\d.]+) ms\s+p90\s+([\d.]+) ms\s+\((\d+) samples\)$")
 

@@ -7,7 +7,7 @@ import torch
 from torch import nn
 
 from benchmarks.arms import ARMS
-from benchmarks.efficiency import (
+from benchmarks.paper.efficiency import (
     MIN_CALLS,
     build_policy,
     chunk_fn,
@@ -15,7 +15,7 @@ from benchmarks.efficiency import (
     efficiency_table,
     timed_latency,
 )
-from benchmarks.scales import TINY_WIDTHS
+from benchmarks.paper.scales import TINY_WIDTHS
 
 
 def test_flops_of_a_linear_layer_by_hand():

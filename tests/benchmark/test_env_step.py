@@ -1,10 +1,10 @@
-"""benchmarks.env_step's plumbing: each version's figures come from that version's plugin, and one
+"""benchmarks.speed.env_step's plumbing: each version's figures come from that version's plugin, and one
 version's run sees the same clouds every time. (The timings are printed by the command, not tested.)"""
 
 import pytest
 
-from benchmarks import env_step
-from benchmarks.train_throughput import REPOSITORY
+from benchmarks.speed import env_step
+from benchmarks.speed.train_throughput import REPOSITORY
 
 
 @pytest.mark.slow

@@ -1,4 +1,4 @@
-"""`python -m benchmarks.expert_gap`: a saved policy acting as lerobot-eval runs it, the expert asked at every step."""
+"""`python -m benchmarks.diagnostics.expert_gap`: a saved policy acting as lerobot-eval runs it, the expert asked at every step."""
 
 import numpy as np
 import pytest
@@ -8,7 +8,7 @@ pytest.importorskip("metaworld")
 
 from tiny_policy import POINTS, save_checkpoint  # noqa: E402
 
-from benchmarks import expert_gap  # noqa: E402
+from benchmarks.diagnostics import expert_gap  # noqa: E402
 from lerobot_kanweflow.envs.configs import MetaworldPointCloudEnvConfig  # noqa: E402
 
 TASK = "push-wall-v3"

@@ -4,7 +4,7 @@ import math
 
 import pytest
 
-from benchmarks.metrics import (
+from benchmarks.paper.metrics import (
     aggregate_seeds,
     mean_std,
     sr_metrics,
@@ -52,7 +52,7 @@ def test_aggregate_seeds():
 
 
 def test_wilson_interval_closed_forms_and_scipy():
-    from benchmarks.metrics import wilson_interval
+    from benchmarks.paper.metrics import wilson_interval
 
     z2 = 1.959963984540054**2
     # 0 of n: [0, z^2 / (n + z^2)]; n of n: [n / (n + z^2), 1].
@@ -68,7 +68,7 @@ def test_wilson_interval_closed_forms_and_scipy():
 
 
 def test_successes_from_percent_and_bad_input():
-    from benchmarks.metrics import successes, wilson_interval
+    from benchmarks.paper.metrics import successes, wilson_interval
 
     assert successes(35.0, 20) == 7 and successes(100.0, 3) == 3 and successes(100 / 3, 3) == 1
     with pytest.raises(ValueError, match="whole number"):

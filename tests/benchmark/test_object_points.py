@@ -1,4 +1,4 @@
-"""`python -m benchmarks.object_points`: cloud points near a Meta-World task's object."""
+"""`python -m benchmarks.diagnostics.object_points`: cloud points near a Meta-World task's object."""
 
 import functools
 
@@ -7,7 +7,7 @@ import pytest
 
 pytest.importorskip("metaworld")
 
-from benchmarks import object_points  # noqa: E402
+from benchmarks.diagnostics import object_points  # noqa: E402
 
 
 def test_counts_span_none_to_every_point():

@@ -2,12 +2,12 @@
 
 import json
 
-from benchmarks.report import success_summary, write_report
-from benchmarks.scales import get_scale
+from benchmarks.paper.report import success_summary, write_report
+from benchmarks.paper.scales import get_scale
 
 
 def _run(rates, episodes=10):
-    from benchmarks.metrics import sr_metrics
+    from benchmarks.paper.metrics import sr_metrics
 
     return {
         "train_dir": "t",
@@ -159,7 +159,7 @@ def test_report_files_label_ours_and_paper(tmp_path):
 def test_the_report_records_the_commit_and_dirty_state_of_the_code(tmp_path):
     import subprocess
 
-    from benchmarks.report import source_revision
+    from benchmarks.figures import source_revision
 
     def git(*args):
         return subprocess.run(["git", *args], cwd=repo, check=True, capture_output=True, text=True).stdout.strip()

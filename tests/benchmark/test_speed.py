@@ -8,8 +8,9 @@ import numpy as np
 import pytest
 import torch
 
-from benchmarks import data_path, speed
-from benchmarks.speed import count_ops, measure_latency
+from benchmarks.speed import data_path
+from benchmarks.speed import overview as speed
+from benchmarks.speed.overview import count_ops, measure_latency
 
 class FakeClock:
     """`time.perf_counter` / `time.process_time` stand-ins that only move when `sleep` is called: the

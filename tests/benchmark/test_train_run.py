@@ -1,4 +1,4 @@
-"""benchmarks.train_run against a stand-in `lerobot-train` that prints LeRobot's log lines at known times."""
+"""benchmarks.speed.train_run against a stand-in `lerobot-train` that prints LeRobot's log lines at known times."""
 
 import os
 import stat
@@ -6,7 +6,7 @@ import time
 
 import pytest
 
-from benchmarks import train_run
+from benchmarks.speed import train_run
 
 
 def test_the_timing_lines_of_a_lerobot_train_log_are_read_and_others_skipped():

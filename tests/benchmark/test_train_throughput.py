@@ -1,11 +1,11 @@
-"""benchmarks.train_throughput's part that needs no training run: the baseline's files.
+"""benchmarks.speed.train_throughput's part that needs no training run: the baseline's files.
 (The command itself runs at --quick sizes as a docs command, tests/docs/test_doc_commands.py.)"""
 
 import subprocess
 
 import pytest
 
-from benchmarks import train_throughput
+from benchmarks.speed import train_throughput
 
 
 def test_the_baseline_is_the_commits_files(tmp_path):

@@ -1,9 +1,9 @@
-"""benchmarks.training_step at --quick sizes: every setting is timed and, with the point encoder's no-grad
+"""benchmarks.speed.training_step at --quick sizes: every setting is timed and, with the point encoder's no-grad
 passes forced into several chunks, the 3-step loss trajectory equals the whole-batch one."""
 
 import json
 
-from benchmarks import training_step
+from benchmarks.speed import training_step
 from lerobot_kanweflow.model import point_encoder
 
 

@@ -13,7 +13,7 @@ from conftest import TINY_POLICY_KWARGS
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
 from lerobot.policies.factory import make_policy, make_pre_post_processors
 
-from benchmarks import data_path
+from benchmarks.speed import data_path
 from benchmarks.synthetic_dataset import write_synthetic_dataset
 from lerobot_kanweflow import KANWeFlowConfig
 from lerobot_kanweflow import cloud_layout

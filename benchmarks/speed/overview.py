@@ -44,8 +44,8 @@ from torch import Tensor, nn
 from torch.utils._python_dispatch import TorchDispatchMode
 from torch.utils.flop_counter import FlopCounterMode
 
-from .arms import ARMS, arm_overrides, override_flags
-from .report import source_revision, write_figures
+from ..arms import ARMS, arm_overrides, override_flags
+from ..figures import source_revision, write_figures
 
 NUM_POINTS = 1024
 SECTIONS = ("act", "unet", "train", "diffusion", "data", "bounds")
@@ -441,7 +441,7 @@ def train_figures(arm_name: str, batch_sizes: tuple[int, ...], device: str, args
 def data_figures(device: str, args) -> dict:
     """Loader samples/s per process (map-style and streaming) and a short lerobot-train run."""
     from . import data_path
-    from .synthetic_dataset import write_synthetic_dataset
+    from ..synthetic_dataset import write_synthetic_dataset
     from .train_run import train_run
 
     config = build_policy("kanweflow", "cpu", quick=True).config  # only its delta indices matter here

@@ -1,8 +1,8 @@
 """The training step before and after each speed lever, side by side in one process (docs/speed.md):
 
-    python -m benchmarks.training_step                # demo and paper widths, 512 and 1024 points
-    python -m benchmarks.training_step --quick        # tiny widths: checks the plumbing
-    python -m benchmarks.training_step --device=cuda  # a GPU (batch 128 there, as the paper trains)
+    python -m benchmarks.speed.training_step                # demo and paper widths, 512 and 1024 points
+    python -m benchmarks.speed.training_step --quick        # tiny widths: checks the plumbing
+    python -m benchmarks.speed.training_step --device=cuda  # a GPU (batch 128 there, as the paper trains)
 
 For every (widths, cloud size) it builds the policy `lerobot-train` trains (Meta-World features,
 batch 32) and runs, for each lever setting, from the same seed:
@@ -43,9 +43,9 @@ from pathlib import Path
 
 import torch
 
-from .report import source_revision, write_figures
-from .scales import DEMO_WIDTHS
-from .speed import QUICK_WIDTHS, random_batch, update_step
+from ..figures import source_revision, write_figures
+from ..paper.scales import DEMO_WIDTHS
+from .overview import QUICK_WIDTHS, random_batch, update_step
 
 # examples/demo.py's SMALL_MODEL, and the config defaults (the paper's widths).
 WIDTHS = {"demo": DEMO_WIDTHS["rwkv_kan"], "paper": {}}
@@ -157,7 +157,7 @@ def step_times(
 
 
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
-    parser = argparse.ArgumentParser(prog="python -m benchmarks.training_step", description=__doc__,
+    parser = argparse.ArgumentParser(prog="python -m benchmarks.speed.training_step", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--quick", action="store_true", help="tiny widths, 64 points, a few steps")
     parser.add_argument("--device", default="cpu", help="torch device (cpu, cuda)")

@@ -6,14 +6,12 @@ values equal the SR1 of its Tables IV/V (Pen 68.0, Door 83.0).
 """
 
 import json
-import os
-import platform
 import shlex
-import subprocess
 from pathlib import Path
 
 from . import paper_reference as paper
-from .arms import ARMS
+from ..arms import ARMS
+from ..figures import hardware, source_revision
 from .metrics import aggregate_seeds, successes, wilson_interval
 
 SR_KEYS = ("SR1", "SR3", "SR5")
@@ -21,68 +19,6 @@ SR_KEYS = ("SR1", "SR3", "SR5")
 
 def fmt(pair) -> str:
     return "-" if pair is None else f"{pair[0]:.1f} ± {pair[1]:.1f}"
-
-
-def hardware() -> dict:
-    import torch
-
-    cpu = platform.processor() or platform.machine()
-    cpuinfo = Path("/proc/cpuinfo")
-    if cpuinfo.exists():
-        names = [
-            line.split(":", 1)[1].strip()
-            for line in cpuinfo.read_text().splitlines()
-            if line.startswith("model name")
-        ]
-        cpu = names[0] if names else cpu
-    import os
-
-    info = {
-        "cpu": cpu,
-        "cpu_count": os.cpu_count(),
-        "torch_threads": torch.get_num_threads(),
-        "torch": torch.__version__,
-        "python": platform.python_version(),
-        "platform": platform.platform(),
-    }
-    try:
-        from importlib.metadata import version
-
-        info["lerobot"] = version("lerobot")
-    except Exception:  # noqa: BLE001 (the version is informative only)
-        info["lerobot"] = "unknown"
-    if torch.cuda.is_available():
-        info["gpu"] = torch.cuda.get_device_name(0)
-    return info
-
-
-def write_figures(figures: dict, path: Path | None) -> None:
-    """Stamp the load average at the end on `figures["machine"]` and, given a path, write them there as JSON."""
-    figures["machine"]["load_average_end"] = os.getloadavg()
-    if path is not None:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        path.write_text(json.dumps(figures, indent=1, default=str))
-
-
-def source_revision(directory: Path | None = None) -> dict:
-    """The git commit of the code that produced the report and whether its checkout had uncommitted changes.
-
-    directory: inside the checkout to read; default the one holding these benchmarks. Outside a git
-    checkout (e.g. an exported copy of the repository): {"commit": None, "dirty": None}.
-    `changes` lists `git status --porcelain` lines (ignored files, such as outputs/, are not among them).
-    """
-    cwd = Path(directory) if directory is not None else Path(__file__).resolve().parent
-
-    def git(*args: str) -> str:
-        done = subprocess.run(["git", *args], cwd=cwd, capture_output=True, text=True, check=True, timeout=30)
-        return done.stdout.rstrip("\n")
-
-    try:
-        commit = git("rev-parse", "HEAD")
-        changes = git("status", "--porcelain").splitlines()
-    except (OSError, subprocess.SubprocessError):
-        return {"commit": None, "dirty": None, "changes": []}
-    return {"commit": commit, "dirty": bool(changes), "changes": changes}
 
 
 def _revision_line(revision: dict) -> str:

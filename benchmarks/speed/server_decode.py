@@ -1,4 +1,4 @@
-"""What the policy server's decoder costs per observation: `python -m benchmarks.server_decode`.
+"""What the policy server's decoder costs per observation: `python -m benchmarks.speed.server_decode`.
 
 Decodes one pickled `TimedObservation` as LeRobot's `robot_client` sends it (the sim robot's state and
 a 1024-point cloud; then with a 640x480 RGB and depth frame added) with `restricted_pickle.loads` and

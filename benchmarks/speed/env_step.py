@@ -1,8 +1,8 @@
 """A Meta-World point-cloud env step and `lerobot-eval` with this checkout's plugin against an earlier commit's:
 
-    python -m benchmarks.env_step --baseline=7f42e96                      # env steps at 512 and 1024 points
-    python -m benchmarks.env_step --baseline=7f42e96 --load=2             # the same beside two busy processes
-    python -m benchmarks.env_step --baseline=7f42e96 --eval_episodes=20   # and lerobot-eval of 20 episodes
+    python -m benchmarks.speed.env_step --baseline=7f42e96                      # env steps at 512 and 1024 points
+    python -m benchmarks.speed.env_step --baseline=7f42e96 --load=2             # the same beside two busy processes
+    python -m benchmarks.speed.env_step --baseline=7f42e96 --eval_episodes=20   # and lerobot-eval of 20 episodes
 
 The baseline commit's packages (`lerobot_kanweflow`, `lerobot_policy_kanweflow`) are unpacked into a
 temporary folder and put first on `PYTHONPATH` of a child process; each version's figures come from
@@ -36,7 +36,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from .report import hardware, source_revision, write_figures
+from ..figures import hardware, source_revision, write_figures
 from .train_throughput import REPOSITORY, unpack_commit
 
 LEROBOT_EVAL = Path(sys.executable).parent / "lerobot-eval"
@@ -91,7 +91,7 @@ def save_checkpoint(directory: Path, points: int) -> None:
     from lerobot_kanweflow import KANWeFlowConfig, KANWeFlowPolicy
     from lerobot_kanweflow.processor_kanweflow import make_kanweflow_pre_post_processors
 
-    from .speed import QUICK_WIDTHS
+    from .overview import QUICK_WIDTHS
 
     torch.manual_seed(0)
     shapes = {"observation.state": (9,), "observation.pointcloud": (points, 3), "action": (4,)}
@@ -129,7 +129,7 @@ def in_child(code_root: Path, workdir: Path, *worker_args: str) -> dict:
 
     `workdir`: the child's working directory, outside this checkout (`python -m` puts it first on sys.path).
     """
-    done = subprocess.run([sys.executable, "-m", "benchmarks.env_step", "--worker", *worker_args],
+    done = subprocess.run([sys.executable, "-m", "benchmarks.speed.env_step", "--worker", *worker_args],
                           env=child_environment(code_root), cwd=workdir, capture_output=True, text=True)
     if done.returncode != 0:
         raise RuntimeError(f"worker {worker_args} failed:\n{done.stderr[-3000:]}")
@@ -160,7 +160,7 @@ def start_load(processes: int) -> list[subprocess.Popen]:
 
 
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
-    parser = argparse.ArgumentParser(prog="python -m benchmarks.env_step", description=__doc__,
+    parser = argparse.ArgumentParser(prog="python -m benchmarks.speed.env_step", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--baseline", help="the commit to compare this checkout against")
     parser.add_argument("--task", default="reach-v3", help="Meta-World task")

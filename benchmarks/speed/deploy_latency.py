@@ -1,4 +1,4 @@
-"""Per-control-tick latency of the three deployment paths: `python -m benchmarks.deploy_latency`.
+"""Per-control-tick latency of the three deployment paths: `python -m benchmarks.speed.deploy_latency`.
 
 On the sim robot (`kanweflow_sim_metaworld`, RGB camera + state) with a KAN-We-Flow policy (the
 paper's widths, random weights, state + one RGB camera; or `--policy_path`), through LeRobot's own
@@ -34,8 +34,8 @@ from pathlib import Path
 
 import torch
 
-from .report import source_revision
-from .saved_policy import load_saved_policy
+from ..figures import source_revision
+from ..saved_policy import load_saved_policy
 
 # LeRobot's async-inference modules create ./logs when imported; keep it out of the caller's directory.
 LOG_DIR = Path(tempfile.gettempdir()) / "kanweflow_deploy_latency_logs"

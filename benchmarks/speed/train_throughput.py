@@ -1,8 +1,8 @@
 """`lerobot-train`'s samples/s with this checkout's plugin against an earlier commit's, side by side:
 
-    python -m benchmarks.train_throughput --baseline=f85cbf1
-    python -m benchmarks.train_throughput --baseline=f85cbf1 --widths=demo   # the demo's widths only
-    python -m benchmarks.train_throughput --baseline=f85cbf1 --quick   # tiny widths: checks the plumbing
+    python -m benchmarks.speed.train_throughput --baseline=f85cbf1
+    python -m benchmarks.speed.train_throughput --baseline=f85cbf1 --widths=demo   # the demo's widths only
+    python -m benchmarks.speed.train_throughput --baseline=f85cbf1 --quick   # tiny widths: checks the plumbing
 
 The baseline commit's package is unpacked into a temporary folder (`git archive`) and put first on
 `PYTHONPATH`, so LeRobot's plugin discovery imports it instead of the installed one; everything else
@@ -19,7 +19,7 @@ Runs alternate between the versions over `--rounds` rounds, so that a change of 
 both alike. Each run is one row: its version, widths, `OMP_NUM_THREADS` and the figures. `--json PATH` keeps them
 all with the machine, its load and both commits. The version `current_bf16` is this checkout with
 `--policy.use_amp=true` (the forward pass under bfloat16 autocast): not the same numerics, so an
-option, measured beside the exact levers (its loss deviation: `benchmarks.training_step`).
+option, measured beside the exact levers (its loss deviation: `benchmarks.speed.training_step`).
 """
 
 from __future__ import annotations
@@ -33,15 +33,15 @@ import tarfile
 import tempfile
 from pathlib import Path
 
-from .arms import override_flags
-from .cli import comma_list
-from .report import source_revision, write_figures
-from .scales import DEMO_WIDTHS
-from .speed import QUICK_WIDTHS as SPEED_QUICK_WIDTHS
-from .synthetic_dataset import write_synthetic_dataset
+from ..arms import override_flags
+from ..figures import source_revision, write_figures
+from ..flags import comma_list
+from ..paper.scales import DEMO_WIDTHS
+from .overview import QUICK_WIDTHS as SPEED_QUICK_WIDTHS
+from ..synthetic_dataset import write_synthetic_dataset
 from .train_run import train_run
 
-REPOSITORY = Path(__file__).resolve().parent.parent
+REPOSITORY = Path(__file__).resolve().parents[2]
 # examples/demo.py's widths and the config defaults (the paper's); for --quick, benchmarks.speed's.
 WIDTHS = {"demo": DEMO_WIDTHS["rwkv_kan"], "paper": {}}
 QUICK_WIDTHS = {"quick": SPEED_QUICK_WIDTHS["rwkv_kan"]}
@@ -78,7 +78,7 @@ def run_with_code(code_root: Path, dataset_root: Path, output_dir: Path, flags: 
 
 
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
-    parser = argparse.ArgumentParser(prog="python -m benchmarks.train_throughput", description=__doc__,
+    parser = argparse.ArgumentParser(prog="python -m benchmarks.speed.train_throughput", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--baseline", required=True, help="the commit to compare this checkout against")
     parser.add_argument("--rounds", type=int, default=1)

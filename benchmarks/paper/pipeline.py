@@ -22,7 +22,7 @@ from dataclasses import dataclass
 from datetime import datetime
 from pathlib import Path
 
-from .arms import Arm, arm_overrides, policy_flags, training_arm
+from ..arms import Arm, arm_overrides, policy_flags, training_arm
 from .commands import eval_command, record_command, resume_command, train_command
 from .ledger import Ledger, Run
 from .metrics import sr_metrics

@@ -1,4 +1,4 @@
-"""`python -m benchmarks.object_points`: how many cloud points land on a Meta-World task's object.
+"""`python -m benchmarks.diagnostics.object_points`: how many cloud points land on a Meta-World task's object.
 
 The policy's state is the gripper's alone (DP3's 9-d state), so the object it must move is seen only
 through the point cloud, and farthest point sampling spreads the cloud's points by surface area, of
@@ -7,7 +7,7 @@ which a small object has little. Along the scripted expert's episodes (the demos
 vector, entries 4-6) are counted; distinct, because a crop with fewer points than the cloud's size
 is filled by repeating points, which adds no information:
 
-    python -m benchmarks.object_points --tasks=sweep-into-v3,push-wall-v3 --points=1024,2048
+    python -m benchmarks.diagnostics.object_points --tasks=sweep-into-v3,push-wall-v3 --points=1024,2048
 
 Beside the counts, the same count at reset among every valid point of the crop, before sampling (what
 the sampling has to choose from), and the largest share of a frame's distinct points within any
@@ -17,7 +17,7 @@ surfaces (`--support_planes=remove`, `lerobot_kanweflow/depth/support_planes.py`
 counts on the crop box alone (DP3's clouds, and every cloud recorded before the field), whose floor
 `--crop_min` can raise above the platform instead:
 
-    python -m benchmarks.object_points --tasks=sweep-into-v3 --support_planes=keep
+    python -m benchmarks.diagnostics.object_points --tasks=sweep-into-v3 --support_planes=keep
 
 With `--checkpoint` (a trained policy's pretrained_model directory, one task, its cloud size), also
 how many of its point encoder's max-pooled channels the object's points win on those frames: the
@@ -33,8 +33,8 @@ import numpy as np
 
 from lerobot_kanweflow.depth.support_planes import SUPPORT_PLANE_MODES
 
-from .cli import comma_list
-from .saved_policy import load_saved_policy, observation_batch
+from ..flags import comma_list
+from ..saved_policy import load_saved_policy, observation_batch
 
 
 def densest_height_share(heights: np.ndarray, band: float) -> float:
@@ -136,7 +136,7 @@ def encoder_channel_winners(checkpoint: Path) -> tuple[Callable[[dict], np.ndarr
 
 
 def main(argv: list[str] | None = None) -> list[dict]:
-    parser = argparse.ArgumentParser(prog="python -m benchmarks.object_points", description=__doc__,
+    parser = argparse.ArgumentParser(prog="python -m benchmarks.diagnostics.object_points", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--tasks", default="sweep-into-v3,push-wall-v3", help="comma list of Meta-World tasks")
     parser.add_argument("--points", default="1024", help="comma list of cloud sizes")

@@ -21,8 +21,8 @@ import time
 import torch
 from lerobot.configs.types import FeatureType, PolicyFeature
 
-from .arms import Arm, arm_overrides
-from .speed import count_flops, measure_latency
+from ..arms import Arm, arm_overrides
+from ..speed.overview import count_flops, measure_latency
 
 METAWORLD_FEATURES = {
     "observation.state": PolicyFeature(type=FeatureType.STATE, shape=(9,)),

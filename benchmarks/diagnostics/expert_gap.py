@@ -1,4 +1,4 @@
-"""`python -m benchmarks.expert_gap`: where a trained Meta-World policy leaves its scripted expert.
+"""`python -m benchmarks.diagnostics.expert_gap`: where a trained Meta-World policy leaves its scripted expert.
 
 A policy that fits its demos (low training loss) and still fails in closed loop drifts into states
 the demos never show. To see where, the checkpoint acts in its env as `lerobot-eval` runs it
@@ -12,7 +12,7 @@ first x and y actions with the expert's (the object's position is drawn per rese
 hand's start is fixed, so a policy that heads for the object at once varies its first move with the
 expert's):
 
-    python -m benchmarks.expert_gap --checkpoint=outputs/.../checkpoints/010000/pretrained_model --task=push-wall-v3
+    python -m benchmarks.diagnostics.expert_gap --checkpoint=outputs/.../checkpoints/010000/pretrained_model --task=push-wall-v3
 
 Reset seeds from 1000 by default, those of the curves' evaluations; the expert's own episodes from
 the same seeds come first, as the reference.
@@ -26,7 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .saved_policy import load_saved_policy, observation_batch
+from ..saved_policy import load_saved_policy, observation_batch
 
 # The object counts as moved once its centre is this far (m) from where the episode started.
 MOVED_M = 0.02
@@ -121,7 +121,7 @@ def summary_row(name: str, episodes: list[dict]) -> str:
 
 
 def main(argv: list[str] | None = None) -> dict:
-    parser = argparse.ArgumentParser(prog="python -m benchmarks.expert_gap", description=__doc__,
+    parser = argparse.ArgumentParser(prog="python -m benchmarks.diagnostics.expert_gap", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--checkpoint", type=Path, required=True, help="a pretrained_model directory")
     parser.add_argument("--task", required=True, help="the Meta-World task it was trained on")

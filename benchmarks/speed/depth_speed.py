@@ -1,4 +1,4 @@
-"""Per-frame cost of depth -> point cloud: `python -m benchmarks.depth_speed`.
+"""Per-frame cost of depth -> point cloud: `python -m benchmarks.speed.depth_speed`.
 
 Times `lerobot_kanweflow.depth.pointcloud.depth_to_pointcloud` (what the preprocessor's
 `DepthToPointCloudStep` runs: unit conversion, back-projection, validity and crop masks, packing, sampling) for each sampling
@@ -21,9 +21,9 @@ from lerobot_kanweflow.depth.calibration import parse_calibration
 from lerobot_kanweflow.depth.pointcloud import depth_to_pointcloud
 from lerobot_kanweflow.depth.sampling import SAMPLING_METHODS
 
-from .cli import check_device
-from .report import hardware
-from .speed import measure_latency
+from ..figures import hardware
+from ..flags import check_device
+from .overview import measure_latency
 
 DEPTH_KEY = "observation.images.top_depth"
 # Focal lengths: Meta-World's 45-degree camera at 128 px; a RealSense D435 colour stream at 640x480.

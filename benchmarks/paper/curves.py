@@ -1,12 +1,12 @@
-"""`python -m benchmarks.curves`: the learning curves that docs/benchmarks.md publishes, kept in git.
+"""`python -m benchmarks.paper.curves`: the learning curves that docs/benchmarks.md publishes, kept in git.
 
 A `--scale=curves` run keeps its checkpoints and evaluations in its output dir (`outputs/`, not in
 git), which a later working session's machine may not have. So what is published is collected from
 each run's report into `docs/data/curves.json`, and the docs' table and figure are drawn from there:
 
-    python -m benchmarks.curves collect --output_dir=outputs/curves/push-wall-v3 --trained_at=<commit>
-    python -m benchmarks.curves table
-    python -m benchmarks.curves plot
+    python -m benchmarks.paper.curves collect --output_dir=outputs/curves/push-wall-v3 --trained_at=<commit>
+    python -m benchmarks.paper.curves table
+    python -m benchmarks.paper.curves plot
 
 Two wall-clocks per checkpoint: the run's own from its logs (`train_s`, including whatever shared
 the machine with it) and the steps times the arm's `lerobot-train` step time on the idle machine
@@ -20,8 +20,8 @@ from pathlib import Path
 from .metrics import successes, sr_metrics
 from .report import interval_cell, plot_success
 
-RECORD = Path(__file__).resolve().parents[1] / "docs" / "data" / "curves.json"
-FIGURE = Path(__file__).resolve().parents[1] / "docs" / "images" / "curves.png"
+RECORD = Path(__file__).resolve().parents[2] / "docs" / "data" / "curves.json"
+FIGURE = Path(__file__).resolve().parents[2] / "docs" / "images" / "curves.png"
 # What a checkpoint keeps from the report: its evaluation, and the training logs' wall-clock and losses.
 CHECKPOINT_KEYS = (
     "step",
@@ -193,7 +193,7 @@ def plot(record: dict, path: Path) -> Path:
 
 
 def main(argv: list[str] | None = None) -> None:
-    parser = argparse.ArgumentParser(prog="python -m benchmarks.curves", description=__doc__,
+    parser = argparse.ArgumentParser(prog="python -m benchmarks.paper.curves", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--record", type=Path, default=RECORD, help="the curves record (JSON)")
     commands = parser.add_subparsers(dest="command", required=True)

@@ -9,14 +9,14 @@ through a `DataLoader` configured as `lerobot-train` configures it (map-style: L
 - `loader_throughput`: samples/s of the loader in this process.
 - `order_statistics`: per-batch episode diversity and index gaps of a sample order, to compare the
   streaming reader's shuffle buffer with the map-style sampler's full permutation.
-- `python -m benchmarks.data_path`: the two cloud layouts side by side, the same content written once
+- `python -m benchmarks.speed.data_path`: the two cloud layouts side by side, the same content written once
   as an (N, 3) `Array2D` feature (datasets recorded before) and once flat as `kanweflow-record` writes
   it (`lerobot_kanweflow.cloud_layout`): LeRobot's cost of one cloud from a row to a tensor, and the
   map-style and streaming readers' samples/s in this process, alternating between the layouts over
   `--rounds` rounds so that a change of machine load hits both alike.
 
-    python -m benchmarks.data_path                 # 20 episodes of 100 frames, 1024-point clouds
-    python -m benchmarks.data_path --quick         # a small dataset: checks the plumbing
+    python -m benchmarks.speed.data_path                 # 20 episodes of 100 frames, 1024-point clouds
+    python -m benchmarks.speed.data_path --quick         # a small dataset: checks the plumbing
 """
 
 from __future__ import annotations
@@ -158,7 +158,7 @@ def layout_figures(root: Path, config, quick: bool) -> dict[str, float]:
 
 
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
-    parser = argparse.ArgumentParser(prog="python -m benchmarks.data_path", description=__doc__,
+    parser = argparse.ArgumentParser(prog="python -m benchmarks.speed.data_path", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--rounds", type=int, default=2)
     parser.add_argument("--points", type=int, default=1024, help="points per cloud")
@@ -170,8 +170,8 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
 def main(argv: list[str] | None = None) -> dict:
     from lerobot_kanweflow import KANWeFlowConfig
 
-    from .report import source_revision, write_figures
-    from .synthetic_dataset import write_synthetic_dataset
+    from ..figures import source_revision, write_figures
+    from ..synthetic_dataset import write_synthetic_dataset
 
     args = parse_args(argv)
     episodes, length, points, rounds = (4, 20, 64, 1) if args.quick else (20, 100, args.points, args.rounds)

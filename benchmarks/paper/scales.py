@@ -40,7 +40,7 @@ Step budgets given in epochs are converted with the recorded dataset's frame cou
 import math
 from dataclasses import dataclass, field, replace
 
-from .arms import ARMS, TRAINING_ONLY_ARMS
+from ..arms import ARMS, TRAINING_ONLY_ARMS
 
 PAPER_SEEDS = (0, 42, 100)
 TIERS = ("easy", "medium", "hard", "very_hard")
