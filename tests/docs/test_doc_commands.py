@@ -711,6 +711,18 @@ def test_every_documented_command_is_known():
     assert not gone, f"COMMANDS entries no page shows any more (remove them): {gone}"
 
 
+RESULTS_PAGE_MAX_BYTES = 12 * 1024
+
+
+def test_the_results_page_stays_small():
+    """docs/results.md holds the current figures only (the history is in git): at most 12 KB."""
+    size = len((REPO / "docs" / "results.md").read_bytes())
+    assert size <= RESULTS_PAGE_MAX_BYTES, (
+        f"docs/results.md is {size} bytes, over {RESULTS_PAGE_MAX_BYTES}: keep the current figures only "
+        "(raw data goes to docs/data/results.json)"
+    )
+
+
 def is_slow_marked(decorators: list[ast.expr]) -> bool:
     """Whether decorators (or a module's `pytestmark` value) include `pytest.mark.slow`."""
     return any(
