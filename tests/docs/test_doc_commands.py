@@ -159,23 +159,6 @@ COMMANDS: dict[str, Run | Covered] = {
     '--batch_size=128 --steps=20000 --output_dir=outputs/train/reach_kanweflow --policy.push_to_hub=false': Run(),
     'lerobot-eval --policy.path=outputs/train/reach_kanweflow/checkpoints/last/pretrained_model '
     '--env.type=metaworld_pointcloud --env.task=reach-v3 --eval.n_episodes=20': Run(),
-    'kanweflow-record --env.type=metaworld_pointcloud --env.task=reach-v3,button-press-v3 '
-    '--dataset.repo_id=local/two_tasks --dataset.root=data/two_tasks --dataset.num_episodes=10': Run(),
-    'lerobot-train --policy.type=kanweflow --policy.task_conditioning=true --dataset.repo_id=local/two_tasks '
-    '--dataset.root=data/two_tasks --batch_size=128 --steps=20000 --output_dir=outputs/train/two_tasks '
-    '--policy.push_to_hub=false': Run(),
-    'lerobot-eval --policy.path=outputs/train/two_tasks/checkpoints/last/pretrained_model '
-    '--env.type=metaworld_pointcloud --env.task=reach-v3,button-press-v3 --eval.n_episodes=20': Run(
-        expect=r"Press a button|button-press-v3"),
-    "kanweflow-record --env.type=metaworld_pointcloud --env.task=reach-v3 --env.include_depth=true "
-    "--env.include_pointcloud=false --dataset.repo_id=local/reach_depth --dataset.root=data/reach_depth "
-    "--dataset.num_episodes=10": Run(creates=("data/reach_depth/meta/depth_calibration.json",)),
-    "lerobot-train --policy.type=kanweflow --dataset.repo_id=local/reach_depth --dataset.root=data/reach_depth "
-    "--policy.depth.calibration_path=data/reach_depth/meta/depth_calibration.json --batch_size=128 --steps=20000 "
-    "--output_dir=outputs/train/reach_depth --policy.push_to_hub=false": Run(),
-    "lerobot-rollout --strategy.type=base --policy.path=outputs/train/reach_depth/checkpoints/last/pretrained_model "
-    "--robot.type=kanweflow_sim_metaworld --robot.task=reach-v3 --fps=10 --duration=30 --inference.type=rtc "
-    "--inference.queue_threshold=1": Run(),
     # docs/benchmarks.md
     'python -m benchmarks --scale=smoke --output_dir=outputs/benchmark_smoke': Covered(
         "tests/benchmark/test_cli.py::test_smoke_scale_end_to_end",
@@ -183,35 +166,36 @@ COMMANDS: dict[str, Run | Covered] = {
     'nohup python -m benchmarks --scale=cpu --output_dir=outputs/benchmark_cpu &': Run(),
     'nohup python -m benchmarks --scale=medium --skip_efficiency --threads=1 --output_dir=outputs/medium &': Run(),
     'python -m benchmarks --scale=paper --output_dir=outputs/benchmark_paper --device=cuda': Run(),
-    'kanweflow-record --env.type=metaworld_pointcloud --env.task=button-press-v3 --env.num_points=512 '
-    '--env.include_depth=true --env.include_pointcloud=true --dataset.repo_id=local/button_press_rgbd '
-    '--dataset.root=data/button_press_rgbd --dataset.num_episodes=10': Run(),
-    'lerobot-train --policy.type=kanweflow --dataset.repo_id=local/button_press_rgbd '
-    '--dataset.root=data/button_press_rgbd '
-    '--policy.depth.calibration_path=data/button_press_rgbd/meta/depth_calibration.json '
-    '--policy.depth.num_points=512 --policy.input_features=\'{"observation.state": {"type": "STATE", "shape": '
-    '[9]}, "observation.images.corner2_depth": {"type": "VISUAL", "shape": [1, 128, 128]}}\' '
-    "--policy.down_dims='[128,256,512]' --policy.blocks_per_stage=1 "
-    "--policy.pointcloud_hidden_dims='[32,64,128]' --steps=1000 --batch_size=32 --num_workers=2 "
-    '--save_freq=1000 --log_freq=100 --env_eval_freq=0 --seed=0 --policy.device=cpu '
-    '--policy.push_to_hub=false --wandb.enable=false --output_dir=outputs/train/button_press_from_depth': Run(),
-    'lerobot-train --policy.type=kanweflow --dataset.repo_id=local/button_press_rgbd '
-    '--dataset.root=data/button_press_rgbd --policy.input_features=\'{"observation.state": {"type": "STATE", '
-    '"shape": [9]}, "observation.pointcloud": {"type": "STATE", "shape": [512, 3]}}\' '
-    "--policy.down_dims='[128,256,512]' --policy.blocks_per_stage=1 "
-    "--policy.pointcloud_hidden_dims='[32,64,128]' --steps=1000 --batch_size=32 --num_workers=2 "
-    '--save_freq=1000 --log_freq=100 --env_eval_freq=0 --seed=0 --policy.device=cpu '
-    '--policy.push_to_hub=false --wandb.enable=false --output_dir=outputs/train/button_press_from_clouds': Run(),
-    'lerobot-eval --policy.path=outputs/train/button_press_from_depth/checkpoints/last/pretrained_model '
-    '--env.type=metaworld_pointcloud --env.task=button-press-v3 --env.include_depth=true '
-    '--env.include_pointcloud=false --eval.n_episodes=20 --eval.batch_size=1 --policy.device=cpu '
-    '--output_dir=outputs/eval/button_press_from_depth': Run(),
-    'lerobot-eval --policy.path=outputs/train/button_press_from_clouds/checkpoints/last/pretrained_model '
-    '--env.type=metaworld_pointcloud --env.task=button-press-v3 --env.num_points=512 --eval.n_episodes=20 '
-    '--eval.batch_size=1 --policy.device=cpu --output_dir=outputs/eval/button_press_from_clouds': Run(),
-    'lerobot-edit-dataset --repo_id=local/button_press_rgbd --root=data/button_press_rgbd '
-    '--new_repo_id=local/button_press_clouds --new_root=data/button_press_clouds '
-    '--operation.type=remove_feature --operation.feature_names=\'["observation.images.corner2_depth"]\'': Run(),
+    'nohup python -m benchmarks --scale=objective --output_dir=outputs/benchmark_objective &': Run(),
+    'nohup python -m benchmarks --scale=objective --arms=kanweflow,kanweflow_online_weights '
+    '--skip_efficiency --output_dir=outputs/ema_study &': Run(),
+    'python -m benchmarks.speed --json outputs/speed/cpu.json': Run(),
+    'python -m benchmarks.speed --sections=act --no-compile --onnx-profile': Run(),
+    'python -m benchmarks.training_step': Run(expect=r"no_grad_chunks"),
+    'python -m benchmarks.train_throughput --baseline=f85cbf1': Run(expect=r"quick/current/1 +: .* the baseline's"),
+    'python -m benchmarks.data_path': Run(expect=r"streaming_samples_per_s +: Array2D .* flat"),
+    'python -m benchmarks.env_step --baseline=7f42e96 --steps=150 --eval_episodes=20': Run(
+        expect=r"lerobot-eval: .* s per episode"),
+    'python -m benchmarks.depth_speed --device=cpu': Run(),
+    'python -m benchmarks.server_decode': Run(expect=r"restricted_pickle\.loads +median"),
+    'python -m benchmarks.deploy_latency --ticks=60': Run(),
+    'make benchmark-gpu': Covered(
+        "tests/benchmark/test_speed.py::test_quick_run_reports_every_figure_and_the_backends_agree",
+        "needs a GPU; its two commands run at --quick sizes on the CPU there and in "
+        "tests/benchmark/test_training_step.py"),
+    'python -m benchmarks.speed --quick --compile-backend=eager --json '
+    'outputs/speed/quick.json': Run(),
+    'python -m benchmarks.object_points --tasks=sweep-into-v3,push-wall-v3 --points=1024,2048': Run(
+        expect=r"\| sweep-into-v3 \| 64 \|"),
+    'nohup python -m benchmarks --scale=curves --tasks=push-wall-v3 --arms=kanweflow --skip_efficiency '
+    '--threads=1 --output_dir=outputs/curves/push-wall-v3 &': Run(),
+    'python -m benchmarks --scale=curves --tasks=push-wall-v3 --arms=kanweflow,flowpolicy --skip_efficiency '
+    '--threads=1 --evaluate_saved --output_dir=outputs/curves/push-wall-v3': Run(),
+    'python -m benchmarks.curves collect --output_dir=outputs/curves/push-wall-v3 --trained_at=6fc3bb7': Covered(
+        "tests/benchmark/test_curves.py::test_cli_collect_round_trip_and_clear_errors",
+        "it writes the repository's record; the test merges a report into a scratch one"),
+    'python -m benchmarks.curves table': Run(expect=r"\| push-wall-v3 \| kanweflow \| 0 \| 20000 \| 20/20"),
+    'python -m benchmarks.curves plot': Run(overrides={"--out": "outputs/curves.png"}, creates=("outputs/curves.png",)),
     # docs/deploy.md
     'pip install ".[sim,async]"': Covered(
         ".ci/run",
@@ -264,15 +248,22 @@ COMMANDS: dict[str, Run | Covered] = {
     '--policy.path=outputs/deploy/train_depth/checkpoints/last/pretrained_model '
     '--robot.type=kanweflow_sim_metaworld --robot.task=reach-v3 --fps=10 --duration=30 --inference.type=rtc '
     '--inference.queue_threshold=1': Run(),
-    'kanweflow-set-calibration --policy.path=outputs/deploy/train_depth/checkpoints/last/pretrained_model '
-    '--calibration=outputs/deploy/sim_calibration.json --output=outputs/deploy/train_depth_recalibrated': Run(
-        creates=("outputs/deploy/train_depth_recalibrated/config.json",)),
-    'lerobot-rollout --strategy.type=base '
-    '--policy.path=outputs/deploy/train_image/checkpoints/last/pretrained_model '
-    '--robot.type=kanweflow_sim_metaworld --robot.task=reach-v3 --rename_map=\'{"observation.images.corner2": '
-    '"observation.image"}\' --fps=10 --duration=30 --use_torch_compile=true': Covered(
-        "tests/deploy/test_rollout.py::test_lerobot_rollout_with_torch_compile",
-        "the same rollout with a tiny image checkpoint: compiling takes minutes on a CPU", slow=True),
+    'pip install ".[export]"': Covered(
+        ".ci/run",
+        "`make setup` installs every extra; the extras' names are checked by "
+        "test_install_commands_name_extras_that_exist"),
+    "kanweflow-export --policy.path=outputs/deploy/train_depth/checkpoints/last/pretrained_model": Run(
+        creates=("outputs/deploy/train_depth/checkpoints/last/pretrained_model/model.onnx",)),
+    "lerobot-rollout --strategy.type=base --policy.path=outputs/deploy/train_depth/checkpoints/last/pretrained_model "
+    "--policy.inference.backend=onnxruntime --robot.type=kanweflow_sim_metaworld --robot.task=reach-v3 --fps=10 "
+    "--duration=30 --inference.type=rtc --inference.queue_threshold=1": Run(),
+    'kanweflow-export --policy.path=outputs/demo/train/checkpoints/last/pretrained_model --quantize=int8': Run(
+        creates=("outputs/demo/train/checkpoints/last/pretrained_model/model.int8.onnx",)),
+    'lerobot-eval --policy.path=outputs/demo/train/checkpoints/last/pretrained_model '
+    '--policy.inference.backend=onnxruntime '
+    '--policy.inference.onnx_path=outputs/demo/train/checkpoints/last/pretrained_model/model.int8.onnx '
+    '--policy.device=cpu --env.type=metaworld_pointcloud --env.task=button-press-v3 --env.num_points=512 '
+    '--eval.n_episodes=2 --eval.batch_size=1 --output_dir=outputs/demo/eval_onnx_int8': Run(),
     'lerobot-rollout --strategy.type=base '
     '--policy.path=outputs/train/so101_depth/checkpoints/last/pretrained_model --robot.type=so101_follower '
     '--robot.port=/dev/ttyACM0 --robot.id=my_follower --robot.cameras="{ front: {type: intelrealsense, '
@@ -290,13 +281,63 @@ COMMANDS: dict[str, Run | Covered] = {
         "tests/deploy/test_policy_server.py::test_lerobot_robot_client_drives_the_sim_robot",
         "needs a Koch arm, a RealSense and a GPU; the test drives the sim robot with LeRobot's RobotClient "
         "through our server"),
-    "kanweflow-export --policy.path=outputs/deploy/train_depth/checkpoints/last/pretrained_model": Run(
-        creates=("outputs/deploy/train_depth/checkpoints/last/pretrained_model/model.onnx",)),
-    "lerobot-rollout --strategy.type=base --policy.path=outputs/deploy/train_depth/checkpoints/last/pretrained_model "
-    "--policy.inference.backend=onnxruntime --robot.type=kanweflow_sim_metaworld --robot.task=reach-v3 --fps=10 "
-    "--duration=30 --inference.type=rtc --inference.queue_threshold=1": Run(),
-    'python -m benchmarks.deploy_latency --ticks=60': Run(),
-    # docs/depth.md
+    # docs/design.md
+    'lerobot-train '
+    '--config_path=outputs/train/reach_kanweflow/checkpoints/last/pretrained_model/train_config.json '
+    '--resume=true': Run(
+        overrides={"--steps": "3"},
+        creates=("outputs/train/reach_kanweflow/checkpoints/000003/pretrained_model/model.safetensors",)),
+    'accelerate launch --multi_gpu --num_processes 2 $(which lerobot-train) --policy.type=kanweflow '
+    '--dataset.repo_id=local/reach_pc --dataset.root=data/reach_pc --batch_size=64 '
+    '--output_dir=outputs/train/reach_kanweflow_ddp --policy.push_to_hub=false': Run(
+        overrides={"--steps": "2", "--batch_size": "2", "--num_workers": "0", "--policy.device": "cpu"},
+        creates=("outputs/train/reach_kanweflow_ddp/checkpoints/000002/pretrained_model/model.safetensors",)),
+    # docs/results.md
+    'nohup python -m benchmarks --scale=curves --tasks=push-wall-v3 --arms=flowpolicy --skip_efficiency '
+    '--threads=1 --output_dir=outputs/curves/push-wall-v3 &': Run(),
+    'kanweflow-record --env.type=metaworld_pointcloud --env.task=sweep-into-v3 --dataset.repo_id=local/sweep-into-v3 '
+    '--dataset.root=outputs/tier/sweep-into-v3/datasets/sweep-into-v3 --dataset.num_episodes=10 --dataset.seed=0': Run(),
+    'lerobot-train --dataset.repo_id=local/sweep-into-v3 --dataset.root=outputs/tier/sweep-into-v3/datasets/sweep-into-v3 '
+    '--output_dir=outputs/tier/sweep-into-v3/train/seed0 --steps=4000 --batch_size=32 --save_freq=2000 --log_freq=100 '
+    '--env_eval_freq=0 --num_workers=1 --dataset.streaming=true --seed=0 --policy.device=cpu --policy.push_to_hub=false '
+    '--wandb.enable=false --policy.type=kanweflow --policy.down_dims=[128,256,512] --policy.blocks_per_stage=1 '
+    '--policy.pointcloud_hidden_dims=[32,64,128]': Run(overrides={"--dataset.streaming": "false"}),
+    'lerobot-eval --policy.path=outputs/tier/sweep-into-v3/train/seed0/checkpoints/002000/pretrained_model '
+    '--env.type=metaworld_pointcloud --env.task=sweep-into-v3 --eval.n_episodes=20 --eval.batch_size=1 '
+    '--policy.device=cpu --seed=1000 --env.episode_length=200 --output_dir=outputs/tier/sweep-into-v3/eval/step002000': Run(
+        overrides={"--policy.path": "outputs/tier/sweep-into-v3/train/seed0/checkpoints/last/pretrained_model"}),
+    'python -m benchmarks.train_throughput --baseline=f85cbf1 --widths=demo': Run(
+        expect=r"quick/current_array2d/default +: .* the baseline's"),
+    # docs/training.md
+    'lerobot-train --policy.type=kanweflow --dataset.repo_id=local/button-press-v3_pointcloud '
+    '--dataset.root=outputs/demo/dataset --dataset.streaming=true --num_workers=1 --batch_size=32 --steps=20 '
+    '--log_freq=10 --save_checkpoint=false --env_eval_freq=0 --policy.push_to_hub=false --wandb.enable=false '
+    '--output_dir=outputs/streaming_check': Run(overrides={"--num_workers": "1", "--log_freq": "1"}, expect=r"step:2 "),
+    'kanweflow-record --env.type=metaworld_pointcloud --env.task=reach-v3,button-press-v3 '
+    '--dataset.repo_id=local/two_tasks --dataset.root=data/two_tasks --dataset.num_episodes=10': Run(),
+    'lerobot-train --policy.type=kanweflow --policy.task_conditioning=true --dataset.repo_id=local/two_tasks '
+    '--dataset.root=data/two_tasks --batch_size=128 --steps=20000 --output_dir=outputs/train/two_tasks '
+    '--policy.push_to_hub=false': Run(),
+    'lerobot-eval --policy.path=outputs/train/two_tasks/checkpoints/last/pretrained_model '
+    '--env.type=metaworld_pointcloud --env.task=reach-v3,button-press-v3 --eval.n_episodes=20': Run(
+        expect=r"Press a button|button-press-v3"),
+    'kanweflow-record --env.type=metaworld_pointcloud --env.task=reach-v3 --dataset.repo_id=local/reach_pc '
+    '--dataset.root=outputs/datasets/reach_pc --dataset.num_episodes=10': Run(),
+    'kanweflow-view-cloud --repo_id=local/reach_pc --root=outputs/datasets/reach_pc --episode=0 --frame=0 '
+    '--output=outputs/reach_cloud.png': Run(creates=("outputs/reach_cloud.png",)),
+    'python -m lerobot_kanweflow.cloud_layout --root=outputs/datasets/reach_pc_old '
+    '--output_root=outputs/datasets/reach_pc_flat': Covered(
+        "tests/plugin/test_cloud_layout.py::test_the_converted_dataset_yields_the_same_clouds_frame_for_frame",
+        "needs a dataset with (N, D) clouds, which the recorder no longer writes; the test converts one written so"),
+    'kanweflow-record --env.type=metaworld_pointcloud --env.task=reach-v3 --dataset.repo_id=local/reach_pc '
+    '--dataset.root=outputs/datasets/reach_pc --dataset.num_episodes=12 --resume=true': Run(
+        overrides={"--dataset.num_episodes": "2"}),
+    'minari download D4RL/door/expert-v2': Covered(
+        "tests/envs/test_minari_conversion.py::test_converts_recorded_states_into_point_cloud_episodes",
+        "the download needs the network; the test writes a Minari dataset of its own and converts it"),
+    'kanweflow-record --env.type=adroit_pointcloud --env.task=door --source=minari '
+    '--minari.dataset_path=~/.minari/datasets/D4RL/door/expert-v2 --dataset.repo_id=local/door_pc '
+    '--dataset.root=outputs/datasets/door_pc --dataset.num_episodes=10': ADROIT,
     'kanweflow-record --env.type=metaworld_pointcloud --env.task=reach-v3 --env.include_depth=true '
     '--env.include_pointcloud=false --dataset.repo_id=local/reach_rgbd --dataset.root=data/reach_rgbd '
     '--dataset.num_episodes=10': Run(),
@@ -318,292 +359,12 @@ COMMANDS: dict[str, Run | Covered] = {
     'kanweflow-set-calibration --policy.path=outputs/train/kanweflow_depth/checkpoints/last/pretrained_model '
     '--calibration=calibration.json --output=outputs/train/kanweflow_depth_recalibrated': Run(
         creates=("outputs/train/kanweflow_depth_recalibrated/config.json",)),
-    'python -m benchmarks.depth_speed --device=cpu': Run(),
     'python -m lerobot_kanweflow.depth.conversion --repo_id=local/reach_rgbd --root=data/reach_rgbd '
     '--calibration=calibration.json --output_repo_id=local/reach_clouds --output_root=data/reach_clouds '
     '--depth_num_points=1024 --depth_sampling=fps': Run(),
     'lerobot-train --policy.type=kanweflow --dataset.repo_id=local/reach_clouds '
     '--dataset.root=data/reach_clouds --batch_size=64 --steps=20000 '
     '--output_dir=outputs/train/kanweflow_clouds --policy.push_to_hub=false': Run(),
-    # docs/design.md
-    'lerobot-train '
-    '--config_path=outputs/train/reach_kanweflow/checkpoints/last/pretrained_model/train_config.json '
-    '--resume=true': Run(
-        overrides={"--steps": "3"},
-        creates=("outputs/train/reach_kanweflow/checkpoints/000003/pretrained_model/model.safetensors",)),
-    'accelerate launch --multi_gpu --num_processes 2 $(which lerobot-train) --policy.type=kanweflow '
-    '--dataset.repo_id=local/reach_pc --dataset.root=data/reach_pc --batch_size=64 '
-    '--output_dir=outputs/train/reach_kanweflow_ddp --policy.push_to_hub=false': Run(
-        overrides={"--steps": "2", "--batch_size": "2", "--num_workers": "0", "--policy.device": "cpu"},
-        creates=("outputs/train/reach_kanweflow_ddp/checkpoints/000002/pretrained_model/model.safetensors",)),
-    # docs/objective.md
-    'nohup python -m benchmarks --scale=objective --output_dir=outputs/benchmark_objective &': Run(),
-    'nohup python -m benchmarks --scale=objective --seeds=0,42,100 --output_dir=outputs/benchmark_objective &': Run(),
-    'python -m benchmarks --scale=objective --arms=kanweflow,literal_reduction '
-    '--output_dir=outputs/benchmark_objective_reduction': Run(),
-    # docs/objective.md and docs/benchmarks.md: the acting EMA against the online weights of the same runs.
-    'nohup python -m benchmarks --scale=objective --arms=kanweflow,kanweflow_online_weights '
-    '--skip_efficiency --output_dir=outputs/ema_study &': Run(),
-    'nohup python -m benchmarks --scale=objective --tasks=sweep-into-v3 --seeds=0,42 '
-    '--arms=kanweflow,kanweflow_online_weights --skip_efficiency --output_dir=outputs/ema_study &': Run(),
-    # docs/recording.md
-    'kanweflow-record --env.type=metaworld_pointcloud --env.task=reach-v3 --dataset.repo_id=local/reach_pc '
-    '--dataset.root=outputs/datasets/reach_pc --dataset.num_episodes=10': Run(),
-    'python -m lerobot_kanweflow.cloud_layout --root=outputs/datasets/reach_pc_old '
-    '--output_root=outputs/datasets/reach_pc_flat': Covered(
-        "tests/plugin/test_cloud_layout.py::test_the_converted_dataset_yields_the_same_clouds_frame_for_frame",
-        "needs a dataset with (N, D) clouds, which the recorder no longer writes; the test converts one written so"),
-    'kanweflow-view-cloud --repo_id=local/reach_pc --root=outputs/datasets/reach_pc --episode=0 --frame=0 '
-    '--output=outputs/reach_cloud.png': Run(creates=("outputs/reach_cloud.png",)),
-    "kanweflow-record --env.type=metaworld_pointcloud --env.task=sweep-into-v3 --env.crop_min='[-0.68,0.22,0.065]' "
-    '--dataset.repo_id=local/sweep_into_raised_floor --dataset.root=outputs/datasets/sweep_into_raised_floor '
-    '--dataset.num_episodes=10': Run(),
-    'kanweflow-record --env.type=metaworld_pointcloud --env.task=reach-v3 --env.include_depth=true '
-    '--env.include_pixels=true --env.include_pointcloud=false --dataset.repo_id=local/reach_depth '
-    '--dataset.root=outputs/datasets/reach_depth --dataset.num_episodes=10': Run(),
-    'lerobot-eval --policy.path=outputs/train/reach_kanweflow/checkpoints/last/pretrained_model '
-    '--policy.device=cpu --env.type=metaworld_pointcloud --env.task=reach-v3 --env.include_depth=true '
-    '--env.include_pixels=true --eval.n_episodes=1 --eval.batch_size=1 --output_dir=outputs/eval/depth_env': Run(),
-    'minari download D4RL/door/expert-v2': Covered(
-        "tests/envs/test_minari_conversion.py::test_converts_recorded_states_into_point_cloud_episodes",
-        "the download needs the network; the test writes a Minari dataset of its own and converts it"),
-    'kanweflow-record --env.type=adroit_pointcloud --env.task=door --source=minari '
-    '--minari.dataset_path=~/.minari/datasets/D4RL/door/expert-v2 --dataset.repo_id=local/door_pc '
-    '--dataset.root=outputs/datasets/door_pc --dataset.num_episodes=10': ADROIT,
-    'kanweflow-record --env.type=metaworld_pointcloud --env.task=reach-v3 --env.include_depth=true '
-    '--env.include_pixels=true --env.include_pointcloud=false --dataset.repo_id=local/reach_depth '
-    '--dataset.root=outputs/datasets/reach_depth --dataset.num_episodes=12 --resume=true': Run(
-        overrides={"--dataset.num_episodes": "2"}),
-    'python -m benchmarks.server_decode': Run(expect=r"restricted_pickle\.loads +median"),
-    # docs/speed.md
-    'python -m benchmarks.speed --json outputs/speed/cpu.json': Run(),
-    'python -m benchmarks.speed --sections=act --no-compile --onnx-profile': Run(),
-    'pip install ".[export]"': Covered(
-        ".ci/run",
-        "`make setup` installs every extra; the extras' names are checked by "
-        "test_install_commands_name_extras_that_exist"),
-    'kanweflow-export --policy.path=outputs/demo/train/checkpoints/last/pretrained_model': Run(
-        creates=("outputs/demo/train/checkpoints/last/pretrained_model/model.onnx",)),
-    'lerobot-eval --policy.path=outputs/demo/train/checkpoints/last/pretrained_model '
-    '--policy.inference.backend=onnxruntime --policy.device=cpu --env.type=metaworld_pointcloud '
-    '--env.task=button-press-v3 --env.num_points=512 --eval.n_episodes=2 --eval.batch_size=1 '
-    '--output_dir=outputs/demo/eval_onnx': Run(),
-    'kanweflow-export --policy.path=outputs/demo/train/checkpoints/last/pretrained_model --quantize=int8': Run(
-        creates=("outputs/demo/train/checkpoints/last/pretrained_model/model.int8.onnx",)),
-    'lerobot-eval --policy.path=outputs/demo/train/checkpoints/last/pretrained_model '
-    '--policy.inference.backend=onnxruntime '
-    '--policy.inference.onnx_path=outputs/demo/train/checkpoints/last/pretrained_model/model.int8.onnx '
-    '--policy.device=cpu --env.type=metaworld_pointcloud --env.task=button-press-v3 --env.num_points=512 '
-    '--eval.n_episodes=2 --eval.batch_size=1 --output_dir=outputs/demo/eval_onnx_int8': Run(),
-    'lerobot-train --policy.type=kanweflow --dataset.repo_id=local/button-press-v3_pointcloud '
-    '--dataset.root=outputs/demo/dataset --dataset.streaming=true --num_workers=1 --batch_size=32 --steps=20 '
-    '--log_freq=10 --save_checkpoint=false --env_eval_freq=0 --policy.push_to_hub=false --wandb.enable=false '
-    '--output_dir=outputs/streaming_check': Run(overrides={"--num_workers": "1", "--log_freq": "1"}, expect=r"step:2 "),
-    'python -m benchmarks.speed --device=cuda --json outputs/speed/cuda.json': Covered(
-        "tests/benchmark/test_speed.py::test_quick_run_reports_every_figure_and_the_backends_agree",
-        "needs a GPU; the test runs every section of the same command at --quick sizes on the CPU"),
-    'python -m benchmarks.speed --quick --compile-backend=eager --json '
-    'outputs/speed/quick.json': Run(),
-    'python -m benchmarks.training_step': Run(expect=r"no_grad_chunks"),
-    'python -m benchmarks.train_throughput --baseline=f85cbf1': Run(expect=r"quick/current/1 +: .* the baseline's"),
-    'python -m benchmarks.train_throughput --baseline=f85cbf1 --widths=demo': Run(
-        expect=r"quick/current_array2d/default +: .* the baseline's"),
-    'python -m benchmarks.data_path': Run(expect=r"streaming_samples_per_s +: Array2D .* flat"),
-    'python -m benchmarks.env_step --baseline=7f42e96 --steps=150 --eval_episodes=20': Run(
-        expect=r"lerobot-eval: .* s per episode"),
-    'python -m benchmarks.env_step --baseline=7f42e96 --steps=150 --load=1 --eval_episodes=20': Run(
-        expect=r"lerobot-eval: .* s per episode"),
-    'python -m benchmarks.env_step --baseline=7f42e96 --steps=150 --rounds=1 --load=2': Run(
-        expect=r" points: env step .* ms -> .* ms"),
-    'make benchmark-gpu': Covered(
-        "tests/benchmark/test_speed.py::test_quick_run_reports_every_figure_and_the_backends_agree",
-        "needs a GPU; its two commands run at --quick sizes on the CPU there and in "
-        "tests/benchmark/test_training_step.py"),
-    'python -m benchmarks.training_step --device=cuda': Covered(
-        "tests/benchmark/test_training_step.py::test_quick_run_times_every_setting_and_the_chunked_losses_equal_the_whole_batch_ones",
-        "needs a GPU; the test runs the same command at --quick sizes on the CPU"),
-    # docs/runs.md: hours each; run here for their scale selection only (the `python -m benchmarks` overrides).
-    'nohup python -m benchmarks --scale=curves --tasks=sweep-into-v3 --arms=kanweflow --skip_efficiency '
-    '--threads=1 --output_dir=outputs/curves/sweep-into-v3 &': Run(),
-    'nohup python -m benchmarks --scale=curves --tasks=push-wall-v3 --arms=kanweflow --skip_efficiency '
-    '--threads=1 --output_dir=outputs/curves/push-wall-v3 &': Run(),
-    'python -m benchmarks --scale=curves --tasks=sweep-into-v3 --arms=kanweflow,flowpolicy --skip_efficiency '
-    '--threads=1 --evaluate_saved --output_dir=outputs/curves/sweep-into-v3': Run(),
-    'python -m benchmarks --scale=curves --tasks=push-wall-v3 --arms=kanweflow,flowpolicy --skip_efficiency '
-    '--threads=1 --evaluate_saved --output_dir=outputs/curves/push-wall-v3': Run(),
-    'nohup python -m benchmarks --scale=curves --tasks=sweep-into-v3 --arms=flowpolicy --skip_efficiency '
-    '--threads=1 --output_dir=outputs/curves/sweep-into-v3 &': Run(),
-    'nohup python -m benchmarks --scale=curves --tasks=push-wall-v3 --arms=flowpolicy --skip_efficiency '
-    '--threads=1 --output_dir=outputs/curves/push-wall-v3 &': Run(),
-    'nohup python -m benchmarks --scale=curves --tasks=push-wall-v3 --arms=kanweflow --seeds=1 --skip_efficiency '
-    '--threads=1 --output_dir=outputs/curves/push-wall-v3 &': Run(),
-    'nohup python -m benchmarks --scale=curves --tasks=push-wall-v3 --arms=flowpolicy --seeds=1 --skip_efficiency '
-    '--threads=1 --output_dir=outputs/curves/push-wall-v3 &': Run(),
-    'python -m benchmarks --scale=curves --tasks=push-wall-v3 --arms=kanweflow,flowpolicy --seeds=1 '
-    '--skip_efficiency --threads=1 --evaluate_saved --output_dir=outputs/curves/push-wall-v3': Run(),
-    'nohup python -m benchmarks --scale=curves --tasks=sweep-into-v3 --arms=kanweflow --num_points=4096 '
-    '--skip_efficiency --threads=1 --output_dir=outputs/curves/sweep-into-v3-4096 &': Run(),
-    'nohup python -m benchmarks --scale=curves --tasks=sweep-into-v3 --arms=kanweflow_paper_widths '
-    '--skip_efficiency --threads=1 --output_dir=outputs/curves/sweep-into-v3 &': Run(),
-    'python -m benchmarks --scale=curves --tasks=sweep-into-v3 --arms=kanweflow_paper_widths --skip_efficiency '
-    '--threads=1 --evaluate_saved --output_dir=outputs/curves/sweep-into-v3': Run(),
-    # docs/runs.md: sweep-into-v3 with colour (the eval reads the 2-step run's last checkpoint).
-    'kanweflow-record --env.type=metaworld_pointcloud --env.task=sweep-into-v3 --env.use_rgb=true '
-    '--dataset.repo_id=local/sweep-into-v3_rgb '
-    '--dataset.root=outputs/curves/sweep-into-v3-rgb/datasets/sweep-into-v3_rgb '
-    '--dataset.num_episodes=10 --dataset.seed=0': Run(),
-    'nohup lerobot-train --dataset.repo_id=local/sweep-into-v3_rgb '
-    '--dataset.root=outputs/curves/sweep-into-v3-rgb/datasets/sweep-into-v3_rgb '
-    '--output_dir=outputs/curves/sweep-into-v3-rgb/train/seed0 --steps=20000 --batch_size=32 '
-    '--save_freq=2000 --log_freq=100 --env_eval_freq=0 --num_workers=1 --dataset.streaming=true '
-    '--seed=0 --policy.device=cpu --policy.push_to_hub=false --wandb.enable=false '
-    '--policy.type=kanweflow --policy.down_dims=[128,256,512] --policy.blocks_per_stage=1 '
-    '--policy.pointcloud_hidden_dims=[32,64,128] \'--policy.input_features={"observation.state": '
-    '{"type": "STATE", "shape": [9]}, "observation.pointcloud": {"type": "STATE", "shape": [1024, '
-    "6]}}' &": Run(overrides={"--dataset.streaming": "false"}),  # the map-style reader for a 1-episode dataset
-    'lerobot-eval '
-    '--policy.path=outputs/curves/sweep-into-v3-rgb/train/seed0/checkpoints/002000/pretrained_model '
-    '--env.type=metaworld_pointcloud --env.task=sweep-into-v3 --env.use_rgb=true '
-    '--eval.n_episodes=20 --eval.batch_size=1 --policy.device=cpu --seed=1000 '
-    '--env.episode_length=200 --output_dir=outputs/curves/sweep-into-v3-rgb/eval/step002000': Run(
-        overrides={"--policy.path": "outputs/curves/sweep-into-v3-rgb/train/seed0/checkpoints/last/pretrained_model"}),
-    # docs/runs.md: resuming the raised-floor runs (after their trainings on the page).
-    'nohup lerobot-train --config_path=outputs/curves/sweep-into-v3-crop/train/seed0/checkpoints/last/'
-    'pretrained_model/train_config.json --resume=true &': Run(
-        overrides={"--steps": "3"},
-        creates=("outputs/curves/sweep-into-v3-crop/train/seed0/checkpoints/000003/pretrained_model/model.safetensors",)),
-    'nohup lerobot-train --config_path=outputs/curves/sweep-into-v3-crop/train/flowpolicy/seed0/checkpoints/last/'
-    'pretrained_model/train_config.json --resume=true &': Run(
-        overrides={"--steps": "3"},
-        creates=("outputs/curves/sweep-into-v3-crop/train/flowpolicy/seed0/checkpoints/000003/pretrained_model/model.safetensors",)),
-    # docs/runs.md: sweep-into-v3 with the puck's position in the state.
-    'kanweflow-record --env.type=metaworld_pointcloud --env.task=sweep-into-v3 --env.include_object_position=true '
-    '--dataset.repo_id=local/sweep-into-v3_objpos '
-    '--dataset.root=outputs/curves/sweep-into-v3-objpos/datasets/sweep-into-v3_objpos '
-    '--dataset.num_episodes=10 --dataset.seed=0': Run(),
-    'nohup lerobot-train --dataset.repo_id=local/sweep-into-v3_objpos '
-    '--dataset.root=outputs/curves/sweep-into-v3-objpos/datasets/sweep-into-v3_objpos '
-    '--output_dir=outputs/curves/sweep-into-v3-objpos/train/seed0 --steps=20000 --batch_size=32 '
-    '--save_freq=2000 --log_freq=100 --env_eval_freq=0 --num_workers=1 --dataset.streaming=true '
-    '--seed=0 --policy.device=cpu --policy.push_to_hub=false --wandb.enable=false '
-    '--policy.type=kanweflow --policy.down_dims=[128,256,512] --policy.blocks_per_stage=1 '
-    '--policy.pointcloud_hidden_dims=[32,64,128] \'--policy.input_features={"observation.state": '
-    '{"type": "STATE", "shape": [12]}, "observation.pointcloud": {"type": "STATE", "shape": [1024, '
-    "3]}}' &": Run(overrides={"--dataset.streaming": "false"}),  # the map-style reader for a 1-episode dataset
-    'lerobot-eval '
-    '--policy.path=outputs/curves/sweep-into-v3-objpos/train/seed0/checkpoints/002000/pretrained_model '
-    '--env.type=metaworld_pointcloud --env.task=sweep-into-v3 --env.include_object_position=true '
-    '--eval.n_episodes=20 --eval.batch_size=1 --policy.device=cpu --seed=1000 '
-    '--env.episode_length=200 --output_dir=outputs/curves/sweep-into-v3-objpos/eval/step002000': Run(
-        overrides={"--policy.path": "outputs/curves/sweep-into-v3-objpos/train/seed0/checkpoints/last/pretrained_model"}),
-    # docs/runs.md: sweep-into-v3 with the crop's floor above the platform.
-    'kanweflow-record --env.type=metaworld_pointcloud --env.task=sweep-into-v3 '
-    "--env.crop_min='[-0.68,0.22,0.065]' --dataset.repo_id=local/sweep-into-v3_crop "
-    '--dataset.root=outputs/curves/sweep-into-v3-crop/datasets/sweep-into-v3_crop '
-    '--dataset.num_episodes=10 --dataset.seed=0': Run(),
-    'nohup lerobot-train --dataset.repo_id=local/sweep-into-v3_crop '
-    '--dataset.root=outputs/curves/sweep-into-v3-crop/datasets/sweep-into-v3_crop '
-    '--output_dir=outputs/curves/sweep-into-v3-crop/train/seed0 --steps=20000 --batch_size=32 '
-    '--save_freq=2000 --log_freq=100 --env_eval_freq=0 --num_workers=1 --dataset.streaming=true '
-    '--seed=0 --policy.device=cpu --policy.push_to_hub=false --wandb.enable=false '
-    '--policy.type=kanweflow --policy.down_dims=[128,256,512] --policy.blocks_per_stage=1 '
-    '--policy.pointcloud_hidden_dims=[32,64,128] \'--policy.input_features={"observation.state": '
-    '{"type": "STATE", "shape": [9]}, "observation.pointcloud": {"type": "STATE", "shape": [1024, '
-    "3]}}' &": Run(overrides={"--dataset.streaming": "false"}),  # the map-style reader for a 1-episode dataset
-    'lerobot-eval '
-    '--policy.path=outputs/curves/sweep-into-v3-crop/train/seed0/checkpoints/002000/pretrained_model '
-    "--env.type=metaworld_pointcloud --env.task=sweep-into-v3 --env.crop_min='[-0.68,0.22,0.065]' "
-    '--eval.n_episodes=20 --eval.batch_size=1 --policy.device=cpu --seed=1000 '
-    '--env.episode_length=200 --output_dir=outputs/curves/sweep-into-v3-crop/eval/step002000': Run(
-        overrides={"--policy.path": "outputs/curves/sweep-into-v3-crop/train/seed0/checkpoints/last/pretrained_model"}),
-    'lerobot-eval '
-    '--policy.path=outputs/curves/sweep-into-v3-crop/train/bf16/seed0/checkpoints/002000/pretrained_model '
-    "--policy.use_amp=false --env.type=metaworld_pointcloud --env.task=sweep-into-v3 "
-    "--env.crop_min='[-0.68,0.22,0.065]' "
-    '--eval.n_episodes=20 --eval.batch_size=1 --policy.device=cpu --seed=1000 '
-    '--env.episode_length=200 --output_dir=outputs/curves/sweep-into-v3-crop/eval/bf16/step002000': Run(
-        overrides={"--policy.path": "outputs/curves/sweep-into-v3-crop/train/seed0/checkpoints/last/pretrained_model"}),
-    'nohup lerobot-train --dataset.repo_id=local/sweep-into-v3_crop '
-    '--dataset.root=outputs/curves/sweep-into-v3-crop/datasets/sweep-into-v3_crop '
-    '--output_dir=outputs/curves/sweep-into-v3-crop/train/flowpolicy/seed0 --steps=10000 --batch_size=32 '
-    '--save_freq=2000 --log_freq=100 --env_eval_freq=0 --num_workers=1 --dataset.streaming=true '
-    '--seed=0 --policy.device=cpu --policy.push_to_hub=false --wandb.enable=false '
-    '--policy.type=kanweflow --policy.unet_down_dims=[128,256,512] --policy.pointcloud_hidden_dims=[32,64,128] '
-    '--policy.backbone=unet --policy.time_sampling=flowpolicy --policy.consistency_target=online '
-    '--policy.acr_weight=0.0 \'--policy.input_features={"observation.state": '
-    '{"type": "STATE", "shape": [9]}, "observation.pointcloud": {"type": "STATE", "shape": [1024, '
-    "3]}}' &": Run(overrides={"--dataset.streaming": "false"}),  # the map-style reader for a 1-episode dataset
-    # docs/runs.md: the curves record in git (docs/data/curves.json).
-    'python -m benchmarks.curves collect --output_dir=outputs/curves/push-wall-v3 --trained_at=6fc3bb7': Covered(
-        "tests/benchmark/test_curves.py::test_cli_collect_round_trip_and_clear_errors",
-        "it writes the repository's record; the test merges a report into a scratch one"),
-    'python -m benchmarks.curves table': Run(expect=r"\| push-wall-v3 \| kanweflow \| 0 \| 20000 \| 20/20"),
-    'python -m benchmarks.curves plot': Run(overrides={"--out": "outputs/curves.png"}, creates=("outputs/curves.png",)),
-    # docs/benchmarks.md: the object's points in the cloud.
-    # docs/benchmarks.md: sweep-into-v3 trained on the default clouds (support planes removed).
-    'kanweflow-record --env.type=metaworld_pointcloud --env.task=sweep-into-v3 --dataset.repo_id=local/sweep-into-v3 '
-    '--dataset.root=outputs/tier/sweep-into-v3/datasets/sweep-into-v3 --dataset.num_episodes=10 --dataset.seed=0': Run(),
-    'lerobot-train --dataset.repo_id=local/sweep-into-v3 --dataset.root=outputs/tier/sweep-into-v3/datasets/sweep-into-v3 '
-    '--output_dir=outputs/tier/sweep-into-v3/train/seed0 --steps=4000 --batch_size=32 --save_freq=2000 --log_freq=100 '
-    '--env_eval_freq=0 --num_workers=1 --dataset.streaming=true --seed=0 --policy.device=cpu --policy.push_to_hub=false '
-    '--wandb.enable=false --policy.type=kanweflow --policy.down_dims=[128,256,512] --policy.blocks_per_stage=1 '
-    '--policy.pointcloud_hidden_dims=[32,64,128]': Run(overrides={"--dataset.streaming": "false"}),
-    'lerobot-eval --policy.path=outputs/tier/sweep-into-v3/train/seed0/checkpoints/002000/pretrained_model '
-    '--env.type=metaworld_pointcloud --env.task=sweep-into-v3 --eval.n_episodes=20 --eval.batch_size=1 '
-    '--policy.device=cpu --seed=1000 --env.episode_length=200 --output_dir=outputs/tier/sweep-into-v3/eval/step002000': Run(
-        overrides={"--policy.path": "outputs/tier/sweep-into-v3/train/seed0/checkpoints/last/pretrained_model"}),
-    'python -m benchmarks.object_points --tasks=sweep-into-v3,push-wall-v3 --points=1024,2048': Run(
-        expect=r"\| sweep-into-v3 \| 64 \|"),
-    'python -m benchmarks.object_points --tasks=basketball-v3,bin-picking-v3,box-close-v3,coffee-pull-v3,hammer-v3,'
-    'peg-insert-side-v3,push-wall-v3,soccer-v3,sweep-v3,sweep-into-v3 --points=1024': Run(
-        expect=r"\| sweep-into-v3 \| 64 \| .* \| \d+% \|"),
-    'python -m benchmarks.object_points --tasks=sweep-into-v3 --points=1024 --crop_min=-0.68,0.22,0.065': Run(
-        expect=r"\| sweep-into-v3 \| 64 \|"),
-    'python -m benchmarks.object_points --tasks=sweep-into-v3 --points=1024 --crop_min=-0.68,0.22,0.065 '
-    '--checkpoint=outputs/curves/sweep-into-v3-crop/train/seed0/checkpoints/002000/pretrained_model': Covered(
-        "tests/benchmark/test_object_points.py::test_the_cli_counts_under_the_crop_it_is_given_with_a_checkpoint",
-        "it needs the curves' checkpoints; the test runs the command on a saved tiny policy"),
-    # docs/benchmarks.md: the object's points with and without the support planes.
-    'python -m benchmarks.object_points --tasks=basketball-v3,bin-picking-v3,box-close-v3,coffee-pull-v3,coffee-push-v3,'
-    'hammer-v3,peg-insert-side-v3,push-wall-v3,soccer-v3,sweep-v3,sweep-into-v3 --points=1024 --episodes=10 '
-    '--episode_length=1 --support_planes=keep': Run(expect=r"\| sweep-into-v3 \| 64 \|"),
-    'python -m benchmarks.object_points --tasks=basketball-v3,bin-picking-v3,box-close-v3,coffee-pull-v3,coffee-push-v3,'
-    'hammer-v3,peg-insert-side-v3,push-wall-v3,soccer-v3,sweep-v3,sweep-into-v3 --points=1024 --episodes=10 '
-    '--episode_length=1 --support_planes=remove': Run(expect=r"\| sweep-into-v3 \| 64 \|"),
-    'python -m benchmarks.object_points --tasks=sweep-into-v3 --points=1024 --episodes=5 --episode_length=200 '
-    '--support_planes=keep': Run(expect=r"\| sweep-into-v3 \| 64 \|"),
-    'python -m benchmarks.object_points --tasks=sweep-into-v3 --points=1024 --episodes=5 --episode_length=200 '
-    '--support_planes=remove': Run(expect=r"\| sweep-into-v3 \| 64 \|"),
-    # docs/benchmarks.md: the encoder channels the object wins.
-    'python -m benchmarks.object_points --tasks=sweep-into-v3 --points=1024 --checkpoint=outputs/curves/sweep-into-v3/'
-    'train/sweep-into-v3/kanweflow_paper_widths/seed0/checkpoints/008000/pretrained_model': Covered(
-        "tests/benchmark/test_object_points.py::test_every_channel_is_won_on_the_object_when_the_object_holds_every_point",
-        "it needs the curves' checkpoints; the test runs the command on a saved tiny policy"),
-    'python -m benchmarks.object_points --tasks=sweep-into-v3 --points=4096 --checkpoint=outputs/curves/'
-    'sweep-into-v3-4096/train/sweep-into-v3/kanweflow/seed0/checkpoints/004000/pretrained_model': Covered(
-        "tests/benchmark/test_object_points.py::test_every_channel_is_won_on_the_object_when_the_object_holds_every_point",
-        "it needs the curves' checkpoints; the test runs the command on a saved tiny policy"),
-    'python -m benchmarks.object_points --tasks=push-wall-v3 --points=1024 --checkpoint=outputs/curves/push-wall-v3/'
-    'train/push-wall-v3/flowpolicy/seed0/checkpoints/002000/pretrained_model': Covered(
-        "tests/benchmark/test_object_points.py::test_every_channel_is_won_on_the_object_when_the_object_holds_every_point",
-        "it needs the curves' checkpoints; the test runs the command on a saved tiny policy"),
-    'python -m benchmarks.object_points --tasks=sweep-into-v3 --points=1024 --use_rgb --checkpoint=outputs/curves/'
-    'sweep-into-v3-rgb/train/seed0/checkpoints/004000/pretrained_model': Covered(
-        "tests/benchmark/test_object_points.py::test_a_colour_policy_reads_colour_clouds_and_counts_by_position",
-        "it needs the colour run's checkpoint; the test runs the same path on a saved tiny colour policy"),
-    # docs/benchmarks.md: where the curves' policies leave their expert.
-    'python -m benchmarks.expert_gap --checkpoint=outputs/curves/sweep-into-v3/train/sweep-into-v3/'
-    'kanweflow_paper_widths/seed0/checkpoints/008000/pretrained_model --task=sweep-into-v3': Covered(
-        "tests/benchmark/test_expert_gap.py::test_the_command_prints_the_expert_and_the_policy_and_refuses_a_wrong_checkpoint",
-        "it needs the curves' checkpoints; the test runs the command on a saved tiny policy"),
-    'python -m benchmarks.expert_gap --checkpoint=outputs/curves/sweep-into-v3/train/sweep-into-v3/'
-    'kanweflow_paper_widths/seed0/checkpoints/008000/pretrained_model --task=sweep-into-v3 --first_seed=0': Covered(
-        "tests/benchmark/test_expert_gap.py::test_the_command_prints_the_expert_and_the_policy_and_refuses_a_wrong_checkpoint",
-        "it needs the curves' checkpoints; the test runs the command on a saved tiny policy"),
-    'python -m benchmarks.expert_gap --checkpoint=outputs/curves/push-wall-v3/train/push-wall-v3/'
-    'flowpolicy/seed0/checkpoints/002000/pretrained_model --task=push-wall-v3': Covered(
-        "tests/benchmark/test_expert_gap.py::test_the_command_prints_the_expert_and_the_policy_and_refuses_a_wrong_checkpoint",
-        "it needs the curves' checkpoints; the test runs the command on a saved tiny policy"),
 }
 
 
