@@ -10,11 +10,9 @@ in `docs/objective.md`); acting is one network evaluation per chunk. Checkpoint 
 backends, Real-Time Chunking and the model card are in `policy/`.
 """
 
-import copy
 import logging
 import math
 from collections import deque
-from concurrent.futures import Future, wait
 from pathlib import Path
 
 import torch
@@ -26,27 +24,23 @@ from lerobot.utils.constants import ACTION
 
 from .configuration_kanweflow import OBS_TASK_INDEX, KANWeFlowConfig
 from .model.conditional_unet1d import ConditionalUnet1D
-from .model.ema import update_ema_
-from .model.flow_matching import ConsistencyFlowMatching
+from .model.flow_matching import ConsistencyFlowMatching, TrainingPair
 from .model.observation_encoder import ObservationEncoder
 from .model.rwkv_kan_unet import RWKVKANUNet
 from .model.task_embedding import TaskEmbedding
 from .observation_checks import check_observations
 from .policy import real_time_chunking
 from .policy.backends import make_chunk_backend
-from .policy.checkpoint import EMA_UPDATES_KEY, load_policy_weights, save_policy_weights, writes_checkpoints
+from .policy.checkpoint import load_policy_weights, save_policy_weights, writes_checkpoints
 from .policy.model_card import add_section_to_lerobot_cards, with_plugin_section
-from .policy.no_grad_thread import on_no_grad_thread, split_threads, submit_without_grad
 from .policy.task_vocabulary import dataset_task_vocabulary
+from .policy.weight_averages import WeightAverages
 
 # Normalised observations are clamped to [-B, B]. Training data lie in [-1, 1] (min-max) or within a
 # few std (mean-std), so this changes nothing the network was trained on; it stops a raw value far
 # outside the dataset's range (a sensor glitch, zero-variance stats) from overflowing float32 in the
 # FiLM-modulated blocks (normalised states of 1e10 gave NaN actions) and keeps actions finite.
 NORMALISED_INPUT_BOUND = 10.0
-
-# The policy's attributes that `update()` writes, on the no-grad thread when that is on.
-_AVERAGES = frozenset({"target_model", "ema_model", EMA_UPDATES_KEY})
 
 
 def loss_logs_for_lerobot(logs: dict[str, float]) -> dict[str, float]:
@@ -174,8 +168,6 @@ class KANWeFlowPolicy(PreTrainedPolicy):
 
     config_class = KANWeFlowConfig
     name = "kanweflow"
-    # The weight averages' update `update()` left running on the no-grad thread, if any.
-    _pending_averages: Future | None = None
 
     def __init__(self, config: KANWeFlowConfig, dataset_meta=None, **kwargs):
         """dataset_meta: the training dataset's metadata, which LeRobot's `make_policy` passes; with
@@ -187,17 +179,8 @@ class KANWeFlowPolicy(PreTrainedPolicy):
         self.config = config
         # The online network, trained by the optimizer.
         self.model = KANWeFlowModel(config)
-        # theta^- of Eq. 17-18: an EMA copy of the whole model (encoders included) with the fixed decay
-        # `target_ema_decay`; it only provides regression targets. None with consistency_target="online"
-        # (FlowPolicy's: the online model is its own target).
-        self.target_model = (
-            copy.deepcopy(self.model).requires_grad_(False) if config.consistency_target == "ema" else None
-        )
-        # The weights the policy acts with and saves (DP3/FlowPolicy's `ema_model`), or None to act
-        # with the online weights (`ema.enable=false`).
-        self.ema_model = copy.deepcopy(self.model).requires_grad_(False) if config.ema.enable else None
-        if self.ema_model is not None:
-            self.register_buffer(EMA_UPDATES_KEY, torch.zeros((), dtype=torch.long))
+        # theta^- (`target_model`, Eq. 17-18) and the acting EMA (`ema_model`), copies of the whole model.
+        self.averages = WeightAverages(self, config)
         self.objective = ConsistencyFlowMatching(
             num_segments=config.num_segments,
             delta_t=config.delta_t,
@@ -228,75 +211,14 @@ class KANWeFlowPolicy(PreTrainedPolicy):
     def train(self, mode: bool = True):
         # The averages are never trained: keep them deterministic (no dropout/drop-path).
         super().train(mode)
-        # Only mode flags: no need to wait for a pending update of the weights.
-        for average in (self._modules.get("target_model"), self._modules.get("ema_model")):
-            if average is not None:
-                average.eval()
+        for average in self.averages.modules():
+            average.eval()
         return self
 
-    @torch.no_grad()
     def update(self) -> None:
-        """Move the weight averages towards the online weights; `lerobot-train` calls it after each optimizer step.
-
-        The consistency target moves with its fixed decay, the acting EMA with its warm-up schedule
-        (`WeightEMAConfig.decay`). With `no_grad_thread` on a CPU the update runs on that thread and
-        this returns at once: everything that reads the averages or writes the online weights waits
-        for it first (the next `forward` returns only after it, so before the next optimizer step).
-        """
-        # Reading the averages here waits for the previous update.
-        target, ema = self.target_model, self.ema_model
-        updates = getattr(self, EMA_UPDATES_KEY) if ema is not None else None
-        if self._uses_no_grad_thread(next(self.model.parameters()).device):
-            self._pending_averages = submit_without_grad(self._update_averages, target, ema, updates)
-        else:
-            self._update_averages(target, ema, updates)
-
-    def _update_averages(self, target: nn.Module | None, ema: nn.Module | None, updates: Tensor | None) -> None:
-        if target is not None:
-            update_ema_(target, self.model, self.config.target_ema_decay)
-        if ema is not None:
-            update_ema_(ema, self.model, self.config.ema.decay(int(updates)))
-            updates += 1
-
-    def settle_averages(self) -> None:
-        """Wait for the weight averages' update `update()` started on the no-grad thread (re-raising its error)."""
-        pending, self._pending_averages = self._pending_averages, None
-        if pending is not None:
-            pending.result()
-
-    def __getattr__(self, name: str):
-        # nn.Module resolves submodules and buffers here. Reading an average (or the acting EMA's update
-        # count) from outside the no-grad thread waits for its pending update: what is read is the
-        # average after every `update()` so far.
-        if name in _AVERAGES and self._pending_averages is not None and not on_no_grad_thread():
-            self.settle_averages()
-        return super().__getattr__(name)
-
-    def _uses_no_grad_thread(self, device: torch.device) -> bool:
-        return self.config.no_grad_thread and device.type == "cpu"
-
-    # The averages and the online weights, in and out, only once no update is running on them.
-    def state_dict(self, *args, **kwargs):
-        self.settle_averages()
-        return super().state_dict(*args, **kwargs)
-
-    def load_state_dict(self, *args, **kwargs):
-        self.settle_averages()
-        return super().load_state_dict(*args, **kwargs)
-
-    # `parameters()` reads through this too: LeRobot's `--ema.enable` steps its EMA over
-    # `policy.parameters()` right after `update()`, the averages included.
-    def named_parameters(self, *args, **kwargs):
-        self.settle_averages()
-        return super().named_parameters(*args, **kwargs)
-
-    def _apply(self, *args, **kwargs):
-        self.settle_averages()
-        return super()._apply(*args, **kwargs)
-
-    def __getstate__(self):  # copy.deepcopy and pickle
-        self.settle_averages()
-        return super().__getstate__()
+        """Move the weight averages towards the online weights; `lerobot-train` calls it after each
+        optimizer step. Returns once they have moved (`policy/weight_averages.py`)."""
+        self.averages.update()
 
     def forward(self, batch: dict[str, Tensor]) -> tuple[Tensor, dict[str, float]]:
         """Training loss L_MFM + lambda_ACR * L_ACR (Eq. 26) and its parts for logging.
@@ -314,46 +236,20 @@ class KANWeFlowPolicy(PreTrainedPolicy):
         if actions.ndim != 3 or tuple(actions.shape[1:]) != expected:
             raise ValueError(f"`{ACTION}` must have shape (B, {expected[0]}, {expected[1]}), got {tuple(actions.shape)}.")
         pair = self.objective.training_pair(actions, batch.get("action_is_pad"))
-        try:
-            v_t, v_r = self._velocities(observations, pair)
-        finally:
-            # The optimizer step that follows writes the weights a pending average update reads.
-            self.settle_averages()
+        v_t, v_r = self._velocities(observations, pair)
         loss, logs = self.objective.pair_loss(pair, v_t, v_r, self.config.executed_window)
         return loss, loss_logs_for_lerobot(logs)
 
-    def _velocities(self, observations: dict[str, Tensor], pair) -> tuple[Tensor, Tensor]:
+    def _velocities(self, observations: dict[str, Tensor], pair: TrainingPair) -> tuple[Tensor, Tensor]:
         """The online network's velocity at (a_t, t) and the target's at (a_r, r), each (B, T, A)."""
-        if self.config.consistency_target == "online":
-            # The objective differentiates the online model through both branches.
-            condition = self.model.encode(observations)
-            v_t = self.model.velocity(pair.a_t, pair.t, condition)
-            v_r = self.model.velocity(pair.a_r, pair.r, condition)
-        elif self._uses_no_grad_thread(pair.a_t.device):
-            # Queued after a pending average update: the target pass reads theta^- once it has moved.
-            with split_threads() as worker_threads:
-                pending = submit_without_grad(
-                    self._target_velocity, observations, pair.a_r, pair.r, threads=worker_threads
-                )
-                try:
-                    v_t = self.model.velocity(pair.a_t, pair.t, self.model.encode(observations))
-                except BaseException:
-                    wait([pending])  # the target pass reads the weights the caller may change next
-                    raise
-                v_r = pending.result()
-        else:
-            v_t = self.model.velocity(pair.a_t, pair.t, self.model.encode(observations))
-            with torch.no_grad():
-                v_r = self._target_velocity(observations, pair.a_r, pair.r)
-        return v_t, v_r
-
-    def _target_velocity(self, observations: dict[str, Tensor], actions: Tensor, time: Tensor) -> Tensor:
-        """v^target(a_r, r | obs) of theta^-: actions (B, T, A), time (B,) -> (B, T, A); call it without autograd.
-
-        On the no-grad thread, theta^- is read without waiting: that thread's queue runs a pending update first.
-        """
-        target = self.target_model
-        return target.velocity(actions, time, target.encode(observations))
+        online = self.model
+        if self.target_model is None:
+            # consistency_target="online": the objective differentiates the online model through both.
+            condition = online.encode(observations)
+            return online.velocity(pair.a_t, pair.t, condition), online.velocity(pair.a_r, pair.r, condition)
+        with self.averages.target_velocity(observations, pair.a_r, pair.r) as target_velocity:
+            v_t = online.velocity(pair.a_t, pair.t, online.encode(observations))
+        return v_t, target_velocity.result()
 
     # --- Saving and loading (policy/checkpoint.py: acting weights apart from the training state).
     def _save_pretrained(self, save_directory: Path, state_dict: dict[str, Tensor] | None = None) -> None:

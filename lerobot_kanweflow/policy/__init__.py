@@ -5,6 +5,8 @@
 - `backends`: what computes a chunk when acting (eager/compiled PyTorch or ONNX Runtime), picked once.
 - `real_time_chunking`: where the flow of a Real-Time Chunking chunk starts.
 - `model_card`: the Hub model card section that names the paper and this plugin.
-- `no_grad_thread`: the thread the training step's work without autograd (the consistency target's
-  pass, the weight averages' updates) runs on, beside the online pass.
+- `weight_averages`: the consistency target theta^- and the acting EMA, how they move after each
+  optimizer step, and theta^-'s pass in training.
+- `no_grad_thread`: the thread the training step's work without autograd (theta^-'s pass and
+  update) runs on, beside the caller's work.
 """

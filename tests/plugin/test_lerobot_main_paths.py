@@ -26,7 +26,8 @@ from torch.testing._internal.distributed.fake_pg import FakeStore
 
 from lerobot.utils.constants import PRETRAINED_MODEL_DIR, TRAINING_STATE_DIR
 
-from lerobot_kanweflow import KANWeFlowPolicy, modeling_kanweflow
+from lerobot_kanweflow import KANWeFlowPolicy
+from lerobot_kanweflow.policy import weight_averages
 from lerobot_kanweflow.configuration_kanweflow import WeightEMAConfig
 from lerobot_kanweflow.policy.checkpoint import ONLINE_STATE_FILE, TARGET_STATE_FILE
 
@@ -158,14 +159,14 @@ def test_the_main_rank_writes_the_checkpoint_that_loads_back(rank, tmp_path):
 
 def slow_average_updates(monkeypatch, delay_s: float) -> list[str]:
     """Each weight average's update on the no-grad thread takes `delay_s` longer; records each end."""
-    done, original = [], modeling_kanweflow.update_ema_
+    done, original = [], weight_averages.update_ema_
 
     def slow(*args):
         threading.Event().wait(delay_s)
         original(*args)
         done.append("done")
 
-    monkeypatch.setattr(modeling_kanweflow, "update_ema_", slow)
+    monkeypatch.setattr(weight_averages, "update_ema_", slow)
     return done
 
 

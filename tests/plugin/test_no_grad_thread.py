@@ -1,17 +1,17 @@
 """The training step's work without autograd on a second thread (`no_grad_thread`) against the same
 step run on the caller's thread: the consistency target's pass (same loss, same gradients, same random
 draws; it really runs beside the online pass, without autograd, with the caller's autocast) and the
-weight averages' update after the optimizer step (the same averages as a plain loop of
-decay * average + (1 - decay) * online, and nothing reads them or changes the online weights before it
-is done)."""
+weight averages' update after the optimizer step (theta^-'s beside the acting EMA's: the same
+averages as a plain lerp of each weight, both done when `update()` returns)."""
 
+import copy
 import threading
 
 import pytest
 import torch
 import tiny_policy
 
-from lerobot_kanweflow import modeling_kanweflow
+from lerobot_kanweflow.policy import weight_averages
 
 POINTS = 300  # more points than the cloud encoder's last width, so the winners' path runs
 
@@ -127,7 +127,7 @@ def train_steps(policy, steps, lr=1e-2):
 
 def record_update_threads(monkeypatch, delay_s=0.0, error=None):
     """Wrap the averages' update: the threads it runs on, each call's end; optionally slow or failing."""
-    calls, original = [], modeling_kanweflow.update_ema_
+    calls, original = [], weight_averages.update_ema_
 
     def wrapped(*args):
         calls.append(threading.current_thread() is threading.main_thread())
@@ -137,21 +137,20 @@ def record_update_threads(monkeypatch, delay_s=0.0, error=None):
         original(*args)
         calls.append("done")
 
-    monkeypatch.setattr(modeling_kanweflow, "update_ema_", wrapped)
+    monkeypatch.setattr(weight_averages, "update_ema_", wrapped)
     return calls
 
 
-def test_the_averages_update_on_the_no_grad_thread_to_the_sequential_values(monkeypatch):
+def test_the_averages_update_beside_each_other_to_the_sequential_values(monkeypatch):
     results = {}
     for threaded in (False, True):
         policy = make_policy()
         policy.config.no_grad_thread = threaded
         calls = record_update_threads(monkeypatch)
         train_steps(policy, 4)
-        # The last step's update may still be queued on the other thread: wait for it before counting.
-        policy.settle_averages()
-        # Two averages per step: on the main thread, or all on the other one.
-        assert [c for c in calls if c != "done"] == [not threaded] * 8
+        # Two averages per step: both on the main thread, or theta^-'s on the other one beside the EMA's.
+        on_main = [c for c in calls if c != "done"]
+        assert sorted(on_main) == sorted([True] * 4 + [not threaded] * 4)
         results[threaded] = policy.state_dict()
     sequential, threaded = results[False], results[True]
     assert sequential.keys() == threaded.keys() and int(threaded["ema_updates"]) == 4
@@ -159,59 +158,97 @@ def test_the_averages_update_on_the_no_grad_thread_to_the_sequential_values(monk
         torch.testing.assert_close(threaded[name], value, rtol=1e-5, atol=1e-7, msg=name)
 
 
-def test_the_averages_read_after_update_are_the_updated_ones(monkeypatch, tmp_path):
-    """A slow update on the other thread: every way of reading the averages waits for it."""
+def test_update_returns_with_both_averages_moved(monkeypatch, tmp_path):
+    """A slow update of theta^- on the other thread: when `update()` returns, every way of reading the
+    averages sees them moved by exactly one step of the plain rule lerp(average, online, 1 - decay)."""
     from safetensors.torch import load_file
 
     policy = make_policy()
     train_steps(policy, 3)
     online = {n: p.detach().clone() for n, p in policy.model.named_parameters()}
-    before = {n: p.detach().clone() for n, p in policy.ema_model.named_parameters()}
+    ema_before = {n: p.detach().clone() for n, p in policy.ema_model.named_parameters()}
     target_before = {n: p.detach().clone() for n, p in policy.target_model.named_parameters()}
-    decay, target_decay = policy.config.ema.decay(3), policy.config.target_ema_decay
-    expected = {n: decay * before[n] + (1 - decay) * online[n] for n in online}
-    expected_target = {n: target_decay * target_before[n] + (1 - target_decay) * online[n] for n in online}
+    s = 3 - 1  # DP3's warm-up schedule after 3 updates: 1 - (1 + s)^-0.75
+    decay, target_decay = 1 - (1 + s) ** -0.75, policy.config.target_ema_decay
+    expected_ema = {n: torch.lerp(ema_before[n], online[n], 1 - decay) for n in online}
+    expected_target = {n: torch.lerp(target_before[n], online[n], 1 - target_decay) for n in online}
+    calls = record_update_threads(monkeypatch, delay_s=0.3)
+    policy.update()
+    assert calls.count("done") == 2
     readers = {
         "attribute": lambda: dict(policy.ema_model.named_parameters()),
         "state_dict": lambda: {n.removeprefix("ema_model."): v for n, v in policy.state_dict().items()
                                if n.startswith("ema_model.")},
+        "parameters": lambda: {n.removeprefix("ema_model."): p for n, p in policy.named_parameters()
+                               if n.startswith("ema_model.")},
         "saved": lambda: (policy.save_pretrained(tmp_path), {
-            n: v for n, v in load_file(tmp_path / "model.safetensors").items()})[1],
+            n.removeprefix("model."): v for n, v in load_file(tmp_path / "model.safetensors").items()})[1],
     }
     for name, read in readers.items():
-        with torch.no_grad():  # back to the averages before the update, then the slow update again
-            for n, p in policy.ema_model.named_parameters():
-                p.copy_(before[n])
-            for n, p in policy.target_model.named_parameters():
-                p.copy_(target_before[n])
-            policy.ema_updates.fill_(3)
-        calls = record_update_threads(monkeypatch, delay_s=0.3)
-        policy.update()
-        assert "done" not in calls  # still running
         values = read()
-        for n, value in expected.items():
-            key = n if name != "saved" else "model." + n  # model.safetensors holds the acting weights
-            torch.testing.assert_close(values[key], value, rtol=0, atol=1e-6, msg=f"{name}: {n}")
-        target = dict(policy.target_model.named_parameters())
-        for n, value in expected_target.items():
-            torch.testing.assert_close(target[n], value, rtol=0, atol=1e-6, msg=f"{name}: target {n}")
-        assert int(policy.ema_updates) == 4
+        for n, value in expected_ema.items():
+            torch.testing.assert_close(values[n], value, rtol=0, atol=0, msg=f"{name}: {n}")
+    target = dict(policy.target_model.named_parameters())
+    for n, value in expected_target.items():
+        torch.testing.assert_close(target[n], value, rtol=0, atol=0, msg=f"target {n}")
+    assert int(policy.ema_updates) == 4
 
 
-@pytest.mark.parametrize("consistency_target", ["ema", "online"])
-def test_forward_returns_only_after_the_pending_update(monkeypatch, consistency_target):
-    """The optimizer step after forward writes the online weights the pending update reads."""
-    policy = make_policy(consistency_target=consistency_target)
-    train_steps(policy, 1)
-    calls = record_update_threads(monkeypatch, delay_s=0.3)
-    policy.update()
-    policy.forward(training_batch())
-    assert calls[-1] == "done"
-
-
-def test_an_error_of_the_background_update_is_raised_by_the_next_forward(monkeypatch):
+def test_an_error_of_the_update_on_the_other_thread_is_raised_by_update(monkeypatch):
     policy = make_policy()
     record_update_threads(monkeypatch, error=RuntimeError("update failed"))
-    policy.update()
     with pytest.raises(RuntimeError, match="update failed"):
-        policy.forward(training_batch())
+        policy.update()
+
+
+@pytest.mark.parametrize("threaded", [False, True])
+def test_training_is_bit_identical_to_a_plain_loop_on_one_thread(threaded):
+    """Seeded steps of forward, backward, SGD and `update()` against the same steps written out on one
+    thread: the online pass, theta^-'s pass under no_grad, the objective's loss, SGD, and each weight of
+    each average moved by lerp(average, online, 1 - decay) with DP3's warm-up schedule by hand. With one
+    intra-op thread the no-grad thread's share is one thread too, so every value is the same bit for bit:
+    the thread changes when the work happens, never what is computed."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        policy = make_policy()
+        policy.config.no_grad_thread = threaded
+        online, target, ema = map(copy.deepcopy, (policy.model, policy.target_model, policy.ema_model))
+        objective, window = policy.objective, policy.config.executed_window
+        target_decay = policy.config.target_ema_decay
+        optimizer = torch.optim.SGD(policy.get_optim_params(), lr=1e-2)
+        reference_optimizer = torch.optim.SGD(online.parameters(), lr=1e-2)
+        for k in range(4):
+            batch = training_batch(seed=k)
+            torch.manual_seed(k)
+            loss, _ = policy.forward(batch)
+            loss.backward()
+            optimizer.step()
+            optimizer.zero_grad()
+            policy.update()
+
+            torch.manual_seed(k)
+            observations = {key: batch[key] for key in ("observation.state", "observation.pointcloud")}
+            pair = objective.training_pair(batch["action"], batch["action_is_pad"])
+            v_t = online.velocity(pair.a_t, pair.t, online.encode(observations))
+            with torch.no_grad():
+                v_r = target.velocity(pair.a_r, pair.r, target.encode(observations))
+            reference_loss, _ = objective.pair_loss(pair, v_t, v_r, window)
+            reference_loss.backward()
+            reference_optimizer.step()
+            reference_optimizer.zero_grad()
+            decay = 0.0 if k - 1 <= 0 else 1 - (1 + (k - 1)) ** -0.75
+            with torch.no_grad():
+                for name, weight in online.named_parameters():
+                    target.get_parameter(name).lerp_(weight, 1 - target_decay)
+                    ema.get_parameter(name).lerp_(weight, 1 - decay)
+                for name, buffer in online.named_buffers():
+                    target.get_buffer(name).copy_(buffer)
+                    ema.get_buffer(name).copy_(buffer)
+            assert torch.equal(loss, reference_loss), k
+    finally:
+        torch.set_num_threads(threads)
+    for mine, reference in ((policy.model, online), (policy.target_model, target), (policy.ema_model, ema)):
+        state = reference.state_dict()
+        assert not [n for n, v in mine.state_dict().items() if not torch.equal(v, state[n])]
+    assert int(policy.ema_updates) == 4
