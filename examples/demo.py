@@ -22,12 +22,9 @@ import sys
 import time
 from pathlib import Path
 
-BIN = Path(sys.executable).parent
+from lerobot_kanweflow.width_presets import policy_flags
 
-# A narrower network (6.2M parameters) than the paper's 33.6M one, so the demo trains enough steps on
-# a laptop CPU; on 1024-point clouds the point encoder is most of a training step, so it is narrowed
-# too. `--model=paper` uses the paper's widths (its parameter count and speed: docs/benchmarks.md).
-SMALL_MODEL = {"down_dims": "[128,256,512]", "blocks_per_stage": "1", "pointcloud_hidden_dims": "[32,64,128]"}
+BIN = Path(sys.executable).parent
 
 
 def run(cmd: list, log: Path) -> None:
@@ -90,7 +87,8 @@ def main() -> None:
     if not checkpoint.exists():
         if train_dir.exists():  # an interrupted run without a checkpoint: lerobot-train refuses to overwrite
             shutil.rmtree(train_dir)
-        model_flags = [f"--policy.{k}={v}" for k, v in SMALL_MODEL.items()] if args.model == "small" else []
+        # small: a 6.2M-parameter network that trains enough steps on a laptop CPU; paper: the paper's 33.6M.
+        model_flags = policy_flags("small") if args.model == "small" else []
         run([
             BIN / "lerobot-train",
             "--policy.type=kanweflow",

@@ -41,35 +41,11 @@ import math
 from dataclasses import dataclass, field, replace
 
 from ..arms import ARMS, TRAINING_ONLY_ARMS
+from ..widths import CPU_WIDTHS, DEMO_WIDTHS, TINY_WIDTHS
 
 PAPER_SEEDS = (0, 42, 100)
 TIERS = ("easy", "medium", "hard", "very_hard")
 
-# Narrow widths for CPU budgets; the same reduction for both backbones keeps the comparison even.
-TINY_WIDTHS = {
-    "rwkv_kan": {
-        "down_dims": (32, 64, 128),
-        "blocks_per_stage": 1,
-        "time_embed_dim": 32,
-        "kan_grid_size": 3,
-    },
-    "unet": {"unet_down_dims": (32, 64, 128), "time_embed_dim": 32},
-    "diffusion": {
-        "down_dims": (32, 64, 128),
-        "diffusion_step_embed_dim": 32,
-        "num_inference_steps": 10,
-    },
-}
-CPU_WIDTHS = {
-    "rwkv_kan": {"down_dims": (128, 256, 512), "blocks_per_stage": 1},
-    "unet": {"unet_down_dims": (128, 256, 512)},
-    "diffusion": {"down_dims": (128, 256, 512)},
-}
-# examples/demo.py's SMALL_MODEL (6.2M parameters), the same point encoder for the UNet arm.
-DEMO_WIDTHS = {
-    "rwkv_kan": {"down_dims": (128, 256, 512), "blocks_per_stage": 1, "pointcloud_hidden_dims": (32, 64, 128)},
-    "unet": {"unet_down_dims": (128, 256, 512), "pointcloud_hidden_dims": (32, 64, 128)},
-}
 # The arms of the paper's tables (the objective study's extra arms train the same networks, an
 # evaluation variant acts with its base arm's network, and at the paper's widths a paper-widths arm is
 # its base arm).

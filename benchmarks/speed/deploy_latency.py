@@ -71,11 +71,12 @@ def make_checkpoint(robot, directory: Path, size: str) -> Path:
     from lerobot.configs.types import FeatureType, PolicyFeature
 
     from lerobot_kanweflow import KANWeFlowConfig, KANWeFlowPolicy, make_kanweflow_pre_post_processors
+    from lerobot_kanweflow.width_presets import WIDTH_PRESETS
     from lerobot_kanweflow.robots.metaworld_sim_robot import ACTION_NAMES, STATE_NAMES
 
     camera = robot.config.camera
     height, width, _ = robot.observation_features[camera]
-    widths = {} if size == "paper" else dict(down_dims=(32, 64, 128), blocks_per_stage=1, time_embed_dim=32)
+    widths = {} if size == "paper" else WIDTH_PRESETS["quick"]["rwkv_kan"]
     config = KANWeFlowConfig(device="cpu", **widths)
     config.input_features = {
         "observation.state": PolicyFeature(FeatureType.STATE, (len(STATE_NAMES),)),

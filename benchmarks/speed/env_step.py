@@ -13,7 +13,7 @@ crop), random actions from a fixed seed, the wall time of `env.step` (MuJoCo, re
 few warm-up steps, and the time of the MuJoCo step alone. Both versions see the same states, so the
 digest of their clouds shows whether they built the same clouds.
 
-`lerobot-eval`: an untrained policy at `benchmarks.speed`'s quick widths, saved by the baseline's code
+`lerobot-eval`: an untrained policy at the quick width preset, saved by the baseline's code
 (the timing needs a checkpoint, not a trained one: every episode runs its full length), evaluated on
 the same env at `--eval_points`, one env at a time, on the CPU; the wall time of the command and
 LeRobot's own `eval_s` / `eval_ep_s`.
@@ -37,7 +37,7 @@ import time
 from pathlib import Path
 
 from ..figures import hardware, source_revision, write_figures
-from .train_throughput import REPOSITORY, unpack_commit
+from .checkout import REPOSITORY, unpack_commit
 
 LEROBOT_EVAL = Path(sys.executable).parent / "lerobot-eval"
 # One matrix-product loop: about one busy core beside the measurement.
@@ -82,8 +82,8 @@ def time_env_steps(task: str, points: int, steps: int, warmup: int, seed: int = 
     }
 
 
-def save_checkpoint(directory: Path, points: int) -> None:
-    """An untrained policy for `metaworld_pointcloud` (state 9, cloud (points, 3), action 4) and its
+def save_checkpoint(directory: Path, points: int, widths: dict) -> None:
+    """An untrained policy of `widths` for `metaworld_pointcloud` (state 9, cloud (points, 3), action 4) and its
     processors, as a pretrained_model directory."""
     import torch
     from lerobot.configs.types import FeatureType, PolicyFeature
@@ -91,11 +91,9 @@ def save_checkpoint(directory: Path, points: int) -> None:
     from lerobot_kanweflow import KANWeFlowConfig, KANWeFlowPolicy
     from lerobot_kanweflow.processor_kanweflow import make_kanweflow_pre_post_processors
 
-    from .overview import QUICK_WIDTHS
-
     torch.manual_seed(0)
     shapes = {"observation.state": (9,), "observation.pointcloud": (points, 3), "action": (4,)}
-    config = KANWeFlowConfig(**QUICK_WIDTHS["rwkv_kan"], device="cpu")
+    config = KANWeFlowConfig(**widths, device="cpu")
     config.input_features = {
         "observation.state": PolicyFeature(FeatureType.STATE, shapes["observation.state"]),
         "observation.pointcloud": PolicyFeature(FeatureType.STATE, shapes["observation.pointcloud"]),
@@ -181,11 +179,14 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
 
 
 def worker(task: list[str]) -> None:
-    """A child's part: `steps TASK POINTS STEPS WARMUP` or `checkpoint DIR POINTS`; prints its JSON."""
+    """A child's part: `steps TASK POINTS STEPS WARMUP` or `checkpoint DIR POINTS WIDTHS_JSON`; prints its JSON.
+
+    The widths come from the parent: a baseline's plugin may predate `lerobot_kanweflow.width_presets`."""
     if task[0] == "steps":
         result = time_env_steps(task[1], int(task[2]), int(task[3]), int(task[4]))
     else:
-        save_checkpoint(Path(task[1]), int(task[2]))
+        widths = {key: tuple(value) if isinstance(value, list) else value for key, value in json.loads(task[3]).items()}
+        save_checkpoint(Path(task[1]), int(task[2]), widths)
         result = {"saved": task[1]}
     print(json.dumps(result))
 
@@ -195,6 +196,9 @@ def main(argv: list[str] | None = None) -> dict:
     if args.worker is not None:
         worker(args.worker)
         return {}
+    # Here, not at the top: a worker runs under a baseline's plugin, which may lack the presets.
+    from ..widths import QUICK_WIDTHS
+
     baseline = subprocess.run(["git", "-C", str(REPOSITORY), "rev-parse", args.baseline],
                               capture_output=True, text=True, check=True).stdout.strip()
     figures = {"machine": {**hardware(), "load_average_start": os.getloadavg()}, "commit": source_revision(),
@@ -211,7 +215,8 @@ def main(argv: list[str] | None = None) -> dict:
             roots = {"baseline": baseline_root, "current": REPOSITORY}
             if args.eval_episodes:
                 checkpoint = tmp / "checkpoint"
-                in_child(baseline_root, tmp, "checkpoint", str(checkpoint), str(args.eval_points))
+                widths = json.dumps(QUICK_WIDTHS["rwkv_kan"])
+                in_child(baseline_root, tmp, "checkpoint", str(checkpoint), str(args.eval_points), widths)
             for round_index in range(args.rounds):
                 for version, root in roots.items():
                     for points in args.points:

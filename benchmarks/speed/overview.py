@@ -46,15 +46,10 @@ from torch.utils.flop_counter import FlopCounterMode
 
 from ..arms import ARMS, arm_overrides, override_flags
 from ..figures import source_revision, write_figures
+from ..widths import QUICK_WIDTHS
 
 NUM_POINTS = 1024
 SECTIONS = ("act", "unet", "train", "diffusion", "data", "bounds")
-# Small widths for --quick (seconds on a CPU); the figures are then only a check that everything runs.
-QUICK_WIDTHS = {
-    "rwkv_kan": dict(down_dims=(32, 64, 128), blocks_per_stage=1, time_embed_dim=32, pointcloud_hidden_dims=(16, 32, 64)),
-    "unet": dict(unet_down_dims=(32, 64, 128), time_embed_dim=32, pointcloud_hidden_dims=(16, 32, 64)),
-    "diffusion": dict(down_dims=(32, 64, 128), vision_backbone="resnet18"),
-}
 FEATURE_SHAPES = {
     "observation.state": (9,),
     "observation.pointcloud": (NUM_POINTS, 3),

@@ -29,35 +29,19 @@ import os
 import platform
 import statistics
 import subprocess
-import tarfile
 import tempfile
 from pathlib import Path
 
 from ..arms import override_flags
 from ..figures import source_revision, write_figures
 from ..flags import comma_list
-from ..paper.scales import DEMO_WIDTHS
-from .overview import QUICK_WIDTHS as SPEED_QUICK_WIDTHS
+from ..widths import DEMO_WIDTHS, QUICK_WIDTHS
 from ..synthetic_dataset import write_synthetic_dataset
+from .checkout import REPOSITORY, unpack_commit
 from .train_run import train_run
 
-REPOSITORY = Path(__file__).resolve().parents[2]
-# examples/demo.py's widths and the config defaults (the paper's); for --quick, benchmarks.speed's.
+# examples/demo.py's widths and the config defaults (the paper's); --quick trains the quick preset.
 WIDTHS = {"demo": DEMO_WIDTHS["rwkv_kan"], "paper": {}}
-QUICK_WIDTHS = {"quick": SPEED_QUICK_WIDTHS["rwkv_kan"]}
-
-
-def unpack_commit(commit: str, into: Path) -> Path:
-    """The files of `commit` under `into` (a folder to put first on PYTHONPATH)."""
-    archive = subprocess.run(["git", "-C", str(REPOSITORY), "archive", "--format=tar", commit],
-                             capture_output=True, check=True).stdout
-    into.mkdir(parents=True, exist_ok=True)
-    archive_path = into.parent / f"{into.name}.tar"
-    archive_path.write_bytes(archive)
-    with tarfile.open(archive_path) as tar:
-        tar.extractall(into, filter="data")
-    archive_path.unlink()
-    return into
 
 
 # Extra `lerobot-train` flags of each version, and the cloud layout of the dataset it trains on.
@@ -91,7 +75,7 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
 def main(argv: list[str] | None = None) -> dict:
     args = parse_args(argv)
     if args.quick:
-        configs, points, steps, log_freq, rounds = QUICK_WIDTHS, 64, 6, 2, 1
+        configs, points, steps, log_freq, rounds = {"quick": QUICK_WIDTHS["rwkv_kan"]}, 64, 6, 2, 1
     else:
         names = comma_list(args.widths, "--widths")
         unknown = sorted(set(names) - set(WIDTHS))

@@ -19,8 +19,8 @@ Lever settings, each with the levers of the ones before it ("before" is the step
   "before" runs them over the whole batch and picks the winners with `argmax(dim=1)`.
 - `target_thread`: the consistency target's pass on a second thread beside the online one
   (`--policy.no_grad_thread`, `policy/no_grad_thread.py`); before it, one after the other.
-- `averages_thread`: the weight averages' update after the optimizer step on that thread too (the
-  same switch), queued before the next target pass; before it, `update()` waits for it.
+- `averages_thread`: after the optimizer step, theta^-'s update on that thread beside the acting
+  EMA's (the same switch, `policy/weight_averages.py`); before it, one after the other.
 - `one_thread`: the whole step with one intra-op thread (what `OMP_NUM_THREADS=1` gives
   `lerobot-train`); the others run with torch's default.
 - `bf16_autocast`: the online forward pass under `torch.autocast(bfloat16)`, as `lerobot-train
@@ -44,8 +44,8 @@ from pathlib import Path
 import torch
 
 from ..figures import source_revision, write_figures
-from ..paper.scales import DEMO_WIDTHS
-from .overview import QUICK_WIDTHS, random_batch, update_step
+from ..widths import DEMO_WIDTHS, QUICK_WIDTHS
+from .overview import random_batch, update_step
 
 # examples/demo.py's SMALL_MODEL, and the config defaults (the paper's widths).
 WIDTHS = {"demo": DEMO_WIDTHS["rwkv_kan"], "paper": {}}
@@ -67,11 +67,12 @@ def lever_setting(name: str, policy):
         point_encoder.winning_points = lambda features: features.argmax(dim=1)
     policy.config.no_grad_thread = "target_thread" in on
     if "target_thread" in on and "averages_thread" not in on:
-        def update_and_wait():
+        def update_on_one_thread():
+            policy.config.no_grad_thread = False
             type(policy).update(policy)
-            policy.settle_averages()
+            policy.config.no_grad_thread = True
 
-        policy.update = update_and_wait
+        policy.update = update_on_one_thread
     if "one_thread" in on:
         torch.set_num_threads(1)
     if "bf16_autocast" in on:

@@ -12,7 +12,8 @@ from benchmarks.arms import (
     resolve_arms,
 )
 from benchmarks.paper.efficiency import ACTION_FEATURE, METAWORLD_FEATURES
-from benchmarks.paper.scales import CPU_WIDTHS, get_scale
+from benchmarks.paper.scales import get_scale
+from benchmarks.widths import CPU_WIDTHS
 
 SHAPES = {key: tuple(ft.shape) for key, ft in METAWORLD_FEATURES.items()}
 
@@ -123,11 +124,6 @@ def test_the_medium_scale_is_lerobots_medium_tier_and_no_scale_but_paper_trains_
 
 
 def test_objective_scale_trains_every_arm_with_the_demos_budget():
-    import importlib.util
-    from pathlib import Path
-
-    from benchmarks.paper.scales import DEMO_WIDTHS
-
     scale = get_scale("objective")
     assert scale.tasks == ("button-press-v3", "sweep-into-v3") and scale.seeds == (0,)
     assert (scale.num_demos, scale.batch_size, scale.steps, scale.save_every) == (10, 32, 1000, 500)
@@ -145,13 +141,6 @@ def test_objective_scale_trains_every_arm_with_the_demos_budget():
         ("flowpolicy", "online", False, "rwkv_kan"), ("flowpolicy", "online", False, "unet"),
         ("paper", "online", True, "rwkv_kan"),
     }
-    # examples/demo.py's small model.
-    spec = importlib.util.spec_from_file_location("demo", Path(__file__).parents[2] / "examples" / "demo.py")
-    demo = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(demo)
-    small = {key: tuple(json.loads(value)) if value.startswith("[") else int(value) for key, value in demo.SMALL_MODEL.items()}
-    assert small == DEMO_WIDTHS["rwkv_kan"]
-    assert DEMO_WIDTHS["unet"]["pointcloud_hidden_dims"] == small["pointcloud_hidden_dims"]
 
 
 def test_the_online_weights_variant_is_kanweflow_acting_without_its_ema(tmp_path):
@@ -180,7 +169,8 @@ def test_the_online_weights_variant_is_kanweflow_acting_without_its_ema(tmp_path
 def test_the_paper_widths_arm_ignores_the_scales_widths():
     from lerobot.policies.factory import make_policy_config
 
-    from benchmarks.paper.scales import DEMO_WIDTHS, PAPER_ARMS
+    from benchmarks.paper.scales import PAPER_ARMS
+    from benchmarks.widths import DEMO_WIDTHS
 
     def config(name):
         return make_policy_config(

@@ -15,7 +15,7 @@ from benchmarks.paper.efficiency import (
     efficiency_table,
     timed_latency,
 )
-from benchmarks.paper.scales import TINY_WIDTHS
+from benchmarks.widths import TINY_WIDTHS
 
 
 def test_flops_of_a_linear_layer_by_hand():

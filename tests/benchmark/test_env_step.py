@@ -4,7 +4,7 @@ version's run sees the same clouds every time. (The timings are printed by the c
 import pytest
 
 from benchmarks.speed import env_step
-from benchmarks.speed.train_throughput import REPOSITORY
+from benchmarks.speed.checkout import REPOSITORY
 
 
 @pytest.mark.slow
