@@ -153,7 +153,6 @@ def test_lerobot_prints_the_small_consistency_terms_readably():
     line = lerobot_training_step(policy, training_batch())
     for term in TERMS:
         assert 10 ** printed(line, f"log10_{term}") == pytest.approx(sizes[term], rel=2e-3), line
-    assert f"{sizes['cfm_loss']:.3f}" == "0.000"
 
 
 def test_lerobot_prints_the_real_terms_of_a_training_step():

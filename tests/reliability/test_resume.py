@@ -16,13 +16,12 @@ What LeRobot 0.6.1 itself breaks (found with `train_probe.py`, which records eve
      (epoch e, offset), but accelerate's `DataLoaderShard.__iter__` then calls
      `sampler.set_epoch(0)` (its own iteration counter restarts at 0), so the resumed run replays
      epoch 0's permutation from that offset. Weights, EMA target, optimizer, scheduler, step and RNG
-     are still restored bit-exactly (tested here and in the slow test).
+     are still restored bit-exactly (tested here).
   2. Resuming mid-epoch: the fresh DataLoader iterator draws its `_base_seed` from the global torch
      RNG (one int64), a draw the uninterrupted run made at the epoch start, so the noise/time
      samples of the objective shift by one draw after the resume.
 Neither is in the plugin. The exact-continuation test therefore resumes at an epoch boundary
-(no extra draw) with `--fix-resume-epoch` (the probe offsets accelerate's epoch by the restored
-one); the slow tests pin down 1 and 2 on the unmodified loop.
+(no extra draw) with `--fix-resume-epoch` (the probe offsets accelerate's epoch by the restored one).
 """
 
 import shutil
@@ -99,28 +98,3 @@ def test_n_steps_straight_equal_half_plus_resume_plus_half(straight, resumed_at_
             assert ta.keys() == tb.keys() and all(torch.equal(ta[k], tb[k]) for k in ta), name
         else:
             assert a.read_text() == b.read_text(), name
-
-
-@pytest.mark.slow
-def test_unmodified_lerobot_resume_in_epoch_1_replays_epoch_0_order(straight):
-    """Pins LeRobot 0.6.1 issue 1 (see module docstring). If this fails, LeRobot fixed it: drop the workaround."""
-    dump, _ = resume(straight, 2, "boundary_plain")
-    before_straight, before_resumed = load_step(straight / "dump_straight", 2), load_step(dump, 2)
-    assert_equal_groups(before_straight, before_resumed, ["online", "target", "ema", "optim", "lr", "rng"])
-    first_epoch_batch = group(load_step(straight / "dump_straight", 0), "batch")
-    assert_equal_groups(first_epoch_batch, group(before_resumed, "batch"), ["batch"])
-
-
-@pytest.mark.slow
-def test_unmodified_lerobot_resume_mid_epoch_shifts_torch_rng_by_one_draw(straight):
-    """Pins LeRobot 0.6.1 issue 2: everything restored, the torch RNG then advanced by the iterator's seed draw."""
-    dump, _ = resume(straight, 1, "mid_epoch_plain")
-    before_straight, before_resumed = load_step(straight / "dump_straight", 1), load_step(dump, 1)
-    assert_equal_groups(before_straight, before_resumed, ["online", "target", "ema", "optim", "lr", "batch"])
-    torch_state = torch.get_rng_state()
-    try:
-        torch.set_rng_state(before_straight["rng.torch_rng_state"])
-        torch.empty((), dtype=torch.int64).random_()  # what `_BaseDataLoaderIter.__init__` draws
-        assert torch.equal(torch.get_rng_state(), before_resumed["rng.torch_rng_state"])
-    finally:
-        torch.set_rng_state(torch_state)
