@@ -135,7 +135,8 @@ OVERRIDES: dict[str, dict[str, str]] = {
 }
 
 # `make demo` runs `$(PY) examples/demo.py` (checked by test_make_demo_runs_the_demo_script): the same script
-# with one demo, two steps and one episode, writing `outputs/demo/` as the demo does, which later pages export and train on.
+# with one demo, two steps and one episode, writing `outputs/demo/` as the demo does (later pages export and
+# train on it).
 DEMO = Run(
     instead=f"python {shlex.quote(str(REPO / 'examples' / 'demo.py'))} --episodes=1 --steps=2 --eval_episodes=1",
     expect=r"success rate: +\d+\.\d% over 1 episodes",
