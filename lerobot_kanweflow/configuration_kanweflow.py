@@ -18,6 +18,7 @@ from lerobot.optim import CosineDecayWithWarmupSchedulerConfig
 from lerobot.utils.constants import ACTION, OBS_STATE
 
 from .config_compat import LegacyFlatFields, register_encoder
+from .constants import OBS_POINTCLOUD, OBS_TASK_INDEX, POLICY_TYPE, is_depth_key, is_image_key
 from .depth.calibration import check_calibration_features
 from .depth.config import DepthConfig
 from .model.flow_matching import LOSS_REDUCTIONS, TIME_SAMPLINGS
@@ -25,27 +26,12 @@ from .model.unet_inputs import check_horizon
 from .optim import FusedAdamWConfig
 from .policy.task_vocabulary import check_task_vocabulary
 
-OBS_POINTCLOUD = "observation.pointcloud"
-"""Dataset / env key of the point cloud, (N, 3) xyz or (N, 6) xyz + rgb (the key DP3's LeRobot port uses)."""
-OBS_TASK_INDEX = "observation.task_index"
-"""What the network reads of the frame's task with `task_conditioning`: (1,) int64, the task string's
-position in `tasks` (set by the preprocessor from the batch's `task`, never stored in a dataset)."""
-
 BACKBONES = ("rwkv_kan", "unet")
 MIXERS = ("rwkv", "conv", "attention")
 CALIBRATIONS = ("group_kan", "kan", "mlp", "none")
 COMPILE_MODES = ("default", "reduce-overhead", "max-autotune", "max-autotune-no-cudagraphs")
 CONSISTENCY_TARGETS = ("ema", "online")
 INFERENCE_BACKENDS = ("torch", "onnxruntime")
-
-
-def is_image_key(key: str) -> bool:
-    return key == "observation.image" or key.startswith("observation.images.")
-
-
-def is_depth_key(key: str) -> bool:
-    """LeRobot names a robot's depth stream `<camera>_depth`, stored as `observation.images.<camera>_depth`."""
-    return is_image_key(key) and key.endswith("_depth")
 
 
 def _check_choice(name: str, value: str, choices: tuple[str, ...]) -> None:
@@ -133,7 +119,7 @@ class InferenceConfig:
             raise ValueError(f"`inference.onnx_threads` must be >= 1 or None, got {self.onnx_threads}.")
 
 
-@PreTrainedConfig.register_subclass("kanweflow")
+@PreTrainedConfig.register_subclass(POLICY_TYPE)
 @dataclass
 class KANWeFlowConfig(PreTrainedConfig, LegacyFlatFields):
     """KAN-We-Flow: DP3-style encoders + RWKV-KAN UNet velocity field + consistency flow matching + ACR.

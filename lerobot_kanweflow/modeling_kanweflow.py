@@ -22,7 +22,8 @@ from lerobot.policies.pretrained import PreTrainedPolicy
 from lerobot.policies.utils import populate_queues
 from lerobot.utils.constants import ACTION
 
-from .configuration_kanweflow import OBS_TASK_INDEX, KANWeFlowConfig
+from .configuration_kanweflow import KANWeFlowConfig
+from .constants import OBS_TASK_INDEX, POLICY_TYPE
 from .model.conditional_unet1d import ConditionalUnet1D
 from .model.flow_matching import ConsistencyFlowMatching, TrainingPair
 from .model.observation_encoder import ObservationEncoder
@@ -167,7 +168,7 @@ class KANWeFlowPolicy(PreTrainedPolicy):
     """KAN-We-Flow as a LeRobot policy (`--policy.type=kanweflow`)."""
 
     config_class = KANWeFlowConfig
-    name = "kanweflow"
+    name = POLICY_TYPE
 
     def __init__(self, config: KANWeFlowConfig, dataset_meta=None, **kwargs):
         """dataset_meta: the training dataset's metadata, which LeRobot's `make_policy` passes; with

@@ -21,7 +21,7 @@ from torch import Tensor
 
 from lerobot.configs.types import FeatureType, PolicyFeature
 
-from .configuration_kanweflow import OBS_POINTCLOUD, is_image_key
+from .constants import OBS_POINTCLOUD, is_image_key
 
 _warned_point_counts: set[tuple[int, int]] = set()
 

@@ -35,7 +35,8 @@ from lerobot.processor import (
 )
 from lerobot.processor.factory import make_default_policy_processor_steps, make_policy_processor_pipelines
 
-from .configuration_kanweflow import OBS_POINTCLOUD, OBS_TASK_INDEX, KANWeFlowConfig, is_image_key
+from .configuration_kanweflow import KANWeFlowConfig
+from .constants import OBS_POINTCLOUD, OBS_TASK_INDEX, is_image_key
 # Importing the depth step registers it (`kanweflow_depth_to_pointcloud`), so that saved
 # preprocessors that contain it load.
 from .depth.processor import check_depth_units, crop_box_cloud_stats, depth_step_from_config

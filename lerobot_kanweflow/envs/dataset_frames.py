@@ -18,7 +18,7 @@ from lerobot.utils.constants import ACTION, OBS_IMAGES, OBS_STR
 from lerobot.utils.feature_utils import hw_to_dataset_features
 
 from lerobot_kanweflow.cloud_layout import flat_cloud_feature
-from lerobot_kanweflow.configuration_kanweflow import OBS_POINTCLOUD
+from lerobot_kanweflow.constants import OBS_POINTCLOUD
 
 Frame = dict[str, np.ndarray | str]
 

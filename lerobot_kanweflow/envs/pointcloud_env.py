@@ -28,7 +28,7 @@ import numpy as np
 from gymnasium import spaces
 from lerobot.utils.constants import OBS_IMAGE, OBS_IMAGES, OBS_STATE, OBS_STR
 
-from lerobot_kanweflow.configuration_kanweflow import OBS_POINTCLOUD
+from lerobot_kanweflow.constants import OBS_POINTCLOUD
 from lerobot_kanweflow.envs.depth_camera import CloudSpec, DepthCamera
 from lerobot_kanweflow.envs.depth_observation import UINT16_MAX, to_millimetres
 

@@ -25,7 +25,7 @@ from dataclasses import dataclass
 import numpy as np
 from lerobot.configs.types import FeatureType, PolicyFeature
 
-from lerobot_kanweflow.configuration_kanweflow import OBS_POINTCLOUD, is_image_key
+from lerobot_kanweflow.constants import OBS_POINTCLOUD, is_image_key
 
 # The robot's key of its point cloud (`kanweflow_sim_metaworld` with `--robot.pointcloud=true`).
 ROBOT_POINTCLOUD_KEY = "pointcloud"
