@@ -16,10 +16,9 @@ import tempfile
 from pathlib import Path
 
 import pytest
-from conftest import TINY_ACTION_DIM, TINY_POINTS, TINY_STATE_DIM, make_tiny_pointcloud_dataset
 from lerobot_cli import BIN, ENV, run, train_flags
+from synthetic_dataset import ACTION_DIM, STATE_DIM, TINY_POINTS, make_tiny_pointcloud_dataset, write_synthetic_dataset
 
-from benchmarks.synthetic_dataset import write_synthetic_dataset
 from lerobot_kanweflow.robots.metaworld_sim_robot import ACTION_NAMES, STATE_NAMES
 
 SIM_TASK = "reach-v3"
@@ -67,7 +66,7 @@ def make_tiny_image_dataset(root: Path, repo_id="local/tiny_sim_images"):
     state, `observation.images.corner2` (32, 32, 3) images and `action` (4,) named like its actions."""
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
-    assert len(STATE_NAMES) == TINY_STATE_DIM and len(ACTION_NAMES) == TINY_ACTION_DIM
+    assert len(STATE_NAMES) == STATE_DIM and len(ACTION_NAMES) == ACTION_DIM
     write_synthetic_dataset(
         root, repo_id, num_episodes=2, episode_length=16, num_points=None, image_key=f"observation.images.{SIM_CAMERA}",
         image_size=SIM_IMAGE_SIZE, state_names=STATE_NAMES, action_names=ACTION_NAMES, task="reach",
@@ -171,7 +170,7 @@ def depth_checkpoint() -> Path:
         f"--policy.depth.calibration_path={robot_calibration_file()}",
         f"--policy.depth.num_points={SIM_POINTS}",
         _input_features(**{
-            "observation.state": ("STATE", (TINY_STATE_DIM,)),
+            "observation.state": ("STATE", (STATE_DIM,)),
             DEPTH_KEY: ("VISUAL", (1, SIM_IMAGE_SIZE, SIM_IMAGE_SIZE)),
         }),
     ])
@@ -182,7 +181,7 @@ def env_cloud_checkpoint() -> Path:
     """A tiny checkpoint trained on state + the env's recorded clouds (the point-cloud env's default data)."""
     return _train(recorded_rgbd_dataset(), "env_cloud_policy", [
         _input_features(**{
-            "observation.state": ("STATE", (TINY_STATE_DIM,)),
+            "observation.state": ("STATE", (STATE_DIM,)),
             "observation.pointcloud": ("STATE", (SIM_POINTS, 3)),
         }),
     ])

@@ -225,7 +225,7 @@ def test_the_command_refuses_an_existing_output_and_changes_to_the_trained_polic
 def test_coloured_cloud_checkpoints_need_an_rgb_camera_per_depth_camera(tmp_path):
     """A (N, 6) cloud checkpoint built in-process: its colours must come from pixel-aligned RGB images."""
     from lerobot.configs.types import FeatureType, PolicyFeature
-    from conftest import TINY_POLICY_KWARGS
+    from tiny_policy import TINY_POLICY_KWARGS
 
     from lerobot_kanweflow import KANWeFlowConfig, KANWeFlowPolicy
     from lerobot_kanweflow.processor_kanweflow import make_kanweflow_pre_post_processors

@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from conftest import TINY_POLICY_KWARGS
+from tiny_policy import TINY_POLICY_KWARGS
 from scenes import DEPTH_KEY, RGB_KEY, calibration, camera, depth_features, transform
 
 from lerobot.configs.types import FeatureType, PolicyFeature

@@ -7,7 +7,7 @@ import logging
 import numpy as np
 import pytest
 import torch
-from conftest import TINY_POLICY_KWARGS
+from tiny_policy import TINY_POLICY_KWARGS
 from scenes import DEPTH_KEY, RGB_KEY, as_uint16, calibration, depth_features, tabletop_depth_mm
 
 from lerobot.configs.types import FeatureType, PolicyFeature

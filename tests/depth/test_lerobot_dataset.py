@@ -6,7 +6,7 @@ import json
 import numpy as np
 import pytest
 import torch
-from conftest import TINY_POLICY_KWARGS
+from tiny_policy import TINY_POLICY_KWARGS
 from scenes import DEPTH_KEY, RGB_KEY, calibration, camera, pinhole_point, tabletop_depth_mm
 
 from lerobot.datasets.factory import resolve_delta_timestamps

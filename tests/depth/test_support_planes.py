@@ -171,7 +171,7 @@ def test_sweep_into_the_platform_leaves_the_default_cloud_and_the_object_gains_p
 def test_recalibrating_a_depth_checkpoint_keeps_how_it_builds_its_clouds(tmp_path, saved_before_the_field):
     import json
 
-    from conftest import TINY_POLICY_KWARGS
+    from tiny_policy import TINY_POLICY_KWARGS
     from scenes import depth_features
 
     from lerobot_kanweflow import KANWeFlowConfig, KANWeFlowPolicy, make_kanweflow_pre_post_processors

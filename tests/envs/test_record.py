@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from lerobot.datasets import LeRobotDataset
 
-from benchmarks.synthetic_dataset import write_synthetic_dataset
+from synthetic_dataset import write_synthetic_dataset
 from lerobot_kanweflow.cloud_layout import flatten_cloud_dataset
 from lerobot_kanweflow.envs.configs import MetaworldPointCloudEnvConfig
 from lerobot_kanweflow.envs.metaworld_pointcloud import metaworld_expert

@@ -9,7 +9,7 @@ import sys
 
 import pytest
 import torch
-from conftest import TINY_POLICY_KWARGS
+from tiny_policy import TINY_POLICY_KWARGS
 from lerobot_cli import run
 
 from lerobot.configs.policies import PreTrainedConfig

@@ -8,13 +8,13 @@ import numpy as np
 import pyarrow.parquet as pq
 import pytest
 import torch
-from conftest import TINY_POLICY_KWARGS
+from tiny_policy import TINY_POLICY_KWARGS
 
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
 from lerobot.policies.factory import make_policy, make_pre_post_processors
 
 from benchmarks.speed import data_path
-from benchmarks.synthetic_dataset import write_synthetic_dataset
+from synthetic_dataset import write_synthetic_dataset
 from lerobot_kanweflow import KANWeFlowConfig
 from lerobot_kanweflow import cloud_layout
 from lerobot_kanweflow.cloud_layout import flatten_cloud_dataset, recorded_cloud_shape

@@ -1,7 +1,7 @@
 """The policy's optimizer preset: LeRobot's AdamW with the fused kernel, same updates as the loop."""
 
 import torch
-from conftest import TINY_POLICY_KWARGS
+from tiny_policy import TINY_POLICY_KWARGS
 
 from lerobot.optim.optimizers import OptimizerConfig
 

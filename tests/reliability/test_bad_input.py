@@ -7,7 +7,7 @@ import logging
 import numpy as np
 import pytest
 import torch
-from conftest import TINY_POLICY_KWARGS
+from tiny_policy import TINY_POLICY_KWARGS
 from tiny_policy import POINTS, STATE, fixed_noise, make_policy, observations, stats
 
 from lerobot.datasets.lerobot_dataset import LeRobotDataset

@@ -14,7 +14,7 @@ from types import SimpleNamespace
 
 import pytest
 import torch
-from conftest import TINY_POLICY_KWARGS
+from tiny_policy import TINY_POLICY_KWARGS
 from safetensors.torch import load_file
 from huggingface_hub import HfApi, ModelCard
 from huggingface_hub.utils import filter_repo_objects

@@ -16,6 +16,7 @@ from benchmarks.paper.efficiency import (
     timed_latency,
 )
 from benchmarks.widths import TINY_WIDTHS
+from lerobot_kanweflow.configuration_kanweflow import InferenceConfig
 
 
 def test_flops_of_a_linear_layer_by_hand():
@@ -28,7 +29,7 @@ def test_flops_of_a_linear_layer_by_hand():
 def test_every_network_evaluation_of_a_chunk_is_counted():
     flops = {}
     for steps in (1, 2, 3):
-        arm = replace(ARMS["kanweflow"], overrides={"num_inference_steps": steps})
+        arm = replace(ARMS["kanweflow"], overrides={"inference": InferenceConfig(num_inference_steps=steps)})
         policy = build_policy(arm, TINY_WIDTHS)
         flops[steps] = count_flops(chunk_fn(policy, "cpu"))
     # Each extra Euler step costs one more velocity-network evaluation, the same amount each time.

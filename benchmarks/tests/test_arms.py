@@ -159,11 +159,11 @@ def test_the_online_weights_variant_is_kanweflow_acting_without_its_ema(tmp_path
     saved = make_policy_config(
         "kanweflow", input_features=dict(METAWORLD_FEATURES), output_features=dict(ACTION_FEATURE)
     )
-    assert saved.ema.enable
+    assert saved.acting_ema.enable
     saved._save_pretrained(tmp_path)
     loaded = PreTrainedConfig.from_pretrained(tmp_path, cli_overrides=get_cli_overrides("policy", variant.eval_flags))
-    assert loaded.ema.enable is False
-    assert loaded.ema.power == saved.ema.power
+    assert loaded.acting_ema.enable is False
+    assert loaded.acting_ema.power == saved.acting_ema.power
 
 
 def test_the_paper_widths_arm_ignores_the_scales_widths():

@@ -277,11 +277,11 @@ def test_given_demos_are_used_instead_of_recording(scale, tmp_path):
 
 
 class FakeToolsWithOnlineWeights(FakeTools):
-    """An evaluation with `--policy.ema.enable=false` scores 5 points less, so each arm's numbers are its own."""
+    """An evaluation with `--policy.acting_ema.enable=false` scores 5 points less, so each arm's numbers are its own."""
 
     def __call__(self, command, log: Path) -> int:
         status = super().__call__(command, log)
-        if Path(command[0]).name == "lerobot-eval" and "--policy.ema.enable=false" in command:
+        if Path(command[0]).name == "lerobot-eval" and "--policy.acting_ema.enable=false" in command:
             info = Path(_flag(command, "output_dir")) / "eval_info.json"
             data = json.loads(info.read_text())
             data["overall"]["pc_success"] -= 5.0
@@ -302,7 +302,7 @@ def test_an_evaluation_variant_evaluates_its_base_arms_checkpoints_without_train
     assert benchmark.num_runs([parse_task("reach-v3")], arms) == len(tools.calls) == len(progress)
     assert len(set(progress)) == len(progress)
     base_dir = tmp_path / "train" / "reach-v3" / "kanweflow" / "seed0"
-    variant_evals = [c for c in tools.calls if "--policy.ema.enable=false" in c]
+    variant_evals = [c for c in tools.calls if "--policy.acting_ema.enable=false" in c]
     assert [Path(_flag(c, "policy.path")) for c in variant_evals] == [
         base_dir / "checkpoints" / f"{step:06d}" / "pretrained_model" for step in (10, 20, 25)
     ]
@@ -328,7 +328,7 @@ def test_a_variant_listed_alone_trains_its_base_arm_once_and_resumes(scale, tmp_
     tools = FakeToolsWithOnlineWeights()
     _run(scale, tmp_path, tools)
     assert tools.tools() == ["lerobot-eval"] * 3
-    assert not any("--policy.ema.enable=false" in c for c in tools.calls)
+    assert not any("--policy.acting_ema.enable=false" in c for c in tools.calls)
 
 
 def test_checkpoint_records_add_up_the_attempts_to_their_last_checkpoints(tmp_path):
