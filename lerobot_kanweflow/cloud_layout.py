@@ -1,6 +1,6 @@
 """How a dataset stores its point clouds, and a converter of datasets recorded with 2-D clouds:
 
-    python -m lerobot_kanweflow.cloud_layout --root=DIR --output_root=NEW_DIR
+    kanweflow-flatten-clouds --root=DIR --output_root=NEW_DIR
 
 `kanweflow-record` stores `observation.pointcloud` flat: a (N*D,) float32 feature, point after point
 (x y z, or x y z r g b), whose `info.cloud_shape` is [N, D]. LeRobot reads a 1-D feature as a
@@ -20,7 +20,6 @@ a partial output nor a changed source.
 
 from __future__ import annotations
 
-import argparse
 import logging
 import shutil
 import tempfile
@@ -28,7 +27,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .configuration_kanweflow import OBS_POINTCLOUD
+from .constants import OBS_POINTCLOUD
 
 CLOUD_SHAPE_INFO = "cloud_shape"
 
@@ -161,17 +160,3 @@ def _write_episode_stats(root: Path, key: str, episode_stats: dict[int, dict[str
             field = table.schema.field(index)
             table = table.set_column(index, field, pa.array(values, type=field.type))
         pq.write_table(table, path)
-
-
-def main(argv: list[str] | None = None) -> None:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--root", required=True, help="the dataset folder (LeRobotDataset v3) with (N, D) clouds")
-    parser.add_argument("--output_root", required=True, help="a new folder for the converted dataset")
-    parser.add_argument("--key", default=OBS_POINTCLOUD, help="the cloud feature")
-    args = parser.parse_args(argv)
-    logging.basicConfig(level=logging.INFO)
-    flatten_cloud_dataset(args.root, args.output_root, args.key)
-
-
-if __name__ == "__main__":
-    main()

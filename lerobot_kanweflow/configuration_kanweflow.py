@@ -17,6 +17,7 @@ from lerobot.configs.video import DEFAULT_DEPTH_MIN
 from lerobot.optim import CosineDecayWithWarmupSchedulerConfig
 from lerobot.utils.constants import ACTION, OBS_STATE
 
+from .cloud_layout import is_flat_cloud, recorded_cloud_shape
 from .config_compat import LegacyFlatFields, register_encoder
 from .constants import OBS_POINTCLOUD, OBS_TASK_INDEX, POLICY_TYPE, is_depth_key, is_image_key
 from .depth.calibration import check_calibration_features
@@ -322,9 +323,6 @@ class KANWeFlowConfig(PreTrainedConfig, LegacyFlatFields):
     _dataset_depth_floors_m: ClassVar[dict[str, float]] = {}
 
     def set_dataset_feature_metadata(self, dataset_features: dict[str, dict]) -> None:
-        # cloud_layout imports this module.
-        from .cloud_layout import is_flat_cloud, recorded_cloud_shape
-
         # LeRobot reads a flat cloud's input feature as its stored (N*D,) shape; the network reads (N, D).
         cloud, stored = (self.input_features or {}).get(OBS_POINTCLOUD), dataset_features.get(OBS_POINTCLOUD)
         flat = stored is not None and is_flat_cloud(stored)

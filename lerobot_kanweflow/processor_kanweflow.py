@@ -276,7 +276,7 @@ def make_kanweflow_pre_post_processors(
     calibration = config.depth.cameras
     if calibration is not None:
         check_depth_units(calibration, dataset_stats)
-        input_steps.append(depth_step_from_config(config))
+        input_steps.append(depth_step_from_config(config.depth))
         cloud_stats = crop_box_cloud_stats(calibration, config.depth.use_rgb)
     cloud = config.pointcloud_feature
     if cloud is None:

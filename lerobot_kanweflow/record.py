@@ -1,4 +1,5 @@
-"""`kanweflow-record`: record point-cloud demonstrations into a LeRobotDataset (v3).
+"""Record point-cloud demonstrations into a LeRobotDataset (v3): `kanweflow-record`
+(`scripts/kanweflow_record.py`).
 
     kanweflow-record --env.type=metaworld_pointcloud --env.task=reach-v3 \
         --dataset.repo_id=local/reach_pc --dataset.root=DIR --dataset.num_episodes=10
@@ -29,13 +30,11 @@ Interrupting (Ctrl-C) keeps every finished episode: episodes are written whole, 
 finalized on the way out, so it stays loadable. `--resume=true` appends to an existing dataset until
 each task has `num_episodes`, continuing from the next unused seed; it refuses an env config or a
 depth quantisation that differs from the dataset's, and a dataset whose clouds are stored (N, D)
-(convert it first: `python -m lerobot_kanweflow.cloud_layout`). `recording_log.json` in the dataset
+(convert it first: `kanweflow-flatten-clouds`). `recording_log.json` in the dataset
 root lists, per kept episode, its task, length and source (expert: reset seed and attempt
 number; minari: the Minari episode id), and every failed expert attempt.
 """
 
-# No `from __future__ import annotations`: lerobot.configs.parser.wrap reads the real config class
-# from `record_main`'s annotation.
 import json
 import logging
 import time
@@ -44,16 +43,15 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
-from lerobot.configs import DepthEncoderConfig, parser
+from lerobot.configs import DepthEncoderConfig
 from lerobot.configs.video import DEPTH_QMAX
 from lerobot.datasets import LeRobotDataset
 from lerobot.envs.configs import EnvConfig
 from lerobot.utils.constants import DEFAULT_FEATURES
-from lerobot.utils.utils import init_logging
 from tqdm import tqdm
 
 from lerobot_kanweflow.cloud_layout import is_flat_cloud, recorded_cloud_shape
-from lerobot_kanweflow.configuration_kanweflow import OBS_POINTCLOUD
+from lerobot_kanweflow.constants import OBS_POINTCLOUD
 from lerobot_kanweflow.depth.calibration import save_calibration_file
 from lerobot_kanweflow.envs.configs import PointCloudEnvConfig
 from lerobot_kanweflow.envs.dataset_frames import Frame, dataset_features, observation_frame
@@ -188,7 +186,7 @@ def _check_same_cloud_layout(root: str, recorded: dict, spec: dict) -> None:
     if not is_flat_cloud(recorded):
         raise ValueError(
             f"--resume=true: dataset at {root} stores {OBS_POINTCLOUD} as {tuple(recorded['shape'])} arrays, the "
-            "recorder stores clouds flat; convert the dataset first: python -m lerobot_kanweflow.cloud_layout "
+            "recorder stores clouds flat; convert the dataset first: kanweflow-flatten-clouds "
             f"--root={root} --output_root=NEW_DIR, then resume NEW_DIR"
         )
     if recorded_cloud_shape(recorded) != recorded_cloud_shape(spec):
@@ -353,17 +351,3 @@ def record(cfg: RecordConfig) -> Path:
         root / RECORDING_LOG,
     )
     return root
-
-
-@parser.wrap()
-def record_main(cfg: RecordConfig) -> Path:
-    return record(cfg)
-
-
-def main() -> None:
-    init_logging()
-    record_main()
-
-
-if __name__ == "__main__":
-    main()

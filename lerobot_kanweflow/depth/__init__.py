@@ -8,9 +8,10 @@
     sampling.py        N points from each frame's valid points (farthest point, random, voxel), and
                        the padding of a short cloud
     processor.py       `DepthToPointCloudStep`, the policy's preprocessor step around `depth_to_pointcloud`
+    conversion.py      a dataset's clouds precomputed once with that step
 
-Tools: `preview.py` (one recorded frame's cloud, to check a calibration), `conversion.py` (a dataset's
-clouds precomputed once), `set_calibration.py` (`kanweflow-set-calibration`: attach or replace the
-calibration of a checkpoint). The simulated envs build their clouds with the same `depth_to_pointcloud`
-from the depth frame they emit and their camera's calibration (`envs/mujoco_camera_calibration.py`).
+The commands around them live in `scripts/` (`kanweflow-preview-depth`, `kanweflow-depth-to-clouds`,
+`kanweflow-set-calibration`, whose checkpoint rewrite is `checkpoint_calibration.py`). The simulated
+envs build their clouds with the same `depth_to_pointcloud` from the depth frame they emit and their
+camera's calibration (`envs/mujoco_camera_calibration.py`).
 """

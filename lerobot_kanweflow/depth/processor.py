@@ -9,7 +9,7 @@ contradicts a dataset's depth values.
 
 import logging
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 import torch
@@ -17,14 +17,12 @@ from lerobot.configs.types import FeatureType, PipelineFeatureType, PolicyFeatur
 from lerobot.configs.video import DEFAULT_DEPTH_MIN
 from lerobot.processor import ObservationProcessorStep, ProcessorStepRegistry
 
-from ..configuration_kanweflow import OBS_POINTCLOUD
+from ..constants import OBS_POINTCLOUD
 from .calibration import DepthCalibration, parse_calibration
+from .config import DepthConfig
 from .pointcloud import depth_to_pointcloud
 from .sampling import SAMPLING_METHODS
 from .support_planes import check_support_planes
-
-if TYPE_CHECKING:
-    from ..configuration_kanweflow import KANWeFlowConfig
 
 # No depth camera reads beyond tens of metres, or (validly) nearer than a few centimetres: a dataset's
 # largest depth below this can only be metres, above it only millimetres.
@@ -168,9 +166,8 @@ class DepthToPointCloudStep(ObservationProcessorStep):
         return {**features, PipelineFeatureType.OBSERVATION: observation}
 
 
-def depth_step_from_config(config: "KANWeFlowConfig") -> DepthToPointCloudStep:
-    """The depth -> cloud step of a config with a depth calibration (its `depth` group)."""
-    depth = config.depth
+def depth_step_from_config(depth: DepthConfig) -> DepthToPointCloudStep:
+    """The depth -> cloud step of a `--policy.depth` group with a calibration."""
     return DepthToPointCloudStep(
         calibration=depth.calibration,
         num_points=depth.num_points,

@@ -1,7 +1,5 @@
-"""`kanweflow-export`: write a policy's act path as an ONNX file for `--policy.inference.backend=onnxruntime`.
-
-    kanweflow-export --policy.path=outputs/train/.../pretrained_model
-    kanweflow-export --policy.path=DIR --output=policy.onnx --quantize=int8
+"""A policy's act path as an ONNX file for `--policy.inference.backend=onnxruntime` (`kanweflow-export`,
+`scripts/kanweflow_export.py`).
 
 The graph (`act_graph.ActGraph`) maps normalised observations (one input per observation feature,
 named by its key, (B, n_obs, ...)), the flow's start `noise` (B, horizon, A) and its time `start_time`
@@ -22,20 +20,13 @@ file if their actions differ by more than `--int8_tolerance`, so a CPU whose int
 misbehave cannot produce a silently different policy.
 """
 
-# No `from __future__ import annotations`: lerobot.configs.parser.wrap reads the real config class
-# from `export_main`'s annotation.
 import json
-import logging
 import tempfile
-from dataclasses import dataclass
 from pathlib import Path
 
 import torch
-from lerobot.configs import parser
-from lerobot.configs.policies import PreTrainedConfig
-from lerobot.utils.utils import init_logging
 
-from lerobot_kanweflow.configuration_kanweflow import OBS_POINTCLOUD, OBS_TASK_INDEX
+from lerobot_kanweflow.constants import OBS_POINTCLOUD, OBS_TASK_INDEX
 from lerobot_kanweflow.export.act_graph import ActGraph
 from lerobot_kanweflow.export.format import (
     ACTIONS_OUTPUT,
@@ -223,57 +214,5 @@ def _save(model, path: Path) -> None:
     partial.replace(path)
 
 
-@dataclass
-class ExportConfig:
-    # `--policy.path=DIR`: the checkpoint (a `pretrained_model` directory) to export.
-    policy: PreTrainedConfig | None = None
-    # Where to write; None = `model.onnx` (or `model.int8.onnx` with --quantize=int8) in the checkpoint directory.
-    output: str | None = None
-    # None (float32, the default) or "int8" (dynamic 8-bit weights; see the module docstring).
-    quantize: str | None = None
-    # With --quantize=int8: the largest |action difference| from the float graph (normalised units, the
-    # chunk lies in [-1, 1]) that the exporter accepts on its sample observations before writing the file.
-    int8_tolerance: float = INT8_TOLERANCE
-
-    def __post_init__(self) -> None:
-        path = parser.get_path_arg("policy")
-        if not path:
-            raise ValueError("kanweflow-export needs `--policy.path=DIR` (a checkpoint's pretrained_model directory).")
-        overrides = parser.get_yaml_overrides("policy") + (parser.get_cli_overrides("policy") or [])
-        self.policy = PreTrainedConfig.from_pretrained(path, cli_overrides=overrides)
-        self.policy.pretrained_path = Path(path)
-        if self.policy.type != "kanweflow":
-            raise ValueError(f"kanweflow-export exports `kanweflow` policies; {path} holds a {self.policy.type!r} policy.")
-        if self.quantize not in QUANTIZATIONS:
-            raise ValueError(f"--quantize must be one of {QUANTIZATIONS[1:]} or absent, got {self.quantize!r}")
-        if not self.int8_tolerance > 0:
-            raise ValueError(f"--int8_tolerance must be positive, got {self.int8_tolerance!r}")
-
-    @classmethod
-    def __get_path_fields__(cls) -> list[str]:
-        return ["policy"]
-
-
 def default_output(checkpoint: str | Path, quantize: str | None = None) -> Path:
     return Path(checkpoint) / (DEFAULT_FILENAME if quantize is None else f"model.{quantize}.onnx")
-
-
-@parser.wrap()
-def export_main(cfg: ExportConfig) -> Path:
-    from lerobot_kanweflow.modeling_kanweflow import KANWeFlowPolicy
-
-    checkpoint = cfg.policy.pretrained_path
-    policy = KANWeFlowPolicy.from_pretrained(checkpoint, config=cfg.policy)
-    output = Path(cfg.output) if cfg.output else default_output(checkpoint, cfg.quantize)
-    export_onnx(policy, output, cfg.quantize, cfg.int8_tolerance)
-    logging.info("Wrote %s; act with it: --policy.inference.backend=onnxruntime --policy.inference.onnx_path=%s", output, output)
-    return output
-
-
-def main() -> None:
-    init_logging()
-    export_main()
-
-
-if __name__ == "__main__":
-    main()

@@ -1,4 +1,5 @@
-"""`kanweflow-policy-server`: LeRobot's async policy server for KAN-We-Flow, one session per client.
+"""LeRobot's async policy server for KAN-We-Flow, one session per client: `kanweflow-policy-server`
+(`scripts/kanweflow_policy_server.py`).
 
     kanweflow-policy-server --host=127.0.0.1 --port=8080 --fps=30 --inference_latency=0.033 --obs_queue_timeout=1
 
@@ -36,7 +37,6 @@ LeRobot's own `robot_client` drives it (`--policy_type=kanweflow`). What differs
   (`--auth_token_file`) and serve TLS (`--tls_cert`, `--tls_key`) (`transport_security`).
 """
 
-# No `from __future__ import annotations`: draccus.wrap reads the real config class from `serve`'s annotation.
 import ipaddress
 import logging
 import threading
@@ -45,21 +45,19 @@ from concurrent import futures
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import draccus
 import grpc
 import torch
 from lerobot.async_inference.configs import PolicyServerConfig
 from lerobot.async_inference.helpers import RemotePolicyConfig, TimedAction, TimedObservation
 from lerobot.async_inference.policy_server import PolicyServer
-from lerobot.policies.factory import make_pre_post_processors
+from lerobot.policies.factory import get_policy_class, make_pre_post_processors
+from lerobot.policies.pretrained import PreTrainedPolicy
 from lerobot.policies.utils import prepare_observation_for_inference
 from lerobot.transport import services_pb2, services_pb2_grpc  # type: ignore
 from lerobot.transport.utils import MAX_MESSAGE_SIZE
-from lerobot.utils.import_utils import register_third_party_plugins
 from torch import Tensor
 
-from lerobot_kanweflow.configuration_kanweflow import OBS_POINTCLOUD
-from lerobot_kanweflow.modeling_kanweflow import KANWeFlowPolicy
+from lerobot_kanweflow.constants import OBS_POINTCLOUD, POLICY_TYPE
 from lerobot_kanweflow.serving import restricted_pickle
 from lerobot_kanweflow.serving.checkpoint_access import (
     REFUSED_CHECKPOINT,
@@ -77,7 +75,6 @@ from lerobot_kanweflow.serving.transport_security import TokenInterceptor, read_
 
 logger = logging.getLogger(__name__)
 
-SERVED_POLICY = KANWeFlowPolicy.name
 # Frames kept per client: the window reaches back n_obs_steps - 1 control steps from the planned one,
 # which may be a little older than the newest frame received.
 HISTORY_FRAMES_PER_OBS_STEP = 4
@@ -182,10 +179,10 @@ class ClientSession(PolicyServer):
 
     def SendPolicyInstructions(self, request, context):  # noqa: N802
         specs = decode(request.data, RemotePolicyConfig, context, self.config.decode)
-        if specs.policy_type != SERVED_POLICY:
+        if specs.policy_type != POLICY_TYPE:
             context.abort(
                 grpc.StatusCode.INVALID_ARGUMENT,
-                f"this server serves `{SERVED_POLICY}` policies, got policy_type={specs.policy_type[:40]!r}; serve "
+                f"this server serves `{POLICY_TYPE}` policies, got policy_type={specs.policy_type[:40]!r}; serve "
                 "other policies with LeRobot's own policy server",
             )
         try:
@@ -328,8 +325,9 @@ def observation_spec(config, specs: RemotePolicyConfig) -> ObservationSpec:
     )
 
 
-def load_policy(checkpoint: Path, device: str) -> KANWeFlowPolicy:
-    return KANWeFlowPolicy.from_pretrained(checkpoint).to(device).eval()
+def load_policy(checkpoint: Path, device: str) -> PreTrainedPolicy:
+    # Through LeRobot's registry, as LeRobot's own server loads policies: serving sits below the policy.
+    return get_policy_class(POLICY_TYPE).from_pretrained(checkpoint).to(device).eval()
 
 
 class KANWeFlowPolicyServer(services_pb2_grpc.AsyncInferenceServicer):
@@ -408,18 +406,3 @@ def start_server(config: KANWeFlowPolicyServerConfig, port: int | None = None) -
     server.start()
     logger.info("kanweflow-policy-server listening on %s:%d%s", config.host, bound, " (TLS)" if tls else "")
     return server, servicer, bound
-
-
-@draccus.wrap()
-def serve(cfg: KANWeFlowPolicyServerConfig) -> None:
-    server, _, _ = start_server(cfg)
-    server.wait_for_termination()
-
-
-def main() -> None:
-    register_third_party_plugins()
-    serve()
-
-
-if __name__ == "__main__":
-    main()

@@ -149,7 +149,7 @@ def recorded_rgbd_dataset():
 
     root = _WORKDIR / "rgbd_data"
     run([
-        sys.executable, "-m", "lerobot_kanweflow.record", "--env.type=metaworld_pointcloud", f"--env.task={SIM_TASK}",
+        sys.executable, "-m", "lerobot_kanweflow.scripts.kanweflow_record", "--env.type=metaworld_pointcloud", f"--env.task={SIM_TASK}",
         f"--env.camera_name={SIM_CAMERA}", f"--env.image_size={SIM_IMAGE_SIZE}", f"--env.num_points={SIM_POINTS}",
         "--env.include_depth=true", "--env.include_pixels=true", "--env.episode_length=80",
         "--dataset.repo_id=local/sim_rgbd", f"--dataset.root={root}", "--dataset.num_episodes=2", "--dataset.video=false",

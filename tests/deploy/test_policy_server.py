@@ -419,9 +419,11 @@ def test_the_command_takes_lerobots_policy_server_flags(lerobot_async, monkeypat
 
     from lerobot.async_inference.configs import PolicyServerConfig
 
+    from lerobot_kanweflow.scripts.kanweflow_policy_server import serve
+
     monkeypatch.setattr("sys.argv", ["kanweflow-policy-server", "--help"])
     with pytest.raises(SystemExit) as done:
-        lerobot_async["server"].serve()
+        serve()
     assert done.value.code == 0
     usage = capsys.readouterr().out
     for flag in (field.name for field in dataclasses.fields(PolicyServerConfig)):

@@ -9,7 +9,7 @@ rollout process, chunks, network evaluations and depth frames turned into clouds
 import pytest
 from deploy_helpers import depth_checkpoint, env_cloud_checkpoint, robot_calibration_file, rollout
 
-from lerobot_kanweflow.depth.set_calibration import set_calibration
+from lerobot_kanweflow.checkpoint_calibration import set_calibration
 
 pytest.importorskip("metaworld")
 

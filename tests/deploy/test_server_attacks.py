@@ -1,6 +1,6 @@
 """Known attacks on `kanweflow-policy-server`, each through the real gRPC server.
 
-The server runs as `python -m lerobot_kanweflow.serving.policy_server` in a subprocess on loopback,
+The server runs as `python -m lerobot_kanweflow.scripts.kanweflow_policy_server` in a subprocess on loopback,
 one per module (started again before a test if an attack killed or froze it), serving a tiny
 checkpoint under its `--checkpoint_root`, with limits small enough that each one is reached in a
 moment. Attacks are sent with LeRobot's own gRPC stubs and chunking. After each attack a normal
@@ -141,7 +141,7 @@ class ServerProcess:
         self.log_path = self.workdir / f"server_{self.starts}.log"
         with open(self.log_path, "w") as log:
             self.proc = subprocess.Popen(
-                [sys.executable, "-m", "lerobot_kanweflow.serving.policy_server", f"--port={port}",
+                [sys.executable, "-m", "lerobot_kanweflow.scripts.kanweflow_policy_server", f"--port={port}",
                  f"--checkpoint_root={self.root}", *SERVER_FLAGS],
                 cwd=self.workdir, stdout=log, stderr=subprocess.STDOUT, env={**ENV, "OMP_NUM_THREADS": "1"},
             )

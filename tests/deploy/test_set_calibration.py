@@ -26,7 +26,7 @@ from safetensors.torch import load_file
 
 from lerobot_kanweflow.depth.calibration import CalibrationError, parse_calibration
 from lerobot_kanweflow.depth.processor import DepthToPointCloudStep
-from lerobot_kanweflow.depth.set_calibration import set_calibration
+from lerobot_kanweflow.checkpoint_calibration import set_calibration
 
 pytest.importorskip("metaworld")
 
@@ -199,7 +199,7 @@ def test_a_recalibration_that_would_break_the_normaliser_or_the_inputs_is_refuse
 
 
 def test_the_command_refuses_an_existing_output_and_changes_to_the_trained_policy(tmp_path, monkeypatch):
-    from lerobot_kanweflow.depth import set_calibration as command
+    from lerobot_kanweflow.scripts import kanweflow_set_calibration as command
 
     existing = tmp_path / "existing"
     existing.mkdir()

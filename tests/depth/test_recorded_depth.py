@@ -21,6 +21,7 @@ import json
 import math
 from types import SimpleNamespace
 
+import draccus
 import numpy as np
 import pytest
 import torch
@@ -218,12 +219,15 @@ def test_the_offline_conversion_writes_the_clouds_the_step_builds_in_training(re
     from lerobot.datasets.factory import resolve_delta_timestamps
 
     from lerobot_kanweflow import KANWeFlowConfig
-    from lerobot_kanweflow.depth.conversion import CONVERSION_FILE, main
+    from lerobot_kanweflow.depth.conversion import CONVERSION_FILE
+    from lerobot_kanweflow.scripts.kanweflow_depth_to_clouds import DepthToCloudsConfig, depth_to_clouds_main
 
     output = tmp_path / "clouds"
-    main([f"--repo_id={REPO_ID}", f"--root={recorded}", f"--calibration={recorded / DEPTH_CALIBRATION_FILE}",
-          "--output_repo_id=local/reach_clouds", f"--output_root={output}", "--depth_num_points=64",
-          "--depth_sampling=fps", "--batch_size=16"])
+    depth_to_clouds_main(draccus.parse(DepthToCloudsConfig, args=[
+        f"--repo_id={REPO_ID}", f"--root={recorded}", f"--depth.calibration_path={recorded / DEPTH_CALIBRATION_FILE}",
+        "--output_repo_id=local/reach_clouds", f"--output_root={output}", "--depth.num_points=64",
+        "--depth.sampling=fps", "--batch_size=16",
+    ]))
     source = LeRobotDataset(REPO_ID, root=recorded)
     converted = LeRobotDataset("local/reach_clouds", root=output)
     assert DEPTH not in converted.meta.features and tuple(converted.meta.features[CLOUD]["shape"]) == (64, 3)

@@ -132,10 +132,7 @@ def test_a_step_saved_without_the_field_keeps_the_crop_box_and_a_new_one_saves_i
     assert config.support_planes == "remove"
     from lerobot_kanweflow.depth.processor import depth_step_from_config
 
-    class WithDepth:
-        depth = config
-
-    assert depth_step_from_config(WithDepth).get_config()["support_planes"] == "remove"
+    assert depth_step_from_config(config).get_config()["support_planes"] == "remove"
 
 
 def test_the_env_field_is_checked_by_name_and_reaches_the_env():
@@ -175,7 +172,7 @@ def test_recalibrating_a_depth_checkpoint_keeps_how_it_builds_its_clouds(tmp_pat
     from scenes import depth_features
 
     from lerobot_kanweflow import KANWeFlowConfig, KANWeFlowPolicy, make_kanweflow_pre_post_processors
-    from lerobot_kanweflow.depth.set_calibration import PREPROCESSOR_FILE, set_calibration
+    from lerobot_kanweflow.checkpoint_calibration import PREPROCESSOR_FILE, set_calibration
 
     calib = calibration()
     config = KANWeFlowConfig(**TINY_POLICY_KWARGS, depth=DepthConfig(calibration=calib, num_points=32))

@@ -109,7 +109,7 @@ def test_resume_rejects_a_different_cloud_shape(tmp_path):
 def test_resume_refuses_clouds_stored_n_by_3_and_appends_once_converted(tmp_path):
     """A dataset with the recorder's features but (N, 3) cloud arrays, as recorded before the flat layout."""
     old = write_synthetic_dataset(tmp_path / "old", "local/test_reach", num_episodes=1, episode_length=5, num_points=64, fps=80)
-    with pytest.raises(ValueError, match=r"observation.pointcloud as \(64, 3\) arrays.*lerobot_kanweflow.cloud_layout"):
+    with pytest.raises(ValueError, match=r"observation.pointcloud as \(64, 3\) arrays.*kanweflow-flatten-clouds"):
         record(_config(old, num_episodes=1, resume=True))
     converted = flatten_cloud_dataset(old, tmp_path / "converted")
     record(_config(converted, num_episodes=1, resume=True))

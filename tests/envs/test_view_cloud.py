@@ -5,7 +5,8 @@ import pytest
 from PIL import Image
 
 from lerobot_kanweflow.envs.configs import MetaworldPointCloudEnvConfig
-from lerobot_kanweflow.envs.view_cloud import ViewCloudConfig, save_cloud_png, view_main
+from lerobot_kanweflow.envs.view_cloud import save_cloud_png
+from lerobot_kanweflow.scripts.kanweflow_view_cloud import ViewCloudConfig, view_main
 from lerobot_kanweflow.record import DatasetRecordConfig, RecordConfig, record
 
 

@@ -41,7 +41,7 @@ def checkpoint(tmp_path_factory):
     config.output_features = {"action": PolicyFeature(FeatureType.ACTION, (4,))}
     directory = tmp_path_factory.mktemp("export") / "pretrained_model"
     KANWeFlowPolicy(config).save_pretrained(directory)
-    run([sys.executable, "-m", "lerobot_kanweflow.export.onnx_export", f"--policy.path={directory}"])
+    run([sys.executable, "-m", "lerobot_kanweflow.scripts.kanweflow_export", f"--policy.path={directory}"])
     assert (directory / "model.onnx").is_file()
     return directory
 
@@ -251,7 +251,7 @@ def test_an_export_of_the_old_layout_is_refused_with_the_advice_to_re_export(che
 def test_a_task_conditioned_policy_exports_with_its_task_index(tmp_path):
     """The task index is a graph input: the exported chunks follow the task as eager ones do, and the
     file records the vocabulary, so the int8 check samples known tasks. Slow: a second export."""
-    from lerobot_kanweflow.configuration_kanweflow import OBS_TASK_INDEX
+    from lerobot_kanweflow.constants import OBS_TASK_INDEX
     from lerobot_kanweflow.export.onnx_export import export_onnx
 
     torch.manual_seed(0)

@@ -4,6 +4,7 @@ trained on a flat dataset seeing exactly what it sees on the same data stored (N
 import hashlib
 import json
 
+import draccus
 import numpy as np
 import pyarrow.parquet as pq
 import pytest
@@ -18,6 +19,7 @@ from synthetic_dataset import write_synthetic_dataset
 from lerobot_kanweflow import KANWeFlowConfig
 from lerobot_kanweflow import cloud_layout
 from lerobot_kanweflow.cloud_layout import flatten_cloud_dataset, recorded_cloud_shape
+from lerobot_kanweflow.scripts.kanweflow_flatten_clouds import FlattenCloudsConfig, flatten_main
 
 CLOUD = "observation.pointcloud"
 POINTS = 16
@@ -86,7 +88,7 @@ def test_the_converter_refuses_an_existing_output_an_output_inside_the_source_a_
     old, flat, _ = layouts
     (tmp_path / "taken").mkdir()
     with pytest.raises(FileExistsError, match="taken exists"):
-        cloud_layout.main([f"--root={old}", f"--output_root={tmp_path / 'taken'}"])
+        flatten_main(draccus.parse(FlattenCloudsConfig, args=[f"--root={old}", f"--output_root={tmp_path / 'taken'}"]))
     with pytest.raises(ValueError, match="lies inside --root"):
         flatten_cloud_dataset(old, old / "converted")
     with pytest.raises(ValueError, match="stored flat already"):

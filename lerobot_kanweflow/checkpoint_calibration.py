@@ -1,10 +1,10 @@
-"""`kanweflow-set-calibration`: attach or replace the depth calibration of a trained checkpoint.
+"""Attach or replace the depth calibration of a trained checkpoint (`kanweflow-set-calibration`,
+`scripts/kanweflow_set_calibration.py`).
 
-    kanweflow-set-calibration --policy.path=<checkpoint> --calibration=<calibration.json> --output=<new checkpoint>
-
-Writes a NEW checkpoint directory (the input is never modified; an existing `--output` is refused) that
-acts from live depth frames (`observation.images.<cam>_depth`, uint16 mm, as `lerobot-rollout` hands
-them over) with the given calibration (`kanweflow-depth-calibration/1`, docs/depth.md):
+`set_calibration` writes a NEW checkpoint directory (the input is never modified; an existing output is
+refused) that acts from live depth frames (`observation.images.<cam>_depth`, uint16 mm, as
+`lerobot-rollout` hands them over) with the given calibration (`kanweflow-depth-calibration/1`,
+docs/depth.md):
 
 - A **cloud checkpoint** (trained on stored `observation.pointcloud` (N, 3|6), e.g. from
   `kanweflow-record`): its inputs become the calibration's depth maps (and, for (N, 6) clouds, their
@@ -32,27 +32,23 @@ a depth checkpoint keeps its saved depth step's unless the flag is given). `trai
 and features) is not copied: the new directory is for acting; resume training from the original.
 """
 
-# No `from __future__ import annotations`: lerobot.configs.parser.wrap reads the real config class
-# from `set_calibration_main`'s annotation.
 import dataclasses
 import logging
 import shutil
 import tempfile
 from collections.abc import Mapping
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
-from lerobot.configs import parser
 from lerobot.configs.policies import PreTrainedConfig
 from lerobot.configs.types import FeatureType, PolicyFeature
 from lerobot.processor import DeviceProcessorStep, PolicyProcessorPipeline
 from lerobot.processor.converters import batch_to_transition, transition_to_batch
 from lerobot.utils.constants import POLICY_PREPROCESSOR_DEFAULT_NAME
-from lerobot.utils.utils import init_logging
 
-from lerobot_kanweflow.configuration_kanweflow import OBS_POINTCLOUD, KANWeFlowConfig
+from lerobot_kanweflow.configuration_kanweflow import KANWeFlowConfig
+from lerobot_kanweflow.constants import OBS_POINTCLOUD
 from lerobot_kanweflow.depth.calibration import CalibrationError, DepthCalibration, load_calibration_file, parse_calibration
 from lerobot_kanweflow.depth.processor import DepthToPointCloudStep
 from lerobot_kanweflow.processor_kanweflow import (
@@ -281,43 +277,3 @@ def _rewrite_preprocessor(preprocessor: PolicyProcessorPipeline, config: KANWeFl
     for key, feature in config.input_features.items():
         shapes.setdefault(key, list(feature.shape))
     shape_check.shapes = shapes
-
-
-@dataclass
-class SetCalibrationConfig:
-    # `--policy.path=DIR`: the trained checkpoint (a `pretrained_model` directory); it is only read.
-    policy: PreTrainedConfig | None = None
-    # The calibration JSON file (`kanweflow-depth-calibration/1`).
-    calibration: str | None = None
-    # The new checkpoint directory; must not exist.
-    output: str | None = None
-
-    def __post_init__(self) -> None:
-        path = parser.get_path_arg("policy")
-        if not path:
-            raise ValueError("kanweflow-set-calibration needs `--policy.path=DIR` (a checkpoint's pretrained_model directory).")
-        if not self.calibration or not self.output:
-            raise ValueError("kanweflow-set-calibration needs `--calibration=<calibration.json>` and `--output=<new directory>`.")
-        overrides = parser.get_yaml_overrides("policy") + (parser.get_cli_overrides("policy") or [])
-        self.policy = PreTrainedConfig.from_pretrained(path, cli_overrides=overrides)
-        self.policy.pretrained_path = Path(path)
-
-    @classmethod
-    def __get_path_fields__(cls) -> list[str]:
-        return ["policy"]
-
-
-@parser.wrap()
-def set_calibration_main(cfg: SetCalibrationConfig) -> Path:
-    checkpoint = cfg.policy.pretrained_path
-    cfg.policy.pretrained_path = None  # as saved: the config of the new directory must not point at the old one
-    return set_calibration(checkpoint, cfg.calibration, cfg.output, config=cfg.policy)
-
-
-def main() -> None:
-    init_logging()
-    set_calibration_main()
-
-
-if __name__ == "__main__":
-    main()
