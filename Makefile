@@ -9,7 +9,7 @@ export HF_HUB_OFFLINE ?= 1
 export MUJOCO_GL ?= egl
 export PYOPENGL_PLATFORM ?= egl
 
-.PHONY: setup demo test test-slow check-docs benchmark benchmark-gpu clean
+.PHONY: setup demo test test-unit test-integration test-slow lint check-docs benchmark benchmark-gpu clean
 
 $(VENV)/.installed: pyproject.toml
 	@test -n "$(PYTHON312)" || { echo "python3.12 not found (LeRobot >= 0.5 needs it)"; exit 1; }
@@ -23,11 +23,24 @@ setup: $(VENV)/.installed
 demo: setup
 	$(PY) examples/demo.py
 
+# The tiers (conftest.py): unit (in-process, seconds each), integration (LeRobot's and the plugin's
+# command-line tools as subprocesses, whole runs), slow. `make test` runs the first two.
 test: setup
 	$(PY) -m pytest -q
 
+test-unit: setup
+	$(PY) -m pytest -q -m unit
+
+test-integration: setup
+	$(PY) -m pytest -q -m integration
+
 test-slow: setup
 	$(PY) -m pytest -q -m slow
+
+# LeRobot's ruff settings (pyproject.toml).
+lint: setup
+	$(PY) -m ruff check .
+	$(PY) -m ruff format --check .
 
 # Runs every command README.md and docs/*.md show, with small budgets, and the slow tests that cover the
 # others (tests/docs/test_doc_commands.py).
@@ -41,7 +54,7 @@ benchmark: setup
 # training step before and after each speed lever.
 benchmark-gpu: setup
 	$(PY) -m benchmarks.speed --device=cuda --json outputs/speed/cuda.json
-	$(PY) -m benchmarks.training_step --device=cuda --json outputs/speed/training_step_cuda.json
+	$(PY) -m benchmarks.speed.training_step --device=cuda --json outputs/speed/training_step_cuda.json
 
 clean:
 	rm -rf $(VENV) outputs

@@ -6,7 +6,7 @@ import sys
 from pathlib import Path
 
 import torch
-from conftest import TINY_POLICY_KWARGS
+from tiny_policy import TINY_POLICY_KWARGS
 from safetensors import safe_open
 from safetensors.torch import load_file
 

@@ -1,4 +1,4 @@
-"""A small synthetic LeRobotDataset with `kanweflow-record`'s features, for the tests and the speed benchmark.
+"""A small synthetic LeRobotDataset with `kanweflow-record`'s features, for the tests and the speed benchmarks.
 
 Features: `observation.state` (9,), optionally `observation.pointcloud` (N, 3) and one RGB camera
 (H, W, 3) uint8, and `action` (4,). The cloud is an (N, 3) feature (LeRobot's `Array2D`), or with
@@ -15,6 +15,8 @@ from pathlib import Path
 import numpy as np
 
 STATE_DIM, ACTION_DIM = 9, 4
+# The cloud size of the tests' shared dataset (`make_tiny_pointcloud_dataset`).
+TINY_POINTS = 64
 
 
 def write_synthetic_dataset(
@@ -75,3 +77,11 @@ def write_synthetic_dataset(
         dataset.save_episode()
     dataset.finalize()
     return root
+
+
+def make_tiny_pointcloud_dataset(root, repo_id="local/tiny_pointcloud", num_episodes=3, episode_length=24, seed=0):
+    """The dataset at `root` with 64-point clouds, loaded as a LeRobotDataset: 3 episodes of 24 frames unless told."""
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    write_synthetic_dataset(root, repo_id, num_episodes, episode_length, num_points=TINY_POINTS, seed=seed)
+    return LeRobotDataset(repo_id, root=root)

@@ -2,13 +2,23 @@
 dataset."""
 
 import torch
-from conftest import TINY_POLICY_KWARGS
 
 from lerobot.configs.types import FeatureType, PolicyFeature
 
 from lerobot_kanweflow import KANWeFlowConfig, KANWeFlowPolicy
 
 POINTS, STATE, ACTION_DIM = 32, 9, 4
+# A small network so plugin tests run in seconds; the paper's widths are tested in tests/model.
+TINY_POLICY_KWARGS = dict(
+    down_dims=(32, 64, 128),
+    blocks_per_stage=1,
+    time_embed_dim=32,
+    pointcloud_hidden_dims=(16, 32, 64),
+    pointcloud_feature_dim=32,
+    state_hidden_dims=(32, 32),
+    kan_grid_size=3,
+    device="cpu",
+)
 
 
 def make_config(points: int = POINTS, **overrides) -> KANWeFlowConfig:

@@ -171,7 +171,7 @@ def main(argv: list[str] | None = None) -> dict:
     from lerobot_kanweflow import KANWeFlowConfig
 
     from ..figures import source_revision, write_figures
-    from ..synthetic_dataset import write_synthetic_dataset
+    from tests.synthetic_dataset import write_synthetic_dataset
 
     args = parse_args(argv)
     episodes, length, points, rounds = (4, 20, 64, 1) if args.quick else (20, 100, args.points, args.rounds)

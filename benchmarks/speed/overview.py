@@ -436,7 +436,7 @@ def train_figures(arm_name: str, batch_sizes: tuple[int, ...], device: str, args
 def data_figures(device: str, args) -> dict:
     """Loader samples/s per process (map-style and streaming) and a short lerobot-train run."""
     from . import data_path
-    from ..synthetic_dataset import write_synthetic_dataset
+    from tests.synthetic_dataset import write_synthetic_dataset
     from .train_run import train_run
 
     config = build_policy("kanweflow", "cpu", quick=True).config  # only its delta indices matter here

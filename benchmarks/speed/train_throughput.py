@@ -32,11 +32,12 @@ import subprocess
 import tempfile
 from pathlib import Path
 
+from tests.synthetic_dataset import write_synthetic_dataset
+
 from ..arms import override_flags
 from ..figures import source_revision, write_figures
 from ..flags import comma_list
 from ..widths import DEMO_WIDTHS, QUICK_WIDTHS
-from ..synthetic_dataset import write_synthetic_dataset
 from .checkout import REPOSITORY, unpack_commit
 from .train_run import train_run
 

@@ -6,12 +6,12 @@ import json
 import numpy as np
 import pytest
 import torch
-from conftest import TINY_POLICY_KWARGS, make_tiny_pointcloud_dataset
+from synthetic_dataset import make_tiny_pointcloud_dataset, write_synthetic_dataset
+from tiny_policy import TINY_POLICY_KWARGS
 
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
 from benchmarks.speed import data_path
-from benchmarks.synthetic_dataset import write_synthetic_dataset
 from lerobot_kanweflow import KANWeFlowConfig
 
 
