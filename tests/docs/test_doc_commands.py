@@ -162,7 +162,7 @@ COMMANDS: dict[str, Run | Covered] = {
     '--env.type=metaworld_pointcloud --env.task=reach-v3 --eval.n_episodes=20': Run(),
     # docs/benchmarks.md
     'python -m benchmarks --scale=smoke --output_dir=outputs/benchmark_smoke': Covered(
-        "tests/benchmark/test_cli.py::test_smoke_scale_end_to_end",
+        "benchmarks/tests/test_cli.py::test_smoke_scale_end_to_end",
         "the same command, into a tmp dir", slow=True),
     'nohup python -m benchmarks --scale=cpu --output_dir=outputs/benchmark_cpu &': Run(),
     'nohup python -m benchmarks --scale=medium --skip_efficiency --threads=1 --output_dir=outputs/medium &': Run(),
@@ -181,9 +181,9 @@ COMMANDS: dict[str, Run | Covered] = {
     'python -m benchmarks.server_decode': Run(expect=r"restricted_pickle\.loads +median"),
     'python -m benchmarks.deploy_latency --ticks=60': Run(),
     'make benchmark-gpu': Covered(
-        "tests/benchmark/test_speed.py::test_quick_run_reports_every_figure_and_the_backends_agree",
+        "benchmarks/tests/test_speed.py::test_quick_run_reports_every_figure_and_the_backends_agree",
         "needs a GPU; its two commands run at --quick sizes on the CPU there and in "
-        "tests/benchmark/test_training_step.py"),
+        "benchmarks/tests/test_training_step.py"),
     'python -m benchmarks.speed --quick --compile-backend=eager --json '
     'outputs/speed/quick.json': Run(),
     'python -m benchmarks.object_points --tasks=sweep-into-v3,push-wall-v3 --points=1024,2048': Run(
@@ -193,7 +193,7 @@ COMMANDS: dict[str, Run | Covered] = {
     'python -m benchmarks --scale=curves --tasks=push-wall-v3 --arms=kanweflow,flowpolicy --skip_efficiency '
     '--threads=1 --evaluate_saved --output_dir=outputs/curves/push-wall-v3': Run(),
     'python -m benchmarks.curves collect --output_dir=outputs/curves/push-wall-v3 --trained_at=6fc3bb7': Covered(
-        "tests/benchmark/test_curves.py::test_cli_collect_round_trip_and_clear_errors",
+        "benchmarks/tests/test_curves.py::test_cli_collect_round_trip_and_clear_errors",
         "it writes the repository's record; the test merges a report into a scratch one"),
     'python -m benchmarks.curves table': Run(expect=r"\| push-wall-v3 \| kanweflow \| 0 \| 20000 \| 20/20"),
     'python -m benchmarks.curves plot': Run(overrides={"--out": "outputs/curves.png"}, creates=("outputs/curves.png",)),
