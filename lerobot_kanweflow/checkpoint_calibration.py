@@ -41,6 +41,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+
 from lerobot.configs.policies import PreTrainedConfig
 from lerobot.configs.types import FeatureType, PolicyFeature
 from lerobot.processor import DeviceProcessorStep, PolicyProcessorPipeline
@@ -49,7 +50,12 @@ from lerobot.utils.constants import POLICY_PREPROCESSOR_DEFAULT_NAME
 
 from lerobot_kanweflow.configuration_kanweflow import KANWeFlowConfig
 from lerobot_kanweflow.constants import OBS_POINTCLOUD
-from lerobot_kanweflow.depth.calibration import CalibrationError, DepthCalibration, load_calibration_file, parse_calibration
+from lerobot_kanweflow.depth.calibration import (
+    CalibrationError,
+    DepthCalibration,
+    load_calibration_file,
+    parse_calibration,
+)
 from lerobot_kanweflow.depth.processor import DepthToPointCloudStep
 from lerobot_kanweflow.processor_kanweflow import (
     ObservationShapeCheckStep,

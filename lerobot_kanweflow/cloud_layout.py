@@ -86,6 +86,7 @@ def flatten_cloud_dataset(root: str | Path, output_root: str | Path, key: str = 
     """Write the dataset at `root` with its (N, D) cloud `key` stored flat to `output_root` (module
     docstring); returns `output_root`. The source is only read."""
     import pyarrow.parquet as pq
+
     from lerobot.datasets.compute_stats import aggregate_stats, compute_episode_stats
     from lerobot.datasets.feature_utils import get_hf_features_from_features
     from lerobot.datasets.io_utils import (

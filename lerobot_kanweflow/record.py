@@ -43,12 +43,13 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
+from tqdm import tqdm
+
 from lerobot.configs import DepthEncoderConfig
 from lerobot.configs.video import DEPTH_QMAX
 from lerobot.datasets import LeRobotDataset
 from lerobot.envs.configs import EnvConfig
 from lerobot.utils.constants import DEFAULT_FEATURES
-from tqdm import tqdm
 
 from lerobot_kanweflow.cloud_layout import is_flat_cloud, recorded_cloud_shape
 from lerobot_kanweflow.constants import OBS_POINTCLOUD

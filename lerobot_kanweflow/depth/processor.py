@@ -13,6 +13,7 @@ from typing import Any
 
 import numpy as np
 import torch
+
 from lerobot.configs.types import FeatureType, PipelineFeatureType, PolicyFeature
 from lerobot.configs.video import DEFAULT_DEPTH_MIN
 from lerobot.processor import ObservationProcessorStep, ProcessorStepRegistry

@@ -10,6 +10,7 @@ differently from LeRobot's: `serving/policy_server.py`.
 
 # No `from __future__ import annotations`: draccus.wrap reads the real config class from `serve`'s annotation.
 import draccus
+
 from lerobot.utils.import_utils import register_third_party_plugins
 
 from lerobot_kanweflow.serving.policy_server import KANWeFlowPolicyServerConfig, start_server

@@ -17,6 +17,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import torch
+
 from lerobot.configs import parser
 
 from lerobot_kanweflow.depth.config import DepthConfig
@@ -61,7 +62,9 @@ def preview_main(cfg: PreviewDepthConfig) -> None:
         cfg.repo_id, root=cfg.root, episodes=[cfg.episode], depth_output_unit=cfg.depth_output_unit
     )
     if not 0 <= cfg.frame < dataset.num_frames:
-        raise SystemExit(f"--frame must be in [0, {dataset.num_frames}) for episode {cfg.episode}, got {cfg.frame}")
+        raise SystemExit(
+            f"--frame must be in [0, {dataset.num_frames}) for episode {cfg.episode}, got {cfg.frame}"
+        )
     item = dataset[cfg.frame]
     missing = [key for key in calibration.depth_keys if key not in item]
     if missing:
@@ -91,11 +94,13 @@ def preview_main(cfg: PreviewDepthConfig) -> None:
         support_planes=depth.support_planes,
     )
     if int(counts[0]) == 0:
-        raise SystemExit("No valid point inside the crop box: check depth_unit, camera_to_base and crop_min/crop_max.")
+        raise SystemExit(
+            "No valid point inside the crop box: check depth_unit, camera_to_base and crop_min/crop_max."
+        )
     # A short cloud is its points then repeats of the first: show the distinct ones.
     points = cloud[0, : min(int(counts[0]), depth.num_points)].numpy()
     print(f"cloud: {int(counts[0])} valid points -> {depth.num_points}; extent in the base frame (m):")
-    for axis, low, high in zip("xyz", points[:, :3].min(0), points[:, :3].max(0)):
+    for axis, low, high in zip("xyz", points[:, :3].min(0), points[:, :3].max(0), strict=True):
         print(f"  {axis}: {low:+.3f} .. {high:+.3f}")
     image = None
     if calibration.rgb_keys and calibration.rgb_keys[0] in item:

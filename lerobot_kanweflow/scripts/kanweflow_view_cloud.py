@@ -16,6 +16,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+
 from lerobot.configs import parser
 from lerobot.envs.configs import EnvConfig
 from lerobot.utils.utils import init_logging

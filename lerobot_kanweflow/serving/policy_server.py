@@ -47,6 +47,8 @@ from pathlib import Path
 
 import grpc
 import torch
+from torch import Tensor
+
 from lerobot.async_inference.configs import PolicyServerConfig
 from lerobot.async_inference.helpers import RemotePolicyConfig, TimedAction, TimedObservation
 from lerobot.async_inference.policy_server import PolicyServer
@@ -55,7 +57,6 @@ from lerobot.policies.pretrained import PreTrainedPolicy
 from lerobot.policies.utils import prepare_observation_for_inference
 from lerobot.transport import services_pb2, services_pb2_grpc  # type: ignore
 from lerobot.transport.utils import MAX_MESSAGE_SIZE
-from torch import Tensor
 
 from lerobot_kanweflow.constants import OBS_POINTCLOUD, POLICY_TYPE
 from lerobot_kanweflow.serving import restricted_pickle
