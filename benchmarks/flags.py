@@ -12,17 +12,13 @@ def comma_list(value: str | None, flag: str, cast=str) -> list | None:
     try:
         return [cast(v) for v in items]
     except ValueError:
-        raise SystemExit(
-            f"{flag}: expected a comma list of {cast.__name__}s, got {value!r}"
-        ) from None
+        raise SystemExit(f"{flag}: expected a comma list of {cast.__name__}s, got {value!r}") from None
 
 
 def check_device(device: str) -> None:
     import torch
 
     if device.startswith("cuda") and not torch.cuda.is_available():
-        raise SystemExit(
-            f"--device={device}: CUDA is not available on this machine; use --device=cpu"
-        )
+        raise SystemExit(f"--device={device}: CUDA is not available on this machine; use --device=cpu")
     if not (device == "cpu" or device.startswith("cuda") or device == "mps"):
         raise SystemExit(f"--device: expected cpu, cuda[:i] or mps, got {device!r}")

@@ -17,7 +17,11 @@ or the same as `lerobot-train` flags (`policy_flags("small")`):
 
 WIDTH_PRESETS: dict[str, dict[str, dict]] = {
     "small": {
-        "rwkv_kan": {"down_dims": (128, 256, 512), "blocks_per_stage": 1, "pointcloud_hidden_dims": (32, 64, 128)},
+        "rwkv_kan": {
+            "down_dims": (128, 256, 512),
+            "blocks_per_stage": 1,
+            "pointcloud_hidden_dims": (32, 64, 128),
+        },
         "unet": {"unet_down_dims": (128, 256, 512), "pointcloud_hidden_dims": (32, 64, 128)},
     },
     "cpu": {
@@ -26,13 +30,24 @@ WIDTH_PRESETS: dict[str, dict[str, dict]] = {
     },
     "quick": {
         "rwkv_kan": {
-            "down_dims": (32, 64, 128), "blocks_per_stage": 1, "time_embed_dim": 32,
+            "down_dims": (32, 64, 128),
+            "blocks_per_stage": 1,
+            "time_embed_dim": 32,
             "pointcloud_hidden_dims": (16, 32, 64),
         },
-        "unet": {"unet_down_dims": (32, 64, 128), "time_embed_dim": 32, "pointcloud_hidden_dims": (16, 32, 64)},
+        "unet": {
+            "unet_down_dims": (32, 64, 128),
+            "time_embed_dim": 32,
+            "pointcloud_hidden_dims": (16, 32, 64),
+        },
     },
     "tiny": {
-        "rwkv_kan": {"down_dims": (32, 64, 128), "blocks_per_stage": 1, "time_embed_dim": 32, "kan_grid_size": 3},
+        "rwkv_kan": {
+            "down_dims": (32, 64, 128),
+            "blocks_per_stage": 1,
+            "time_embed_dim": 32,
+            "kan_grid_size": 3,
+        },
         "unet": {"unet_down_dims": (32, 64, 128), "time_embed_dim": 32},
     },
 }
@@ -45,6 +60,7 @@ def policy_flags(preset: str, backbone: str = "rwkv_kan") -> list[str]:
     if backbone not in WIDTH_PRESETS[preset]:
         raise ValueError(f"backbone: expected one of {sorted(WIDTH_PRESETS[preset])}, got {backbone!r}")
     return [
-        f"--policy.{key}=" + ("[" + ",".join(map(str, value)) + "]" if isinstance(value, tuple) else str(value))
+        f"--policy.{key}="
+        + ("[" + ",".join(map(str, value)) + "]" if isinstance(value, tuple) else str(value))
         for key, value in WIDTH_PRESETS[preset][backbone].items()
     ]

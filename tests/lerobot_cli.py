@@ -6,9 +6,9 @@ import sys
 from pathlib import Path
 
 import torch
-from tiny_policy import TINY_POLICY_KWARGS
 from safetensors import safe_open
 from safetensors.torch import load_file
+from tiny_policy import TINY_POLICY_KWARGS
 
 BIN = Path(sys.executable).parent
 PROBE = Path(__file__).parent / "reliability" / "train_probe.py"
@@ -32,7 +32,9 @@ def policy_flags(kwargs: dict = TINY_POLICY_KWARGS) -> list[str]:
     return out
 
 
-def train_flags(dataset, output_dir: Path, steps: int, batch_size: int, save_freq: int, seed: int = 7) -> list[str]:
+def train_flags(
+    dataset, output_dir: Path, steps: int, batch_size: int, save_freq: int, seed: int = 7
+) -> list[str]:
     """A fresh `lerobot-train` run of the tiny KAN-We-Flow policy on `dataset` (single-process loading)."""
     return [
         "--policy.type=kanweflow",

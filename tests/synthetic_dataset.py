@@ -45,17 +45,22 @@ def write_synthetic_dataset(
     from lerobot_kanweflow.cloud_layout import flat_cloud_feature
 
     if num_points is None and image_key is None:
-        raise ValueError("num_points, image_key: the dataset needs a cloud or an image (the policy reads one)")
+        raise ValueError(
+            "num_points, image_key: the dataset needs a cloud or an image (the policy reads one)"
+        )
     root = Path(root)
     features = {"observation.state": {"dtype": "float32", "shape": (STATE_DIM,), "names": state_names}}
     if num_points is not None:
         features["observation.pointcloud"] = (
-            flat_cloud_feature((num_points, 3)) if flat_clouds
+            flat_cloud_feature((num_points, 3))
+            if flat_clouds
             else {"dtype": "float32", "shape": (num_points, 3), "names": None}
         )
     if image_key is not None:
         features[image_key] = {
-            "dtype": "image", "shape": (image_size, image_size, 3), "names": ["height", "width", "channels"],
+            "dtype": "image",
+            "shape": (image_size, image_size, 3),
+            "names": ["height", "width", "channels"],
         }
     features["action"] = {"dtype": "float32", "shape": (ACTION_DIM,), "names": action_names}
     dataset = LeRobotDataset.create(
@@ -79,7 +84,9 @@ def write_synthetic_dataset(
     return root
 
 
-def make_tiny_pointcloud_dataset(root, repo_id="local/tiny_pointcloud", num_episodes=3, episode_length=24, seed=0):
+def make_tiny_pointcloud_dataset(
+    root, repo_id="local/tiny_pointcloud", num_episodes=3, episode_length=24, seed=0
+):
     """The dataset at `root` with 64-point clouds, loaded as a LeRobotDataset: 3 episodes of 24 frames unless told."""
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 

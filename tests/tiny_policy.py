@@ -9,16 +9,16 @@ from lerobot_kanweflow import KANWeFlowConfig, KANWeFlowPolicy
 
 POINTS, STATE, ACTION_DIM = 32, 9, 4
 # A small network so plugin tests run in seconds; the paper's widths are tested in tests/model.
-TINY_POLICY_KWARGS = dict(
-    down_dims=(32, 64, 128),
-    blocks_per_stage=1,
-    time_embed_dim=32,
-    pointcloud_hidden_dims=(16, 32, 64),
-    pointcloud_feature_dim=32,
-    state_hidden_dims=(32, 32),
-    kan_grid_size=3,
-    device="cpu",
-)
+TINY_POLICY_KWARGS = {
+    "down_dims": (32, 64, 128),
+    "blocks_per_stage": 1,
+    "time_embed_dim": 32,
+    "pointcloud_hidden_dims": (16, 32, 64),
+    "pointcloud_feature_dim": 32,
+    "state_hidden_dims": (32, 32),
+    "kan_grid_size": 3,
+    "device": "cpu",
+}
 
 
 def make_config(points: int = POINTS, **overrides) -> KANWeFlowConfig:
@@ -36,7 +36,9 @@ def make_policy(seed: int = 0, points: int = POINTS, **overrides) -> KANWeFlowPo
     return KANWeFlowPolicy(make_config(points, **overrides)).eval()
 
 
-def observations(batch: int = 2, n_obs: int = 2, seed: int = 0, dtype=torch.float32) -> dict[str, torch.Tensor]:
+def observations(
+    batch: int = 2, n_obs: int = 2, seed: int = 0, dtype=torch.float32
+) -> dict[str, torch.Tensor]:
     """Normalised observations in [-1, 1]: state (B, n_obs, 9), cloud (B, n_obs, 32, 3)."""
     g = torch.Generator().manual_seed(seed)
     return {
@@ -45,7 +47,9 @@ def observations(batch: int = 2, n_obs: int = 2, seed: int = 0, dtype=torch.floa
     }
 
 
-def training_batch(batch: int = 4, horizon: int = 4, seed: int = 0, dtype=torch.float32) -> dict[str, torch.Tensor]:
+def training_batch(
+    batch: int = 4, horizon: int = 4, seed: int = 0, dtype=torch.float32
+) -> dict[str, torch.Tensor]:
     data = observations(batch, 2, seed, dtype)
     g = torch.Generator().manual_seed(seed + 1)
     data["action"] = (torch.rand(batch, horizon, ACTION_DIM, generator=g) * 2 - 1).to(dtype)
@@ -59,9 +63,15 @@ def fixed_noise(batch: int = 2, horizon: int = 4, seed: int = 1, dtype=torch.flo
 
 def stats(state_low=-1.0, state_high=1.0, action_low=-2.0, action_high=3.0, cloud_low=-0.5, cloud_high=0.5):
     """Dataset stats as LeRobot computes them (per point slot for the cloud)."""
+
     def minmax(shape, low, high):
-        return {"min": torch.full(shape, low), "max": torch.full(shape, high),
-                "mean": torch.full(shape, (low + high) / 2), "std": torch.full(shape, (high - low) / 4)}
+        return {
+            "min": torch.full(shape, low),
+            "max": torch.full(shape, high),
+            "mean": torch.full(shape, (low + high) / 2),
+            "std": torch.full(shape, (high - low) / 4),
+        }
+
     return {
         "observation.state": minmax((STATE,), state_low, state_high),
         "observation.pointcloud": minmax((POINTS, 3), cloud_low, cloud_high),

@@ -45,7 +45,7 @@ def follow(env, act: Callable[[dict], np.ndarray], expert: Callable, seed: int, 
     success, closest, moved = False, np.inf, False
     gaps: dict[bool, list[float]] = {False: [], True: []}
     agree, first = [], None
-    for step in range(env._max_episode_steps):
+    for step in range(env._max_episode_steps):  # noqa: B007 (after the loop: the episode's length)
         state = env.raw_observation
         distance_xy = float(np.linalg.norm(state[0:2] - state[4:6]))
         closest = min(closest, distance_xy)
@@ -76,6 +76,7 @@ def checkpoint_actor(checkpoint: Path, env_config) -> tuple[Callable[[dict], np.
     """(act, reset) for a saved policy: `act` maps one env observation to one action as `lerobot-eval`
     does (preprocess_observation, the env's and the policy's processors, select_action, back)."""
     import torch
+
     from lerobot.envs.factory import make_env_pre_post_processors
 
     policy, pre, post = load_saved_policy(checkpoint)
@@ -121,24 +122,32 @@ def summary_row(name: str, episodes: list[dict]) -> str:
 
 
 def main(argv: list[str] | None = None) -> dict:
-    parser = argparse.ArgumentParser(prog="python -m benchmarks.diagnostics.expert_gap", description=__doc__,
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(
+        prog="python -m benchmarks.diagnostics.expert_gap",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     parser.add_argument("--checkpoint", type=Path, required=True, help="a pretrained_model directory")
     parser.add_argument("--task", required=True, help="the Meta-World task it was trained on")
     parser.add_argument("--episodes", type=int, default=10)
     parser.add_argument("--first_seed", type=int, default=1000)
     parser.add_argument("--episode_length", type=int, default=200)
     parser.add_argument("--num_points", type=int, default=1024)
-    parser.add_argument("--near", type=float, default=0.04, help="hand-object xy distance (m) counted as near")
+    parser.add_argument(
+        "--near", type=float, default=0.04, help="hand-object xy distance (m) counted as near"
+    )
     args = parser.parse_args(argv)
     if args.episodes < 1 or args.episode_length < 1 or args.near <= 0:
         raise SystemExit("--episodes, --episode_length and --near must be positive")
     if not (args.checkpoint / "config.json").is_file():
-        raise SystemExit(f"--checkpoint: no config.json in {args.checkpoint} (expected a pretrained_model directory)")
+        raise SystemExit(
+            f"--checkpoint: no config.json in {args.checkpoint} (expected a pretrained_model directory)"
+        )
     from lerobot_kanweflow.envs.configs import MetaworldPointCloudEnvConfig
 
-    config = MetaworldPointCloudEnvConfig(task=args.task, episode_length=args.episode_length,
-                                          num_points=args.num_points)
+    config = MetaworldPointCloudEnvConfig(
+        task=args.task, episode_length=args.episode_length, num_points=args.num_points
+    )
     env = config.make_task_env(args.task)
     expert = config.make_expert(args.task)
     seeds = range(args.first_seed, args.first_seed + args.episodes)
@@ -146,15 +155,21 @@ def main(argv: list[str] | None = None) -> dict:
     results = {"expert": [], "policy": []}
     try:
         for seed in seeds:
-            results["expert"].append(follow(env, lambda _: np.clip(expert(env), -1.0, 1.0), expert, seed, args.near))
+            results["expert"].append(
+                follow(env, lambda _: np.clip(expert(env), -1.0, 1.0), expert, seed, args.near)
+            )
             reset()
             results["policy"].append(follow(env, act, expert, seed, args.near))
     finally:
         env.close()
-    print(f"{args.task}, {args.checkpoint}, reset seeds {seeds.start}-{seeds.stop - 1}, near = xy within "
-          f"{args.near * 100:.0f} cm; gaps: mean |policy - expert| of the 3 position actions (of [-1, 1])")
-    print("| acting | success | closest hand-object xy (cm), median | object moved | gap, far | gap, near "
-          "| gripper command agrees | first move's r with the expert's, x / y |")
+    print(
+        f"{args.task}, {args.checkpoint}, reset seeds {seeds.start}-{seeds.stop - 1}, near = xy within "
+        f"{args.near * 100:.0f} cm; gaps: mean |policy - expert| of the 3 position actions (of [-1, 1])"
+    )
+    print(
+        "| acting | success | closest hand-object xy (cm), median | object moved | gap, far | gap, near "
+        "| gripper command agrees | first move's r with the expert's, x / y |"
+    )
     print("|---|---|---:|---|---:|---:|---:|---|")
     for name, episodes in results.items():
         print(summary_row(name, episodes))

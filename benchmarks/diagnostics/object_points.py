@@ -76,7 +76,9 @@ def object_point_counts(
     crop = {} if crop_min is None else {"crop_min": tuple(crop_min)}
     if support_planes is not None:
         crop["support_planes"] = support_planes
-    env = MetaworldPointCloudEnv(task, episode_length=episode_length, num_points=num_points, use_rgb=use_rgb, **crop)
+    env = MetaworldPointCloudEnv(
+        task, episode_length=episode_length, num_points=num_points, use_rgb=use_rgb, **crop
+    )
     # A cloud of one point per pixel holds every valid point (a short cloud is not sampled).
     pixels = env.cloud_spec.height * env.cloud_spec.width
     whole_crop = MetaworldPointCloudEnv(task, episode_length=episode_length, num_points=pixels, **crop)
@@ -108,8 +110,13 @@ def object_point_counts(
     finally:
         env.close()
         whole_crop.close()
-    counts = {"per_frame": per_frame, "at_reset": at_reset, "in_crop_at_reset": in_crop, "distinct": distinct,
-              "densest_band_at_reset": densest_band}
+    counts = {
+        "per_frame": per_frame,
+        "at_reset": at_reset,
+        "in_crop_at_reset": in_crop,
+        "distinct": distinct,
+        "densest_band_at_reset": densest_band,
+    }
     return counts if channel_winners is None else {**counts, "channels_won": channels_won}
 
 
@@ -136,21 +143,41 @@ def encoder_channel_winners(checkpoint: Path) -> tuple[Callable[[dict], np.ndarr
 
 
 def main(argv: list[str] | None = None) -> list[dict]:
-    parser = argparse.ArgumentParser(prog="python -m benchmarks.diagnostics.object_points", description=__doc__,
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--tasks", default="sweep-into-v3,push-wall-v3", help="comma list of Meta-World tasks")
+    parser = argparse.ArgumentParser(
+        prog="python -m benchmarks.diagnostics.object_points",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    parser.add_argument(
+        "--tasks", default="sweep-into-v3,push-wall-v3", help="comma list of Meta-World tasks"
+    )
     parser.add_argument("--points", default="1024", help="comma list of cloud sizes")
-    parser.add_argument("--episodes", type=int, default=5, help="expert episodes per task (reset seeds 0, 1, ...)")
+    parser.add_argument(
+        "--episodes", type=int, default=5, help="expert episodes per task (reset seeds 0, 1, ...)"
+    )
     parser.add_argument("--episode_length", type=int, default=200)
     parser.add_argument("--radius", type=float, default=0.03, help="metres from the object's centre")
-    parser.add_argument("--band", type=float, default=0.025, help="metres of height for the densest-band share")
-    parser.add_argument("--checkpoint", type=Path, help="a policy's pretrained_model directory (one task and size)")
-    parser.add_argument("--use_rgb", action="store_true", help="clouds with colour, for a --checkpoint trained on them")
-    parser.add_argument("--crop_min", help="x,y,z: the crop box's lower corner in metres (--env.crop_min), "
-                        "else the env's; for a --checkpoint trained on such clouds")
-    parser.add_argument("--support_planes", choices=SUPPORT_PLANE_MODES, help="drop the clouds' support planes "
-                        "or keep them (--env.support_planes), else the env's; \"keep\" for a --checkpoint trained on "
-                        "clouds recorded with it or before the field")
+    parser.add_argument(
+        "--band", type=float, default=0.025, help="metres of height for the densest-band share"
+    )
+    parser.add_argument(
+        "--checkpoint", type=Path, help="a policy's pretrained_model directory (one task and size)"
+    )
+    parser.add_argument(
+        "--use_rgb", action="store_true", help="clouds with colour, for a --checkpoint trained on them"
+    )
+    parser.add_argument(
+        "--crop_min",
+        help="x,y,z: the crop box's lower corner in metres (--env.crop_min), "
+        "else the env's; for a --checkpoint trained on such clouds",
+    )
+    parser.add_argument(
+        "--support_planes",
+        choices=SUPPORT_PLANE_MODES,
+        help="drop the clouds' support planes "
+        'or keep them (--env.support_planes), else the env\'s; "keep" for a --checkpoint trained on '
+        "clouds recorded with it or before the field",
+    )
     args = parser.parse_args(argv)
     crop_min = comma_list(args.crop_min, "--crop_min", float)
     if crop_min is not None and len(crop_min) != 3:
@@ -164,18 +191,36 @@ def main(argv: list[str] | None = None) -> list[dict]:
         if len(tasks) != 1 or len(sizes) != 1:
             raise SystemExit("--checkpoint: give one task (--tasks) and its policy's cloud size (--points)")
         if not (args.checkpoint / "config.json").is_file():
-            raise SystemExit(f"--checkpoint: no config.json in {args.checkpoint} (expected a pretrained_model directory)")
+            raise SystemExit(
+                f"--checkpoint: no config.json in {args.checkpoint} (expected a pretrained_model directory)"
+            )
         winners, channels = encoder_channel_winners(args.checkpoint)
     rows = []
-    won_header = f" | encoder channels won by the object (of {channels}): median | 10th percentile | frames with none won" if winners else ""
-    print("| task | points | on the object, per frame: median | 10th percentile | frames with none | at reset "
-          "| at reset, of the whole crop: median | distinct points in the cloud: median "
-          f"| in the densest {100 * args.band:g} cm of height, at reset: median share{won_header} |")
+    won_header = (
+        f" | encoder channels won by the object (of {channels}): median | 10th percentile | frames with none won"
+        if winners
+        else ""
+    )
+    print(
+        "| task | points | on the object, per frame: median | 10th percentile | frames with none | at reset "
+        "| at reset, of the whole crop: median | distinct points in the cloud: median "
+        f"| in the densest {100 * args.band:g} cm of height, at reset: median share{won_header} |"
+    )
     print("|---|---:|---:|---:|---:|---|---:|---:|---:|" + ("---:|---:|---:|" if winners else ""))
     for task in tasks:
         for num_points in sizes:
-            counts = object_point_counts(task, num_points, args.episodes, args.episode_length, args.radius, winners,
-                                         args.use_rgb, crop_min, args.band, args.support_planes)
+            counts = object_point_counts(
+                task,
+                num_points,
+                args.episodes,
+                args.episode_length,
+                args.radius,
+                winners,
+                args.use_rgb,
+                crop_min,
+                args.band,
+                args.support_planes,
+            )
             frames = np.asarray(counts["per_frame"])
             row = {
                 "task": task,
@@ -188,13 +233,18 @@ def main(argv: list[str] | None = None) -> list[dict]:
                 "distinct": float(np.median(counts["distinct"])),
                 "densest_band": float(np.median(counts["densest_band_at_reset"])),
             }
-            line = (f"| {task} | {num_points} | {row['median']:.0f} | {row['p10']:.0f} | {100 * row['none']:.0f}% "
-                    f"| {', '.join(map(str, row['at_reset']))} | {row['in_crop']:g} | {row['distinct']:.0f} "
-                    f"| {100 * row['densest_band']:.0f}% |")
+            line = (
+                f"| {task} | {num_points} | {row['median']:.0f} | {row['p10']:.0f} | {100 * row['none']:.0f}% "
+                f"| {', '.join(map(str, row['at_reset']))} | {row['in_crop']:g} | {row['distinct']:.0f} "
+                f"| {100 * row['densest_band']:.0f}% |"
+            )
             if winners:
                 won = np.asarray(counts["channels_won"])
-                row.update(won_median=float(np.median(won)), won_p10=float(np.percentile(won, 10)),
-                           won_none=float((won == 0).mean()))
+                row.update(
+                    won_median=float(np.median(won)),
+                    won_p10=float(np.percentile(won, 10)),
+                    won_none=float((won == 0).mean()),
+                )
                 line += f" {row['won_median']:.0f} | {row['won_p10']:.0f} | {100 * row['won_none']:.0f}% |"
             rows.append(row)
             print(line, flush=True)

@@ -56,9 +56,7 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         "--efficiency_arms",
         help="comma list of arms for Tables II/III; default: the scale's (cpu, paper: every arm)",
     )
-    parser.add_argument(
-        "--seeds", help="comma list of integer seeds; default: the scale's"
-    )
+    parser.add_argument("--seeds", help="comma list of integer seeds; default: the scale's")
     parser.add_argument(
         "--num_points",
         type=int,
@@ -70,9 +68,7 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
         default="cpu",
         help="torch device for lerobot-train / lerobot-eval (cpu, cuda)",
     )
-    parser.add_argument(
-        "--skip_efficiency", action="store_true", help="do not measure Tables II/III"
-    )
+    parser.add_argument("--skip_efficiency", action="store_true", help="do not measure Tables II/III")
     parser.add_argument(
         "--threads",
         type=int,
@@ -122,9 +118,7 @@ def main(argv: list[str] | None = None) -> None:
     try:
         arms = resolve_arms(list(scale.arms))
         efficiency_names = (
-            comma_list(args.efficiency_arms, "--efficiency_arms")
-            or scale.efficiency_arms
-            or scale.arms
+            comma_list(args.efficiency_arms, "--efficiency_arms") or scale.efficiency_arms or scale.arms
         )
         efficiency_arms = resolve_arms(list(efficiency_names))
     except ValueError as error:
@@ -133,7 +127,7 @@ def main(argv: list[str] | None = None) -> None:
     from tqdm import tqdm
 
     from .efficiency import efficiency_table
-    from .ledger import Ledger, RunFailed
+    from .ledger import Ledger, RunError
     from .pipeline import SuccessBenchmark, parse_task
     from .report import write_report
 
@@ -152,6 +146,7 @@ def main(argv: list[str] | None = None) -> None:
             f"use another --output_dir for --scale={scale.name} (runs of two scales must not mix)"
         )
     if stored is not None and stored.get("num_points", scale.num_points) != scale.num_points:
+
         def clouds(num_points):
             return f"{num_points} points per cloud" if num_points else "the env's default cloud size"
 
@@ -196,11 +191,7 @@ def main(argv: list[str] | None = None) -> None:
                     scale.latency_budget_s,
                     progress=lambda name: bar.update(1),
                 )
-            table["widths"] = (
-                f"scaled down ({scale.name} scale)"
-                if scale.efficiency_widths
-                else "paper"
-            )
+            table["widths"] = f"scaled down ({scale.name} scale)" if scale.efficiency_widths else "paper"
             table["width_overrides"] = scale.efficiency_widths or {}
             cache.write_text(json.dumps(table, indent=1))
             state["efficiency"] = table
@@ -219,7 +210,7 @@ def main(argv: list[str] | None = None) -> None:
             benchmark.progress = lambda key: (bar.set_postfix_str(key), bar.update(1))
             try:
                 benchmark.run(tasks, arms)
-            except RunFailed as error:
+            except RunError as error:
                 state["status"] = f"incomplete: {str(error).splitlines()[0]}"
                 report(benchmark)
                 raise SystemExit(

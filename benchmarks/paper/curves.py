@@ -17,7 +17,7 @@ import argparse
 import json
 from pathlib import Path
 
-from .metrics import successes, sr_metrics
+from .metrics import sr_metrics, successes
 from .report import interval_cell, plot_success
 
 RECORD = Path(__file__).resolve().parents[2] / "docs" / "data" / "curves.json"
@@ -124,8 +124,11 @@ def table(record: dict) -> list[str]:
                     f"| {task} | {arm} | {seed} | {run.get('trained_at', '-')} "
                     f"| {' / '.join(f'{sr[k]:.1f}' for k in ('SR1', 'SR3', 'SR5'))} |"
                 )
-    pairs = ["", "| task | seeds | kanweflow: step (idle hours): pooled success | other arm | the other arm: the same |",
-             "|---|---|---|---|---|"]
+    pairs = [
+        "",
+        "| task | seeds | kanweflow: step (idle hours): pooled success | other arm | the other arm: the same |",
+        "|---|---|---|---|---|",
+    ]
     for task in record["success"]:
         for other in COMPARED_ARMS:
             pairs += equal_hours(record, task, "kanweflow", other)
@@ -172,7 +175,8 @@ def plot(record: dict, path: Path) -> Path:
                     seed: {
                         **run,
                         "checkpoints": [
-                            {**c, "idle_hours": idle_hours(record, arm, c["step"])} for c in run["checkpoints"]
+                            {**c, "idle_hours": idle_hours(record, arm, c["step"])}
+                            for c in run["checkpoints"]
                         ],
                     }
                     for seed, run in seeds.items()
@@ -193,8 +197,11 @@ def plot(record: dict, path: Path) -> Path:
 
 
 def main(argv: list[str] | None = None) -> None:
-    parser = argparse.ArgumentParser(prog="python -m benchmarks.paper.curves", description=__doc__,
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(
+        prog="python -m benchmarks.paper.curves",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     parser.add_argument("--record", type=Path, default=RECORD, help="the curves record (JSON)")
     commands = parser.add_subparsers(dest="command", required=True)
     gather = commands.add_parser("collect", help="merge a curves output dir's report.json into the record")

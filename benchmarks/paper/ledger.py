@@ -26,7 +26,7 @@ CHILD_ENV = {
 }
 
 
-class RunFailed(RuntimeError):
+class RunError(RuntimeError):
     pass
 
 
@@ -63,14 +63,10 @@ def execute(command: tuple[str, ...], log: Path, stop_when: Callable[[], bool] |
 
 
 class Ledger:
-    def __init__(
-        self, path: Path, executor: Callable[[tuple[str, ...], Path], int] = execute
-    ):
+    def __init__(self, path: Path, executor: Callable[[tuple[str, ...], Path], int] = execute):
         self.path = Path(path)
         self.executor = executor
-        self.entries: dict[str, dict] = (
-            json.loads(self.path.read_text()) if self.path.exists() else {}
-        )
+        self.entries: dict[str, dict] = json.loads(self.path.read_text()) if self.path.exists() else {}
 
     def is_done(self, run: Run) -> bool:
         return run.key in self.entries and run.proof.exists()
@@ -89,19 +85,9 @@ class Ledger:
         if status == 0 and run.stop_when is not None and run.stop_when() and not run.proof.exists():
             return True
         if status != 0 or not run.proof.exists():
-            tail = (
-                "\n".join(run.log.read_text().splitlines()[-30:])
-                if run.log.exists()
-                else "(no log)"
-            )
-            reason = (
-                f"exit status {status}"
-                if status != 0
-                else f"{run.proof} was not written"
-            )
-            raise RunFailed(
-                f"{run.key} failed ({reason}); last lines of {run.log}:\n{tail}"
-            )
+            tail = "\n".join(run.log.read_text().splitlines()[-30:]) if run.log.exists() else "(no log)"
+            reason = f"exit status {status}" if status != 0 else f"{run.proof} was not written"
+            raise RunError(f"{run.key} failed ({reason}); last lines of {run.log}:\n{tail}")
         self.entries[run.key] = {
             "command": list(run.command),
             "log": str(run.log),

@@ -40,9 +40,7 @@ def mean_std(values: list[float]) -> tuple[float, float]:
 
 def aggregate_seeds(per_seed: list[dict[str, float]]) -> dict[str, tuple[float, float]]:
     """SR metrics of several seeds -> {"SR1": (mean, std), ...}."""
-    return {
-        key: mean_std([metrics[key] for metrics in per_seed]) for key in per_seed[0]
-    }
+    return {key: mean_std([metrics[key] for metrics in per_seed]) for key in per_seed[0]}
 
 
 def successes(pc_success: float, n_episodes: int) -> int:
@@ -51,7 +49,9 @@ def successes(pc_success: float, n_episodes: int) -> int:
         raise ValueError(f"n_episodes must be >= 1, got {n_episodes}")
     count = round(pc_success * n_episodes / 100)
     if not 0 <= count <= n_episodes or abs(count - pc_success * n_episodes / 100) > 1e-6 * n_episodes:
-        raise ValueError(f"pc_success {pc_success} is not a whole number of successes out of {n_episodes} episodes")
+        raise ValueError(
+            f"pc_success {pc_success} is not a whole number of successes out of {n_episodes} episodes"
+        )
     return count
 
 

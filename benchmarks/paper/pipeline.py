@@ -74,9 +74,7 @@ def parse_task(spec: str) -> Task:
 def checkpoint_steps(steps: int, save_freq: int) -> list[int]:
     """The steps at which `lerobot-train` saves (every `save_freq` steps and the last step)."""
     if steps < 1 or save_freq < 1:
-        raise ValueError(
-            f"steps and save frequency must be >= 1, got {steps} and {save_freq}"
-        )
+        raise ValueError(f"steps and save frequency must be >= 1, got {steps} and {save_freq}")
     return sorted({*range(save_freq, steps + 1, save_freq), steps})
 
 
@@ -136,10 +134,7 @@ def dataset_features(root: Path) -> tuple[int, dict[str, tuple]]:
     from lerobot.utils.feature_utils import dataset_to_policy_features
 
     info = json.loads((root / "meta" / "info.json").read_text())
-    shapes = {
-        key: tuple(ft.shape)
-        for key, ft in dataset_to_policy_features(info["features"]).items()
-    }
+    shapes = {key: tuple(ft.shape) for key, ft in dataset_to_policy_features(info["features"]).items()}
     return info["total_frames"], shapes
 
 
@@ -189,20 +184,16 @@ class SuccessBenchmark:
             else (self.scale.epochs, self.scale.save_every_epochs)
         )
         evaluations = sum(
-            len(checkpoint_steps(self.scale.steps_by_arm.get(training_arm(arm).name, steps), save)) for arm in arms
+            len(checkpoint_steps(self.scale.steps_by_arm.get(training_arm(arm).name, steps), save))
+            for arm in arms
         )
         trainings = len({training_arm(arm).name for arm in arms})
-        records = sum(
-            (1 + any(arm.uses_images for arm in arms)) * (task.demos is None)
-            for task in tasks
-        )
+        records = sum((1 + any(arm.uses_images for arm in arms)) * (task.demos is None) for task in tasks)
         return records + len(tasks) * len(self.scale.seeds) * (trainings + evaluations)
 
     # --- one run each.
     def record(self, task: Task, images: bool) -> Path:
-        if (
-            task.demos is not None
-        ):  # given demos hold whatever they hold; arms check their features
+        if task.demos is not None:  # given demos hold whatever they hold; arms check their features
             return task.demos
         root = self.out / "datasets" / f"{task.name}_{'image' if images else 'cloud'}"
         run = Run(
@@ -217,18 +208,16 @@ class SuccessBenchmark:
         self.progress(run.key)
         return root
 
-    def train(
-        self, task: Task, arm: Arm, seed: int, dataset: Path
-    ) -> tuple[Path, list[int], int]:
+    def train(self, task: Task, arm: Arm, seed: int, dataset: Path) -> tuple[Path, list[int], int]:
         """(training dir, checkpoint steps, total steps) of `arm`'s run, trained unless the ledger has it."""
         if arm.evaluates is not None:
-            raise ValueError(f"arm {arm.name!r} trains nothing: train {arm.evaluates!r}, whose runs it evaluates")
+            raise ValueError(
+                f"arm {arm.name!r} trains nothing: train {arm.evaluates!r}, whose runs it evaluates"
+            )
         num_frames, shapes = dataset_features(dataset)
         steps, save_freq = self.scale.steps_for(num_frames, arm.name)
         train_dir = self.out / "train" / task.name / arm.name / f"seed{seed}"
-        flags = policy_flags(
-            arm, arm_overrides(arm, self.scale.width_overrides), shapes
-        )
+        flags = policy_flags(arm, arm_overrides(arm, self.scale.width_overrides), shapes)
         command = train_command(
             dataset,
             train_dir,
@@ -243,29 +232,21 @@ class SuccessBenchmark:
         )
         key = f"train/{task.name}/{arm.name}/seed{seed}"
         log = training_logs(self.out, task.name, arm.name, seed)[0]
-        proof = (
-            train_dir
-            / "checkpoints"
-            / step_id(steps, steps)
-            / "training_state"
-            / "training_step.json"
-        )
-        last = (
-            train_dir
-            / "checkpoints"
-            / "last"
-            / "pretrained_model"
-            / "train_config.json"
-        )
+        proof = train_dir / "checkpoints" / step_id(steps, steps) / "training_state" / "training_step.json"
+        last = train_dir / "checkpoints" / "last" / "pretrained_model" / "train_config.json"
         # An interrupted run with a checkpoint continues from it; one without is started over
         # (lerobot-train refuses to write into an existing output dir).
         resume = last.exists()
         if resume:  # each attempt keeps its own log: together they time the whole run
-            log = log.with_name(f"seed{seed}.resume{len(training_logs(self.out, task.name, arm.name, seed))}.log")
+            log = log.with_name(
+                f"seed{seed}.resume{len(training_logs(self.out, task.name, arm.name, seed))}.log"
+            )
         stop_when = None
         if self.train_until is not None and self.train_until < steps:
+
             def stop_when():
                 return last.exists() and int(last.parents[1].resolve().name) >= self.train_until
+
         run = Run(key, resume_command(last) if resume else command, log, proof, stop_when)
 
         def clear_partial():
@@ -279,20 +260,15 @@ class SuccessBenchmark:
             self.ledger.run(run, before=clear_partial)
             self.progress(run.key)
         if self.evaluate_saved or stop_when is not None:
-            saved = [s for s in saved if (train_dir / "checkpoints" / step_id(s, steps) / "pretrained_model").is_dir()]
+            saved = [
+                s
+                for s in saved
+                if (train_dir / "checkpoints" / step_id(s, steps) / "pretrained_model").is_dir()
+            ]
         return train_dir, saved, steps
 
-    def evaluate(
-        self, task: Task, arm: Arm, seed: int, train_dir: Path, step: int, total: int
-    ) -> dict:
-        eval_dir = (
-            self.out
-            / "eval"
-            / task.name
-            / arm.name
-            / f"seed{seed}"
-            / f"step{step_id(step, total)}"
-        )
+    def evaluate(self, task: Task, arm: Arm, seed: int, train_dir: Path, step: int, total: int) -> dict:
+        eval_dir = self.out / "eval" / task.name / arm.name / f"seed{seed}" / f"step{step_id(step, total)}"
         run = Run(
             key=f"eval/{task.name}/{arm.name}/seed{seed}/step{step}",
             command=eval_command(
@@ -308,13 +284,7 @@ class SuccessBenchmark:
                 self.scale.num_points,
                 arm.eval_flags,
             ),
-            log=self.out
-            / "logs"
-            / "eval"
-            / task.name
-            / arm.name
-            / f"seed{seed}"
-            / f"step{step}.log",
+            log=self.out / "logs" / "eval" / task.name / arm.name / f"seed{seed}" / f"step{step}.log",
             proof=eval_dir / "eval_info.json",
         )
         self.ledger.run(run, before=lambda: shutil.rmtree(eval_dir, ignore_errors=True))
@@ -333,11 +303,7 @@ class SuccessBenchmark:
         results = self.results
         for task in tasks:
             cloud = self.record(task, images=False)
-            image = (
-                self.record(task, images=True)
-                if any(arm.uses_images for arm in arms)
-                else None
-            )
+            image = self.record(task, images=True) if any(arm.uses_images for arm in arms) else None
             entry = results[task.name] = {
                 "env_type": task.env_type,
                 "column": task.column,
@@ -345,9 +311,7 @@ class SuccessBenchmark:
                     "cloud": str(cloud),
                     **({"image": str(image)} if image else {}),
                 },
-                "same_episodes": same_actions(cloud, image)
-                if image and image != cloud
-                else None,
+                "same_episodes": same_actions(cloud, image) if image and image != cloud else None,
                 "arms": {},
             }
             for seed in self.scale.seeds:
@@ -364,7 +328,11 @@ class SuccessBenchmark:
                         continue
                     logged = checkpoint_records(training_logs(self.out, task.name, base.name, seed))
                     checkpoints = [
-                        {**self.evaluate(task, arm, seed, train_dir, s, total), "train_s": None, **logged.get(s, {})}
+                        {
+                            **self.evaluate(task, arm, seed, train_dir, s, total),
+                            "train_s": None,
+                            **logged.get(s, {}),
+                        }
                         for s in steps
                     ]
                     entry["arms"].setdefault(arm.name, {})[str(seed)] = {

@@ -9,9 +9,9 @@ import json
 import shlex
 from pathlib import Path
 
-from . import paper_reference as paper
 from ..arms import ARMS
 from ..figures import hardware, source_revision
+from . import paper_reference as paper
 from .metrics import aggregate_seeds, successes, wilson_interval
 
 SR_KEYS = ("SR1", "SR3", "SR5")
@@ -24,7 +24,9 @@ def fmt(pair) -> str:
 def _revision_line(revision: dict) -> str:
     if revision["commit"] is None:
         return "Code: unknown commit (not run from a git checkout)."
-    state = f"with uncommitted changes to {len(revision['changes'])} file(s)" if revision["dirty"] else "clean"
+    state = (
+        f"with uncommitted changes to {len(revision['changes'])} file(s)" if revision["dirty"] else "clean"
+    )
     return f"Code: commit `{revision['commit']}` ({state})."
 
 
@@ -35,20 +37,15 @@ def success_summary(success: dict) -> dict:
     columns: dict[str, dict[str, dict[str, list]]] = {}
     for task, entry in success.items():
         for arm, seeds in entry["arms"].items():
-            per_task.setdefault(task, {})[arm] = aggregate_seeds(
-                [run["sr"] for run in seeds.values()]
-            )
+            per_task.setdefault(task, {})[arm] = aggregate_seeds([run["sr"] for run in seeds.values()])
             for seed, run in seeds.items():
-                columns.setdefault(entry["column"], {}).setdefault(arm, {}).setdefault(
-                    seed, []
-                ).append(run["sr"])
+                columns.setdefault(entry["column"], {}).setdefault(arm, {}).setdefault(seed, []).append(
+                    run["sr"]
+                )
     # A tier's value for one seed is the mean over its tasks (as the paper's tier averages); then seeds.
     for column, arms in columns.items():
         for arm, seeds in arms.items():
-            per_seed = [
-                {k: sum(sr[k] for sr in srs) / len(srs) for k in SR_KEYS}
-                for srs in seeds.values()
-            ]
+            per_seed = [{k: sum(sr[k] for sr in srs) / len(srs) for k in SR_KEYS} for srs in seeds.values()]
             per_column.setdefault(column, {})[arm] = aggregate_seeds(per_seed)
     return {"per_task": per_task, "per_column": per_column}
 
@@ -64,7 +61,7 @@ def _ours_sr1_rows(arms: list[str], by_group: dict, groups: list[str]) -> list[s
 
 
 def interval_cell(k: int, n: int) -> str:
-    """"k/n: rate [low, high]" in percent, with the Wilson 95% interval."""
+    """ "k/n: rate [low, high]" in percent, with the Wilson 95% interval."""
     low, high = wilson_interval(k, n)
     return f"{k}/{n}: {100 * k / n:.1f} [{100 * low:.1f}, {100 * high:.1f}]"
 
@@ -152,18 +149,11 @@ def success_tables(success: dict, summary: dict) -> list[str]:
     lines += _ours_sr1_rows(arms, summary["per_column"], columns)
     for method in list(
         dict.fromkeys(
-            [
-                paper.ARM_TO_PAPER_METHOD.get(a)
-                for a in arms
-                if a in paper.ARM_TO_PAPER_METHOD
-            ]
+            [paper.ARM_TO_PAPER_METHOD.get(a) for a in arms if a in paper.ARM_TO_PAPER_METHOD]
             + ["DP3", "MP1"]
         )
     ):
-        cells = [
-            fmt(paper.table1_value(method, c)) if c in paper.TABLE1_COLUMNS else "-"
-            for c in columns
-        ]
+        cells = [fmt(paper.table1_value(method, c)) if c in paper.TABLE1_COLUMNS else "-" for c in columns]
         lines.append(f"| paper: {method} | " + " | ".join(cells) + " |")
     hard = [t for t in tasks if t in paper.TABLE3_TASKS]
     if hard:
@@ -209,11 +199,7 @@ def ablation_tables(arms: list[str], summary: dict) -> list[str]:
                 for c in columns
             ]
             lines.append(
-                f"| {label} | "
-                + " | ".join(cells)
-                + " | "
-                + " / ".join(fmt(v) for v in values)
-                + " |"
+                f"| {label} | " + " | ".join(cells) + " | " + " / ".join(fmt(v) for v in values) + " |"
             )
         lines.append("")
     return lines
@@ -229,13 +215,8 @@ def _load_note(efficiency: dict) -> str:
     if not load:
         return ""
     busy = max(load) > efficiency.get("cpu_count", 1)
-    return (
-        f" System load (1-min average) {load[0]:.1f} -> {load[1]:.1f} during the measurement"
-        + (
-            "; other processes competed for the cores, so CPU latencies are inflated and noisy."
-            if busy
-            else "."
-        )
+    return f" System load (1-min average) {load[0]:.1f} -> {load[1]:.1f} during the measurement" + (
+        "; other processes competed for the cores, so CPU latencies are inflated and noisy." if busy else "."
     )
 
 
@@ -250,8 +231,7 @@ def efficiency_lines(efficiency: dict) -> list[str]:
         "",
         (
             f"Widths: {efficiency['widths']} {json.dumps(efficiency.get('width_overrides') or '')}. "
-            f"Devices: {', '.join(devices)}; {efficiency['threads']} CPU threads."
-            + _load_note(efficiency)
+            f"Devices: {', '.join(devices)}; {efficiency['threads']} CPU threads." + _load_note(efficiency)
         ),
         (
             "FLOPs counted by torch.utils.flop_counter (2 per multiply-add) over every network evaluation of the "
@@ -259,15 +239,10 @@ def efficiency_lines(efficiency: dict) -> list[str]:
         ),
         "",
         "| arm | params (M) | GFLOPs / chunk (backbone only) | net evals / chunk | weights (MB) | "
-        + " | ".join(
-            f"latency {d} median ms [p10, p90] (calls, core share)" for d in devices
-        )
+        + " | ".join(f"latency {d} median ms [p10, p90] (calls, core share)" for d in devices)
         + (" | CUDA peak (MB)" if "cuda" in devices else "")
         + " | latency vs KAN-We-Flow |",
-        "|---|---|---|---|---|"
-        + "---|" * len(devices)
-        + ("---|" if "cuda" in devices else "")
-        + "---|",
+        "|---|---|---|---|---|" + "---|" * len(devices) + ("---|" if "cuda" in devices else "") + "---|",
     ]
     for name, row in rows.items():
         lat = [
@@ -284,11 +259,7 @@ def efficiency_lines(efficiency: dict) -> list[str]:
             f"({row['backbone_flops_per_chunk'] / 1e9:.4f}) | "
             f"{row['network_evaluations_per_chunk']} | {row['weights_mb']:.1f} | "
             + " | ".join(lat)
-            + (
-                f" | {row.get('cuda_peak_mb', float('nan')):.1f}"
-                if "cuda" in devices
-                else ""
-            )
+            + (f" | {row.get('cuda_peak_mb', float('nan')):.1f}" if "cuda" in devices else "")
             + f" | {ratio} |"
         )
     lines += [
@@ -347,7 +318,9 @@ def plot_success(
     for row, (axis, xlabel) in enumerate(axes_by):
         for ax, task in zip(axes[row], tasks, strict=True):
             for i, (arm, seeds) in enumerate(success[task]["arms"].items()):
-                marker, linestyle = styles[i % len(styles)]  # distinct even where curves coincide (e.g. all 0 %)
+                marker, linestyle = styles[
+                    i % len(styles)
+                ]  # distinct even where curves coincide (e.g. all 0 %)
                 for index, (seed, run) in enumerate(seeds.items()):
                     points = [
                         (c["step"] if axis == "step" else hours(c), c["pc_success"], c["n_episodes"])
@@ -357,7 +330,9 @@ def plot_success(
                     if not points:
                         continue
                     x, rate, episodes = zip(*points, strict=True)
-                    bounds = [wilson_interval(successes(r, n), n) for r, n in zip(rate, episodes, strict=True)]
+                    bounds = [
+                        wilson_interval(successes(r, n), n) for r, n in zip(rate, episodes, strict=True)
+                    ]
                     ax.errorbar(
                         x,
                         rate,
@@ -374,8 +349,12 @@ def plot_success(
                         elinewidth=0.7,
                         label=f"{ARMS[arm].label}, seed {seed}",
                     )
-            ax.set(title=f"{task} ({success[task]['column']})", xlabel=xlabel, ylabel="success rate (%)",
-                   ylim=(-5, 105))
+            ax.set(
+                title=f"{task} ({success[task]['column']})",
+                xlabel=xlabel,
+                ylabel="success rate (%)",
+                ylim=(-5, 105),
+            )
             ax.grid(alpha=0.3)
             ax.legend(fontsize=7)
     fig.suptitle(f"{title}; bars: Wilson 95% intervals", fontsize=10)
@@ -402,23 +381,15 @@ def plot_efficiency(efficiency: dict, path: Path) -> Path | None:
     names = list(rows)
     labels = [ARMS[n].label.replace(" (", "\n(") for n in names]
     devices = efficiency["devices"]
-    fig, axes = plt.subplots(
-        1, 1 + len(devices), figsize=(5.5 * (1 + len(devices)), 4.2)
-    )
+    fig, axes = plt.subplots(1, 1 + len(devices), figsize=(5.5 * (1 + len(devices)), 4.2))
     params = [rows[n]["params"] / 1e6 for n in names]
     bars = axes[0].bar(labels, params, color="tab:blue")
     axes[0].bar_label(bars, fmt="%.2f", fontsize=7)
     axes[0].set(title="parameters (ours)", ylabel="million", yscale=_scale(params))
     for ax, device in zip(axes[1:], devices, strict=True):
         med = [rows[n]["latency"][device]["median_ms"] for n in names]
-        low = [
-            m - rows[n]["latency"][device]["p10_ms"]
-            for m, n in zip(med, names, strict=True)
-        ]
-        high = [
-            rows[n]["latency"][device]["p90_ms"] - m
-            for m, n in zip(med, names, strict=True)
-        ]
+        low = [m - rows[n]["latency"][device]["p10_ms"] for m, n in zip(med, names, strict=True)]
+        high = [rows[n]["latency"][device]["p90_ms"] - m for m, n in zip(med, names, strict=True)]
         bars = ax.bar(labels, med, yerr=[low, high], capsize=4, color="tab:orange")
         ax.bar_label(bars, fmt="%.1f", fontsize=7, label_type="center")
         ax.set(
@@ -471,9 +442,7 @@ def gap_notes(scale: dict, success: dict) -> list[str]:
         )
     not_run = [name for name in ARMS if name not in scale["arms"]]
     if not_run:
-        notes.append(
-            f"- Arms not trained at this scale (add them with `--arms`): {', '.join(not_run)}."
-        )
+        notes.append(f"- Arms not trained at this scale (add them with `--arms`): {', '.join(not_run)}.")
     if scale["name"] != "paper":
         notes.append(
             "- At this scale success rates are a plumbing check, not a replication: expect them far "
@@ -523,9 +492,7 @@ def write_report(
     status: dict,
 ) -> dict[str, Path]:
     output_dir = Path(output_dir)
-    summary = (
-        success_summary(success) if success else {"per_task": {}, "per_column": {}}
-    )
+    summary = success_summary(success) if success else {"per_task": {}, "per_column": {}}
     plots = {
         "success": plot_success(success, output_dir / "success_vs_step.png"),
         "efficiency": plot_efficiency(efficiency, output_dir / "efficiency.png"),
@@ -570,8 +537,7 @@ def write_report(
         "success": success,
         "success_summary": {
             k: {
-                t: {a: {m: list(v) for m, v in sr.items()} for a, sr in arms.items()}
-                for t, arms in d.items()
+                t: {a: {m: list(v) for m, v in sr.items()} for a, sr in arms.items()} for t, arms in d.items()
             }
             for k, d in summary.items()
         },

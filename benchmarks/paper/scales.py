@@ -112,11 +112,7 @@ class Scale:
 
     def with_overrides(self, tasks=None, seeds=None, arms=None, num_points=None) -> "Scale":
         """The same scale restricted/extended by --tasks, --seeds, --arms, --num_points (None keeps the default)."""
-        changes = {
-            k: tuple(v)
-            for k, v in (("tasks", tasks), ("seeds", seeds), ("arms", arms))
-            if v
-        }
+        changes = {k: tuple(v) for k, v in (("tasks", tasks), ("seeds", seeds), ("arms", arms)) if v}
         if num_points is not None:
             if num_points < 1:
                 raise ValueError(f"--num_points: expected a positive number of points, got {num_points}")

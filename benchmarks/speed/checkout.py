@@ -10,8 +10,9 @@ REPOSITORY = Path(__file__).resolve().parents[2]
 
 def unpack_commit(commit: str, into: Path) -> Path:
     """The files of `commit` under `into` (a folder to put first on PYTHONPATH)."""
-    archive = subprocess.run(["git", "-C", str(REPOSITORY), "archive", "--format=tar", commit],
-                             capture_output=True, check=True).stdout
+    archive = subprocess.run(
+        ["git", "-C", str(REPOSITORY), "archive", "--format=tar", commit], capture_output=True, check=True
+    ).stdout
     into.mkdir(parents=True, exist_ok=True)
     archive_path = into.parent / f"{into.name}.tar"
     archive_path.write_bytes(archive)

@@ -151,15 +151,20 @@ def layout_figures(root: Path, config, quick: bool) -> dict[str, float]:
     stream = training_loader(training_dataset(root, config, streaming=True, num_workers=1), 32)
     frames = dataset.num_frames
     if frames > 1000 + 2 * 32:
-        figures["streaming_samples_per_s"] = loader_throughput(stream, (frames - 1000) // 32 - 1, warmup_batches=1)
+        figures["streaming_samples_per_s"] = loader_throughput(
+            stream, (frames - 1000) // 32 - 1, warmup_batches=1
+        )
     else:
         figures["streaming_samples_per_s"] = loader_throughput(stream, frames // 32, warmup_batches=0)
     return figures
 
 
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
-    parser = argparse.ArgumentParser(prog="python -m benchmarks.speed.data_path", description=__doc__,
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(
+        prog="python -m benchmarks.speed.data_path",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     parser.add_argument("--rounds", type=int, default=2)
     parser.add_argument("--points", type=int, default=1024, help="points per cloud")
     parser.add_argument("--quick", action="store_true", help="4 episodes of 20 frames, 64 points, one round")
@@ -169,45 +174,65 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
 
 def main(argv: list[str] | None = None) -> dict:
     from lerobot_kanweflow import KANWeFlowConfig
+    from tests.synthetic_dataset import write_synthetic_dataset
 
     from ..figures import source_revision, write_figures
-    from tests.synthetic_dataset import write_synthetic_dataset
 
     args = parse_args(argv)
     episodes, length, points, rounds = (4, 20, 64, 1) if args.quick else (20, 100, args.points, args.rounds)
     config = KANWeFlowConfig(device="cpu")  # only its delta indices (2 observations, 4 actions) matter here
     figures = {
-        "machine": {"processor": platform.processor() or platform.machine(), "cpus": os.cpu_count(),
-                    "load_average_start": os.getloadavg()},
-        "commit": source_revision(), "torch_threads": torch.get_num_threads(),
-        "dataset": {"episodes": episodes, "frames": episodes * length, "points": points}, "layouts": {},
+        "machine": {
+            "processor": platform.processor() or platform.machine(),
+            "cpus": os.cpu_count(),
+            "load_average_start": os.getloadavg(),
+        },
+        "commit": source_revision(),
+        "torch_threads": torch.get_num_threads(),
+        "dataset": {"episodes": episodes, "frames": episodes * length, "points": points},
+        "layouts": {},
     }
     commit = figures["commit"]
-    print(f"commit {(commit['commit'] or 'unknown')[:7]}{' (uncommitted changes)' if commit['dirty'] else ''}, "
-          f"{figures['machine']['processor']}, {figures['machine']['cpus']} CPUs, load "
-          f"{figures['machine']['load_average_start'][0]:.2f}; {episodes} x {length} frames, {points}-point clouds, "
-          "batch 32, 1 process", flush=True)
+    print(
+        f"commit {(commit['commit'] or 'unknown')[:7]}{' (uncommitted changes)' if commit['dirty'] else ''}, "
+        f"{figures['machine']['processor']}, {figures['machine']['cpus']} CPUs, load "
+        f"{figures['machine']['load_average_start'][0]:.2f}; {episodes} x {length} frames, {points}-point clouds, "
+        "batch 32, 1 process",
+        flush=True,
+    )
     samples: dict[str, list[dict]] = {layout: [] for layout in LAYOUTS}
     with tempfile.TemporaryDirectory() as tmp:
         roots = {
-            layout: write_synthetic_dataset(Path(tmp) / layout, num_episodes=episodes, episode_length=length,
-                                            num_points=points, flat_clouds=layout == "flat")
+            layout: write_synthetic_dataset(
+                Path(tmp) / layout,
+                num_episodes=episodes,
+                episode_length=length,
+                num_points=points,
+                flat_clouds=layout == "flat",
+            )
             for layout in LAYOUTS
         }
         for round_index in range(rounds):
             for layout in LAYOUTS:
                 run = layout_figures(roots[layout], config, args.quick)
                 samples[layout].append(run)
-                print(f"  round {round_index + 1}: {layout:7s}: {run['cloud_to_tensor_ms']:.2f} ms per cloud, map-style "
-                      f"{run['map_style_samples_per_s']:.0f}, streaming {run['streaming_samples_per_s']:.0f} samples/s",
-                      flush=True)
+                print(
+                    f"  round {round_index + 1}: {layout:7s}: {run['cloud_to_tensor_ms']:.2f} ms per cloud, map-style "
+                    f"{run['map_style_samples_per_s']:.0f}, streaming {run['streaming_samples_per_s']:.0f} samples/s",
+                    flush=True,
+                )
     for layout, runs in samples.items():
-        figures["layouts"][layout] = {"rounds": runs, **{name: statistics.median(run[name] for run in runs) for name in runs[0]}}
+        figures["layouts"][layout] = {
+            "rounds": runs,
+            **{name: statistics.median(run[name] for run in runs) for name in runs[0]},
+        }
     base, flat = figures["layouts"]["array2d"], figures["layouts"]["flat"]
     for name in ("cloud_to_tensor_ms", "map_style_samples_per_s", "streaming_samples_per_s"):
         ratio = base[name] / flat[name] if name.endswith("_ms") else flat[name] / base[name]
         figures.setdefault("flat_speedup", {})[name] = ratio
-        print(f"{name:24s}: Array2D {base[name]:7.2f}, flat {flat[name]:7.2f} (median of {rounds}): x{ratio:.2f}")
+        print(
+            f"{name:24s}: Array2D {base[name]:7.2f}, flat {flat[name]:7.2f} (median of {rounds}): x{ratio:.2f}"
+        )
     write_figures(figures, args.json)
     return figures
 

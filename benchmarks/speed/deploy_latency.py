@@ -26,7 +26,6 @@ import argparse
 import math
 import os
 import pickle  # nosec: the client side of LeRobot's protocol, talking to our own server
-import platform
 import statistics
 import tempfile
 import time
@@ -34,7 +33,7 @@ from pathlib import Path
 
 import torch
 
-from ..figures import source_revision
+from ..figures import hardware, source_revision
 from ..saved_policy import load_saved_policy
 
 # LeRobot's async-inference modules create ./logs when imported; keep it out of the caller's directory.
@@ -51,12 +50,10 @@ def quantiles(samples_ms: list[float]) -> tuple[float, float]:
 
 
 def machine() -> str:
-    cpu = platform.processor() or platform.machine()
-    try:
-        cpu = next(line.split(":", 1)[1].strip() for line in open("/proc/cpuinfo") if line.startswith("model name"))
-    except (OSError, StopIteration):
-        pass
-    return f"{cpu}, {os.cpu_count()} CPUs, torch {torch.__version__} with {torch.get_num_threads()} threads"
+    info = hardware()
+    return (
+        f"{info['cpu']}, {info['cpu_count']} CPUs, torch {info['torch']} with {info['torch_threads']} threads"
+    )
 
 
 def commit() -> str:
@@ -71,8 +68,8 @@ def make_checkpoint(robot, directory: Path, size: str) -> Path:
     from lerobot.configs.types import FeatureType, PolicyFeature
 
     from lerobot_kanweflow import KANWeFlowConfig, KANWeFlowPolicy, make_kanweflow_pre_post_processors
-    from lerobot_kanweflow.width_presets import WIDTH_PRESETS
     from lerobot_kanweflow.robots.metaworld_sim_robot import ACTION_NAMES, STATE_NAMES
+    from lerobot_kanweflow.width_presets import WIDTH_PRESETS
 
     camera = robot.config.camera
     height, width, _ = robot.observation_features[camera]
@@ -88,7 +85,10 @@ def make_checkpoint(robot, directory: Path, size: str) -> Path:
     unit = {"min": -torch.ones(len(STATE_NAMES)), "max": torch.ones(len(STATE_NAMES))}
     stats = {
         "observation.state": unit,
-        f"observation.images.{camera}": {"mean": torch.full((3, 1, 1), 0.5), "std": torch.full((3, 1, 1), 0.25)},
+        f"observation.images.{camera}": {
+            "mean": torch.full((3, 1, 1), 0.5),
+            "std": torch.full((3, 1, 1), 0.25),
+        },
         "action": {"min": -torch.ones(len(ACTION_NAMES)), "max": torch.ones(len(ACTION_NAMES))},
     }
     pre, post = make_kanweflow_pre_post_processors(config, stats)
@@ -115,7 +115,9 @@ def time_sync(robot, checkpoint: Path, ticks: int) -> dict[str, list[float]]:
 
     policy, pre, post = load_saved_policy(checkpoint)
     features, _ = robot_features(robot)
-    engine = SyncInferenceEngine(policy, pre, post, features, list(robot.action_features), "", "cpu", robot.name)
+    engine = SyncInferenceEngine(
+        policy, pre, post, features, list(robot.action_features), "", "cpu", robot.name
+    )
     engine.reset()
     times = {"observation": [], "tick": [], "chunk": []}
     for tick in range(ticks):
@@ -150,7 +152,10 @@ def time_rtc(robot, checkpoint: Path, ticks: int, fps: float) -> dict[str, list[
         start = time.perf_counter()
         with torch.inference_mode():
             batch = prepare_observation_for_inference(
-                build_dataset_frame(observation_features, obs, "observation"), torch.device("cpu"), "", robot.name
+                build_dataset_frame(observation_features, obs, "observation"),
+                torch.device("cpu"),
+                "",
+                robot.name,
             )
             chunk = policy.predict_action_chunk(pre(batch), inference_delay=1, prev_chunk_left_over=prefix)
             actions = post(chunk)
@@ -159,7 +164,15 @@ def time_rtc(robot, checkpoint: Path, ticks: int, fps: float) -> dict[str, list[
         send(robot, actions[0, 0])
 
     engine = RTCInferenceEngine(
-        policy, pre, post, ThreadSafeRobot(robot), RTCConfig(), observation_features, "", fps, "cpu",
+        policy,
+        pre,
+        post,
+        ThreadSafeRobot(robot),
+        RTCConfig(),
+        observation_features,
+        "",
+        fps,
+        "cpu",
         rtc_queue_threshold=1,
     )
     engine.reset()
@@ -187,7 +200,12 @@ def time_async(robot, checkpoint: Path, ticks: int) -> dict[str, list[float]]:
     os.chdir(LOG_DIR)
     try:
         import grpc
-        from lerobot.async_inference.helpers import RemotePolicyConfig, TimedObservation, map_robot_keys_to_lerobot_features
+
+        from lerobot.async_inference.helpers import (
+            RemotePolicyConfig,
+            TimedObservation,
+            map_robot_keys_to_lerobot_features,
+        )
         from lerobot.transport import services_pb2, services_pb2_grpc
         from lerobot.transport.utils import grpc_channel_options, send_bytes_in_chunks
 
@@ -206,7 +224,11 @@ def time_async(robot, checkpoint: Path, ticks: int) -> dict[str, list[float]]:
     try:
         stub.Ready(services_pb2.Empty())
         specs = RemotePolicyConfig(
-            "kanweflow", str(checkpoint), map_robot_keys_to_lerobot_features(robot), ASYNC_ACTIONS_PER_CHUNK, "cpu"
+            "kanweflow",
+            str(checkpoint),
+            map_robot_keys_to_lerobot_features(robot),
+            ASYNC_ACTIONS_PER_CHUNK,
+            "cpu",
         )
         stub.SendPolicyInstructions(services_pb2.PolicySetup(data=pickle.dumps(specs)))
         for step in range(max(ticks // ASYNC_ACTIONS_PER_CHUNK, 3)):
@@ -250,12 +272,21 @@ def report_lines(sync: dict, rtc: dict, remote: dict, fps: float) -> list[str]:
 
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--policy_path", type=Path, default=None, help="a kanweflow checkpoint for this robot's state + camera")
-    parser.add_argument("--size", choices=("paper", "tiny"), default="paper", help="widths of the generated policy")
+    parser.add_argument(
+        "--policy_path",
+        type=Path,
+        default=None,
+        help="a kanweflow checkpoint for this robot's state + camera",
+    )
+    parser.add_argument(
+        "--size", choices=("paper", "tiny"), default="paper", help="widths of the generated policy"
+    )
     parser.add_argument("--image_size", type=int, default=128, help="the sim robot's camera frames (square)")
     parser.add_argument("--ticks", type=int, default=60, help="control ticks per path")
     parser.add_argument("--fps", type=float, default=10.0, help="control rate of the RTC run")
-    parser.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's choice)")
+    parser.add_argument(
+        "--threads", type=int, default=None, help="torch CPU threads (default: torch's choice)"
+    )
     args = parser.parse_args(argv)
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -268,7 +299,9 @@ def main(argv: list[str] | None = None) -> None:
     load_before = os.getloadavg()[0]
     with tempfile.TemporaryDirectory() as tmp:
         robot = make_robot_from_config(
-            MetaworldSimRobotConfig(image_size=args.image_size, use_depth=False, calibration_dir=Path(tmp) / "calibration")
+            MetaworldSimRobotConfig(
+                image_size=args.image_size, use_depth=False, calibration_dir=Path(tmp) / "calibration"
+            )
         )
         robot.connect()
         try:
@@ -282,8 +315,12 @@ def main(argv: list[str] | None = None) -> None:
 
     print(f"machine: {machine()}")
     print(f"commit: {commit()}")
-    print(f"1-min load average: {load_before:.2f} before, {load_after:.2f} after (other processes share the cores)")
-    print(f"policy: {args.policy_path or f'generated, {args.size} widths'}; robot frames {args.image_size}x{args.image_size}")
+    print(
+        f"1-min load average: {load_before:.2f} before, {load_after:.2f} after (other processes share the cores)"
+    )
+    print(
+        f"policy: {args.policy_path or f'generated, {args.size} widths'}; robot frames {args.image_size}x{args.image_size}"
+    )
     print("\n".join(report_lines(sync, rtc, remote, args.fps)))
     if math.isfinite(load_after) and load_after > (os.cpu_count() or 1):
         print("note: the load average exceeds the CPU count; these figures are inflated by other processes")

@@ -68,7 +68,9 @@ def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--device", default="cpu", help="cpu or cuda[:i]")
     parser.add_argument("--points", type=int, default=1024, help="N, points per cloud")
-    parser.add_argument("--batches", type=int, nargs="+", default=[1, 64], help="frames per call (64: a training step)")
+    parser.add_argument(
+        "--batches", type=int, nargs="+", default=[1, 64], help="frames per call (64: a training step)"
+    )
     parser.add_argument("--sampling", nargs="+", default=list(SAMPLING_METHODS), choices=SAMPLING_METHODS)
     parser.add_argument("--sizes", nargs="+", default=["128x128", "480x640"], help="HxW depth map sizes")
     parser.add_argument("--repeats", type=int, default=3, help="timed calls per figure (after one warm-up)")
@@ -87,16 +89,20 @@ def main(argv: list[str] | None = None) -> None:
         return ", ".join(f"{value:.2f}" for value in os.getloadavg())
 
     info = hardware()
-    print(f"device {args.device} ({info.get('gpu', info['cpu'])}), torch {info['torch']}, {torch.get_num_threads()} threads, "
-          f"{info['cpu_count']} CPUs, load average {load()}")
-    print(f"{'depth map':>10} {'valid pts':>10} {'batch':>5} {'sampling':>8} {'ms/frame':>10}  timing of one call")
+    print(
+        f"device {args.device} ({info.get('gpu', info['cpu'])}), torch {info['torch']}, {torch.get_num_threads()} threads, "
+        f"{info['cpu_count']} CPUs, load average {load()}"
+    )
+    print(
+        f"{'depth map':>10} {'valid pts':>10} {'batch':>5} {'sampling':>8} {'ms/frame':>10}  timing of one call"
+    )
     for height, width in sizes:
         for batch in args.batches:
             depth, calibration = tabletop(height, width, CAMERAS[(height, width)], batch, args.device)
             for method in args.sampling:
                 torch.manual_seed(0)
 
-                def call():
+                def call(depth=depth, calibration=calibration, method=method):
                     cloud, counts = depth_to_pointcloud({DEPTH_KEY: depth}, calibration, args.points, method)
                     if cloud.is_cuda:
                         torch.cuda.synchronize()
@@ -104,8 +110,10 @@ def main(argv: list[str] | None = None) -> None:
 
                 counts = call()
                 timing = measure_latency(call, args.repeats, warmup=1)
-                print(f"{height:>4}x{width:<5} {int(counts.float().mean()):>10} {batch:>5} {method:>8} "
-                      f"{timing.median_ms / batch:>10.2f}  {timing}")
+                print(
+                    f"{height:>4}x{width:<5} {int(counts.float().mean()):>10} {batch:>5} {method:>8} "
+                    f"{timing.median_ms / batch:>10.2f}  {timing}"
+                )
     print(f"load average at the end {load()}")
 
 

@@ -86,6 +86,7 @@ def save_checkpoint(directory: Path, points: int, widths: dict) -> None:
     """An untrained policy of `widths` for `metaworld_pointcloud` (state 9, cloud (points, 3), action 4) and its
     processors, as a pretrained_model directory."""
     import torch
+
     from lerobot.configs.types import FeatureType, PolicyFeature
 
     from lerobot_kanweflow import KANWeFlowConfig, KANWeFlowPolicy
@@ -100,8 +101,12 @@ def save_checkpoint(directory: Path, points: int, widths: dict) -> None:
     }
     config.output_features = {"action": PolicyFeature(FeatureType.ACTION, shapes["action"])}
     stats = {
-        key: {"min": torch.full(shape, -1.0), "max": torch.full(shape, 1.0), "mean": torch.zeros(shape),
-              "std": torch.ones(shape)}
+        key: {
+            "min": torch.full(shape, -1.0),
+            "max": torch.full(shape, 1.0),
+            "mean": torch.zeros(shape),
+            "std": torch.ones(shape),
+        }
         for key, shape in shapes.items()
     }
     policy = KANWeFlowPolicy(config).eval()
@@ -127,8 +132,13 @@ def in_child(code_root: Path, workdir: Path, *worker_args: str) -> dict:
 
     `workdir`: the child's working directory, outside this checkout (`python -m` puts it first on sys.path).
     """
-    done = subprocess.run([sys.executable, "-m", "benchmarks.speed.env_step", "--worker", *worker_args],
-                          env=child_environment(code_root), cwd=workdir, capture_output=True, text=True)
+    done = subprocess.run(
+        [sys.executable, "-m", "benchmarks.speed.env_step", "--worker", *worker_args],
+        env=child_environment(code_root),
+        cwd=workdir,
+        capture_output=True,
+        text=True,
+    )
     if done.returncode != 0:
         raise RuntimeError(f"worker {worker_args} failed:\n{done.stderr[-3000:]}")
     return json.loads(done.stdout.strip().splitlines()[-1])
@@ -137,20 +147,31 @@ def in_child(code_root: Path, workdir: Path, *worker_args: str) -> dict:
 def time_eval(code_root: Path, checkpoint: Path, output_dir: Path, args: argparse.Namespace) -> dict:
     """`lerobot-eval` of `args.eval_episodes` episodes with `code_root`'s plugin: wall time and LeRobot's own."""
     command = [
-        str(LEROBOT_EVAL), f"--policy.path={checkpoint}", "--policy.device=cpu",
-        "--env.type=metaworld_pointcloud", f"--env.task={args.task}", f"--env.num_points={args.eval_points}",
-        f"--env.episode_length={args.eval_episode_length}", f"--eval.n_episodes={args.eval_episodes}",
-        "--eval.batch_size=1", f"--output_dir={output_dir}",
+        str(LEROBOT_EVAL),
+        f"--policy.path={checkpoint}",
+        "--policy.device=cpu",
+        "--env.type=metaworld_pointcloud",
+        f"--env.task={args.task}",
+        f"--env.num_points={args.eval_points}",
+        f"--env.episode_length={args.eval_episode_length}",
+        f"--eval.n_episodes={args.eval_episodes}",
+        "--eval.batch_size=1",
+        f"--output_dir={output_dir}",
     ]
     start = time.perf_counter()
-    done = subprocess.run(command, env=child_environment(code_root), cwd=output_dir.parent, capture_output=True,
-                          text=True)
+    done = subprocess.run(
+        command, env=child_environment(code_root), cwd=output_dir.parent, capture_output=True, text=True
+    )
     wall_s = time.perf_counter() - start
     if done.returncode != 0:
         raise RuntimeError(f"lerobot-eval failed:\n{done.stderr[-3000:]}")
     aggregated = json.loads((output_dir / "eval_info.json").read_text())["overall"]
-    return {"wall_s": wall_s, "eval_s": aggregated["eval_s"], "eval_ep_s": aggregated["eval_ep_s"],
-            "command": command}
+    return {
+        "wall_s": wall_s,
+        "eval_s": aggregated["eval_s"],
+        "eval_ep_s": aggregated["eval_ep_s"],
+        "command": command,
+    }
 
 
 def start_load(processes: int) -> list[subprocess.Popen]:
@@ -158,8 +179,11 @@ def start_load(processes: int) -> list[subprocess.Popen]:
 
 
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
-    parser = argparse.ArgumentParser(prog="python -m benchmarks.speed.env_step", description=__doc__,
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(
+        prog="python -m benchmarks.speed.env_step",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     parser.add_argument("--baseline", help="the commit to compare this checkout against")
     parser.add_argument("--task", default="reach-v3", help="Meta-World task")
     parser.add_argument("--points", type=int, nargs="+", default=[512, 1024], help="N of the env's clouds")
@@ -167,7 +191,9 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     parser.add_argument("--warmup", type=int, default=10, help="env steps before the timed ones")
     parser.add_argument("--rounds", type=int, default=2)
     parser.add_argument("--load", type=int, default=0, help="matrix-product processes running beside")
-    parser.add_argument("--eval_episodes", type=int, default=0, help="lerobot-eval episodes per version (0: none)")
+    parser.add_argument(
+        "--eval_episodes", type=int, default=0, help="lerobot-eval episodes per version (0: none)"
+    )
     parser.add_argument("--eval_points", type=int, default=512)
     parser.add_argument("--eval_episode_length", type=int, default=100)
     parser.add_argument("--json", type=Path, help="write every figure here")
@@ -185,7 +211,10 @@ def worker(task: list[str]) -> None:
     if task[0] == "steps":
         result = time_env_steps(task[1], int(task[2]), int(task[3]), int(task[4]))
     else:
-        widths = {key: tuple(value) if isinstance(value, list) else value for key, value in json.loads(task[3]).items()}
+        widths = {
+            key: tuple(value) if isinstance(value, list) else value
+            for key, value in json.loads(task[3]).items()
+        }
         save_checkpoint(Path(task[1]), int(task[2]), widths)
         result = {"saved": task[1]}
     print(json.dumps(result))
@@ -199,14 +228,24 @@ def main(argv: list[str] | None = None) -> dict:
     # Here, not at the top: a worker runs under a baseline's plugin, which may lack the presets.
     from ..widths import QUICK_WIDTHS
 
-    baseline = subprocess.run(["git", "-C", str(REPOSITORY), "rev-parse", args.baseline],
-                              capture_output=True, text=True, check=True).stdout.strip()
-    figures = {"machine": {**hardware(), "load_average_start": os.getloadavg()}, "commit": source_revision(),
-               "baseline": baseline, "load_processes": args.load, "steps": {}, "eval": {}}
+    baseline = subprocess.run(
+        ["git", "-C", str(REPOSITORY), "rev-parse", args.baseline], capture_output=True, text=True, check=True
+    ).stdout.strip()
+    figures = {
+        "machine": {**hardware(), "load_average_start": os.getloadavg()},
+        "commit": source_revision(),
+        "baseline": baseline,
+        "load_processes": args.load,
+        "steps": {},
+        "eval": {},
+    }
     commit = figures["commit"]
-    print(f"commit {(commit['commit'] or 'unknown')[:7]}{' (uncommitted changes)' if commit['dirty'] else ''} "
-          f"against {baseline[:7]}; {figures['machine']['cpu']}, {figures['machine']['cpu_count']} CPUs; "
-          f"{args.load} load process(es) beside; {args.task}, {args.steps} steps per figure", flush=True)
+    print(
+        f"commit {(commit['commit'] or 'unknown')[:7]}{' (uncommitted changes)' if commit['dirty'] else ''} "
+        f"against {baseline[:7]}; {figures['machine']['cpu']}, {figures['machine']['cpu_count']} CPUs; "
+        f"{args.load} load process(es) beside; {args.task}, {args.steps} steps per figure",
+        flush=True,
+    )
     load = start_load(args.load)
     try:
         with tempfile.TemporaryDirectory() as tmp:
@@ -221,22 +260,29 @@ def main(argv: list[str] | None = None) -> dict:
                 for version, root in roots.items():
                     for points in args.points:
                         load_average = os.getloadavg()[0]
-                        run = in_child(root, tmp, "steps", args.task, str(points), str(args.steps), str(args.warmup))
+                        run = in_child(
+                            root, tmp, "steps", args.task, str(points), str(args.steps), str(args.warmup)
+                        )
                         run["load_average"] = load_average
                         figures["steps"].setdefault(f"{version}/{points}", []).append(run)
-                        print(f"  round {round_index + 1}: {version:8s} {points:4d} points: env step "
-                              f"{run['step_ms']:6.1f} ms (mean {run['step_ms_mean']:6.1f}), MuJoCo step "
-                              f"{run['mujoco_step_ms']:.2f} ms, clouds {run['cloud_digest']}, load {load_average:.2f}",
-                              flush=True)
+                        print(
+                            f"  round {round_index + 1}: {version:8s} {points:4d} points: env step "
+                            f"{run['step_ms']:6.1f} ms (mean {run['step_ms_mean']:6.1f}), MuJoCo step "
+                            f"{run['mujoco_step_ms']:.2f} ms, clouds {run['cloud_digest']}, load {load_average:.2f}",
+                            flush=True,
+                        )
                     if args.eval_episodes and round_index == 0:
                         load_average = os.getloadavg()[0]
                         run = time_eval(root, checkpoint, tmp / f"eval_{version}", args)
                         run["load_average"] = load_average
                         figures["eval"][version] = run
-                        print(f"  {version:8s} lerobot-eval {args.eval_episodes} episodes of "
-                              f"{args.eval_episode_length} steps at {args.eval_points} points: {run['wall_s']:.1f} s "
-                              f"wall, eval_s {run['eval_s']:.1f}, {run['eval_ep_s']:.2f} s per episode, "
-                              f"load {load_average:.2f}", flush=True)
+                        print(
+                            f"  {version:8s} lerobot-eval {args.eval_episodes} episodes of "
+                            f"{args.eval_episode_length} steps at {args.eval_points} points: {run['wall_s']:.1f} s "
+                            f"wall, eval_s {run['eval_s']:.1f}, {run['eval_ep_s']:.2f} s per episode, "
+                            f"load {load_average:.2f}",
+                            flush=True,
+                        )
     finally:
         for process in load:
             process.kill()
@@ -244,8 +290,10 @@ def main(argv: list[str] | None = None) -> dict:
     for points in args.points:
         base = statistics.median(r["step_ms"] for r in figures["steps"][f"baseline/{points}"])
         current = statistics.median(r["step_ms"] for r in figures["steps"][f"current/{points}"])
-        print(f"{points:4d} points: env step {base:.1f} ms -> {current:.1f} ms (median of {args.rounds} rounds), "
-              f"x{base / current:.2f}")
+        print(
+            f"{points:4d} points: env step {base:.1f} ms -> {current:.1f} ms (median of {args.rounds} rounds), "
+            f"x{base / current:.2f}"
+        )
     if args.eval_episodes:
         base, current = figures["eval"]["baseline"]["eval_ep_s"], figures["eval"]["current"]["eval_ep_s"]
         print(f"lerobot-eval: {base:.2f} s -> {current:.2f} s per episode, x{base / current:.2f}")

@@ -12,6 +12,7 @@ import statistics
 import time
 
 import numpy as np
+
 from lerobot.async_inference.helpers import TimedObservation
 
 from lerobot_kanweflow.robots.metaworld_sim_robot import STATE_NAMES
@@ -21,7 +22,10 @@ from lerobot_kanweflow.serving import restricted_pickle
 def observations() -> dict[str, dict]:
     rng = np.random.default_rng(0)
     cloud = {
-        **{name: float(value) for name, value in zip(STATE_NAMES, rng.normal(size=len(STATE_NAMES)))},
+        **{
+            name: float(value)
+            for name, value in zip(STATE_NAMES, rng.normal(size=len(STATE_NAMES)), strict=True)
+        },
         "pointcloud": rng.normal(size=(1024, 3)).astype(np.float32),
         "task": "reach",
     }
@@ -35,13 +39,20 @@ def observations() -> dict[str, dict]:
 
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--repeats", type=int, default=3000, help="decodes of the cloud message (a tenth with cameras)")
+    parser.add_argument(
+        "--repeats", type=int, default=3000, help="decodes of the cloud message (a tenth with cameras)"
+    )
     args = parser.parse_args(argv)
     print("load average at start", os.getloadavg())
     for index, (name, raw) in enumerate(observations().items()):
-        data = pickle.dumps(TimedObservation(timestamp=time.time(), timestep=7, observation=raw, must_go=True))
+        data = pickle.dumps(
+            TimedObservation(timestamp=time.time(), timestep=7, observation=raw, must_go=True)
+        )
         repeats = args.repeats if index == 0 else max(args.repeats // 10, 1)
-        for label, loads in (("pickle.loads", pickle.loads), ("restricted_pickle.loads", restricted_pickle.loads)):
+        for label, loads in (
+            ("pickle.loads", pickle.loads),
+            ("restricted_pickle.loads", restricted_pickle.loads),
+        ):
             samples = []
             for _ in range(repeats):
                 start = time.perf_counter()

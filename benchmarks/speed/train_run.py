@@ -78,7 +78,9 @@ def train_run(
         *policy_flags,
     ]
     windows, tail = [], []
-    with subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env) as proc:
+    with subprocess.Popen(
+        command, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env
+    ) as proc:
         # Reading the output blocks, so the time limit is a timer that kills the run.
         timer = threading.Timer(timeout_s, proc.kill)
         timer.start()

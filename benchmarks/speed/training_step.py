@@ -60,13 +60,18 @@ def lever_setting(name: str, policy):
     if name not in SETTINGS:
         raise ValueError(f"setting: expected one of {SETTINGS}, got {name!r}")
     on = SETTINGS[1 : SETTINGS.index(name) + 1]
-    saved = (point_encoder.NO_GRAD_CHUNK_ELEMENTS, point_encoder.winning_points, policy.config.no_grad_thread,
-             torch.get_num_threads())
+    saved = (
+        point_encoder.NO_GRAD_CHUNK_ELEMENTS,
+        point_encoder.winning_points,
+        policy.config.no_grad_thread,
+        torch.get_num_threads(),
+    )
     if "no_grad_chunks" not in on:
         point_encoder.NO_GRAD_CHUNK_ELEMENTS = 2**62  # one chunk: the whole batch
         point_encoder.winning_points = lambda features: features.argmax(dim=1)
     policy.config.no_grad_thread = "target_thread" in on
     if "target_thread" in on and "averages_thread" not in on:
+
         def update_on_one_thread():
             policy.config.no_grad_thread = False
             type(policy).update(policy)
@@ -76,6 +81,7 @@ def lever_setting(name: str, policy):
     if "one_thread" in on:
         torch.set_num_threads(1)
     if "bf16_autocast" in on:
+
         def forward_in_bf16(*args, **kwargs):
             with torch.autocast(torch.device(policy.config.device).type, dtype=torch.bfloat16):
                 return type(policy).forward(policy, *args, **kwargs)
@@ -84,7 +90,9 @@ def lever_setting(name: str, policy):
     try:
         yield
     finally:
-        point_encoder.NO_GRAD_CHUNK_ELEMENTS, point_encoder.winning_points, policy.config.no_grad_thread = saved[:3]
+        point_encoder.NO_GRAD_CHUNK_ELEMENTS, point_encoder.winning_points, policy.config.no_grad_thread = (
+            saved[:3]
+        )
         policy.__dict__.pop("update", None)
         policy.__dict__.pop("forward", None)
         torch.set_num_threads(saved[3])
@@ -151,15 +159,22 @@ def step_times(
                     step()
                     samples[name].append((time.perf_counter() - start) * 1e3)
     return {
-        name: {"median_ms": statistics.median(values), "min_ms": min(values), "steps": len(values),
-               "samples_per_s": batch_size / (statistics.median(values) / 1e3)}
+        name: {
+            "median_ms": statistics.median(values),
+            "min_ms": min(values),
+            "steps": len(values),
+            "samples_per_s": batch_size / (statistics.median(values) / 1e3),
+        }
         for name, values in samples.items()
     }
 
 
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
-    parser = argparse.ArgumentParser(prog="python -m benchmarks.speed.training_step", description=__doc__,
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(
+        prog="python -m benchmarks.speed.training_step",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     parser.add_argument("--quick", action="store_true", help="tiny widths, 64 points, a few steps")
     parser.add_argument("--device", default="cpu", help="torch device (cpu, cuda)")
     parser.add_argument("--batch_size", type=int, help="default 32 on a CPU, 128 on a GPU")
@@ -182,19 +197,26 @@ def main(argv: list[str] | None = None) -> dict:
         configs = [(name, widths, points) for name, widths in WIDTHS.items() for points in (512, 1024)]
     figures = {
         "device": args.device if args.device == "cpu" else torch.cuda.get_device_name(),
-        "machine": {"processor": platform.processor() or platform.machine(), "cpus": os.cpu_count(),
-                    "torch_threads": torch.get_num_threads(), "load_average_start": os.getloadavg()},
+        "machine": {
+            "processor": platform.processor() or platform.machine(),
+            "cpus": os.cpu_count(),
+            "torch_threads": torch.get_num_threads(),
+            "load_average_start": os.getloadavg(),
+        },
         "commit": source_revision(),
         "batch_size": args.batch_size,
         "runs": {},
     }
     commit = figures["commit"]
-    print(f"commit {(commit['commit'] or 'unknown')[:7]}{' (uncommitted changes)' if commit['dirty'] else ''}, "
-          f"{figures['machine']['processor']}, {figures['machine']['cpus']} CPUs, {figures['device']}, "
-          f"load {figures['machine']['load_average_start'][0]:.2f}; batch {args.batch_size}")
+    print(
+        f"commit {(commit['commit'] or 'unknown')[:7]}{' (uncommitted changes)' if commit['dirty'] else ''}, "
+        f"{figures['machine']['processor']}, {figures['machine']['cpus']} CPUs, {figures['device']}, "
+        f"load {figures['machine']['load_average_start'][0]:.2f}; batch {args.batch_size}"
+    )
     for name, widths, points in configs:
         trajectories = {
-            s: loss_trajectory(widths, points, args.batch_size, args.trajectory_steps, s, args.device) for s in SETTINGS
+            s: loss_trajectory(widths, points, args.batch_size, args.trajectory_steps, s, args.device)
+            for s in SETTINGS
         }
         reference = trajectories[SETTINGS[0]]
         deviation = {
@@ -203,14 +225,20 @@ def main(argv: list[str] | None = None) -> dict:
         }
         times = step_times(widths, points, args.batch_size, args.rounds, args.steps_per_round, args.device)
         base = times[SETTINGS[0]]["samples_per_s"]
-        figures["runs"][f"{name}_{points}"] = {"times": times, "loss_max_relative_deviation": deviation,
-                                               "losses": trajectories}
+        figures["runs"][f"{name}_{points}"] = {
+            "times": times,
+            "loss_max_relative_deviation": deviation,
+            "losses": trajectories,
+        }
         for s in SETTINGS:
             row = times[s]
-            print(f"  {name:5s} widths, {points:4d} points, {s:15s}: {row['median_ms']:7.1f} ms/step "
-                  f"(min {row['min_ms']:.1f}, {row['steps']} steps), {row['samples_per_s']:6.1f} samples/s, "
-                  f"x{row['samples_per_s'] / base:.2f}; {len(reference)}-step losses within "
-                  f"{deviation[s]:.1e} (relative) of before", flush=True)
+            print(
+                f"  {name:5s} widths, {points:4d} points, {s:15s}: {row['median_ms']:7.1f} ms/step "
+                f"(min {row['min_ms']:.1f}, {row['steps']} steps), {row['samples_per_s']:6.1f} samples/s, "
+                f"x{row['samples_per_s'] / base:.2f}; {len(reference)}-step losses within "
+                f"{deviation[s]:.1e} (relative) of before",
+                flush=True,
+            )
     write_figures(figures, args.json)
     return figures
 

@@ -36,9 +36,7 @@ def test_every_arm_builds_a_valid_config(name):
 
 
 def test_flags_name_the_type_the_overrides_and_the_inputs():
-    flags = policy_flags(
-        ARMS["flowpolicy"], arm_overrides(ARMS["flowpolicy"], CPU_WIDTHS), SHAPES
-    )
+    flags = policy_flags(ARMS["flowpolicy"], arm_overrides(ARMS["flowpolicy"], CPU_WIDTHS), SHAPES)
     assert flags[0] == "--policy.type=kanweflow"
     assert "--policy.backbone=unet" in flags
     assert "--policy.acr_weight=0.0" in flags
@@ -46,28 +44,20 @@ def test_flags_name_the_type_the_overrides_and_the_inputs():
     assert "--policy.time_sampling=flowpolicy" in flags
     assert "--policy.consistency_target=online" in flags
     assert "--policy.unet_down_dims=[128,256,512]" in flags
-    inputs = json.loads(
-        next(f for f in flags if f.startswith("--policy.input_features=")).split(
-            "=", 1
-        )[1]
-    )
+    inputs = json.loads(next(f for f in flags if f.startswith("--policy.input_features=")).split("=", 1)[1])
     # The image of a shared dataset is not fed to a point-cloud arm.
     assert inputs == {
         "observation.state": {"type": "STATE", "shape": [9]},
         "observation.pointcloud": {"type": "STATE", "shape": [1024, 3]},
     }
 
-    diffusion = policy_flags(
-        ARMS["diffusion"], arm_overrides(ARMS["diffusion"], {}), SHAPES
-    )
+    diffusion = policy_flags(ARMS["diffusion"], arm_overrides(ARMS["diffusion"], {}), SHAPES)
     assert "--policy.pretrained_backbone_weights=null" in diffusion
     assert "--policy.resize_shape=[84,84]" in diffusion
 
 
 def test_the_arm_override_wins_over_the_scale_width():
-    overrides = arm_overrides(
-        ARMS["kanweflow"], {"rwkv_kan": {"down_dims": (8, 16, 32)}}
-    )
+    overrides = arm_overrides(ARMS["kanweflow"], {"rwkv_kan": {"down_dims": (8, 16, 32)}})
     assert overrides == {"down_dims": (8, 16, 32)}
     assert arm_overrides(ARMS["flowpolicy"], CPU_WIDTHS)["backbone"] == "unet"
 
@@ -75,9 +65,7 @@ def test_the_arm_override_wins_over_the_scale_width():
 def test_bad_arm_names_and_missing_features_are_explained():
     with pytest.raises(ValueError, match=r"--arms: unknown arm\(s\) \['nope'\]"):
         resolve_arms(["kanweflow", "nope"])
-    with pytest.raises(
-        ValueError, match="needs dataset features \\['observation.image'\\]"
-    ):
+    with pytest.raises(ValueError, match="needs dataset features \\['observation.image'\\]"):
         policy_flags(
             ARMS["diffusion"],
             {},
@@ -89,9 +77,7 @@ def test_scales():
     smoke = get_scale("smoke")
     assert smoke.tasks == ("reach-v3",) and smoke.seeds == (0,) and len(smoke.arms) == 2
     paper = get_scale("paper")
-    assert (
-        paper.seeds == (0, 42, 100) and paper.epochs == 3000 and paper.batch_size == 128
-    )
+    assert paper.seeds == (0, 42, 100) and paper.epochs == 3000 and paper.batch_size == 128
     # 3000 epochs of a 1000-frame dataset at batch 128: 8 batches per epoch.
     assert paper.steps_for(1000) == (24000, 1600)
     # The curves' FlowPolicy arm trains for its own number of steps; every other arm for the scale's.
@@ -127,18 +113,30 @@ def test_objective_scale_trains_every_arm_with_the_demos_budget():
     scale = get_scale("objective")
     assert scale.tasks == ("button-press-v3", "sweep-into-v3") and scale.seeds == (0,)
     assert (scale.num_demos, scale.batch_size, scale.steps, scale.save_every) == (10, 32, 1000, 500)
-    assert (scale.eval_episodes, scale.episode_length, scale.num_points, scale.num_workers) == (20, 200, 512, 2)
+    assert (scale.eval_episodes, scale.episode_length, scale.num_points, scale.num_workers) == (
+        20,
+        200,
+        512,
+        2,
+    )
     # Both rules, with and without ACR, FlowPolicy's whole objective on both networks, and the
     # online target with ACR.
     objectives = {
-        (o.get("time_sampling", "paper"), o.get("consistency_target", "ema"), o.get("acr_weight", 1.0) > 0,
-         o.get("backbone", "rwkv_kan"))
+        (
+            o.get("time_sampling", "paper"),
+            o.get("consistency_target", "ema"),
+            o.get("acr_weight", 1.0) > 0,
+            o.get("backbone", "rwkv_kan"),
+        )
         for o in (ARMS[name].overrides for name in scale.arms)
     }
     assert objectives == {
-        ("paper", "ema", True, "rwkv_kan"), ("paper", "ema", False, "rwkv_kan"),
-        ("flowpolicy", "ema", True, "rwkv_kan"), ("flowpolicy", "ema", False, "rwkv_kan"),
-        ("flowpolicy", "online", False, "rwkv_kan"), ("flowpolicy", "online", False, "unet"),
+        ("paper", "ema", True, "rwkv_kan"),
+        ("paper", "ema", False, "rwkv_kan"),
+        ("flowpolicy", "ema", True, "rwkv_kan"),
+        ("flowpolicy", "ema", False, "rwkv_kan"),
+        ("flowpolicy", "online", False, "rwkv_kan"),
+        ("flowpolicy", "online", False, "unet"),
         ("paper", "online", True, "rwkv_kan"),
     }
 
@@ -153,7 +151,11 @@ def test_the_online_weights_variant_is_kanweflow_acting_without_its_ema(tmp_path
 
     variant, base = ARMS["kanweflow_online_weights"], ARMS["kanweflow"]
     assert training_arm(variant) is base and training_arm(base) is base
-    assert (variant.policy_type, variant.overrides, variant.inputs) == (base.policy_type, base.overrides, base.inputs)
+    assert (variant.policy_type, variant.overrides, variant.inputs) == (
+        base.policy_type,
+        base.overrides,
+        base.inputs,
+    )
     assert "kanweflow_online_weights" in OBJECTIVE_ARMS and "kanweflow_online_weights" not in PAPER_ARMS
     # The flags override the saved config as lerobot-eval applies them (`--policy.path` plus `--policy.*`).
     saved = make_policy_config(
@@ -161,7 +163,9 @@ def test_the_online_weights_variant_is_kanweflow_acting_without_its_ema(tmp_path
     )
     assert saved.acting_ema.enable
     saved._save_pretrained(tmp_path)
-    loaded = PreTrainedConfig.from_pretrained(tmp_path, cli_overrides=get_cli_overrides("policy", variant.eval_flags))
+    loaded = PreTrainedConfig.from_pretrained(
+        tmp_path, cli_overrides=get_cli_overrides("policy", variant.eval_flags)
+    )
     assert loaded.acting_ema.enable is False
     assert loaded.acting_ema.power == saved.acting_ema.power
 

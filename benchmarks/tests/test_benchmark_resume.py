@@ -15,7 +15,7 @@ import pytest
 
 from benchmarks.arms import resolve_arms
 from benchmarks.paper import ledger as ledger_module
-from benchmarks.paper.ledger import Ledger, RunFailed, execute
+from benchmarks.paper.ledger import Ledger, RunError, execute
 from benchmarks.paper.pipeline import (
     SuccessBenchmark,
     checkpoint_steps,
@@ -58,9 +58,7 @@ class FakeTools:
                 },
                 "action": {"dtype": "float32", "shape": [4], "names": None},
             }
-            (root / "meta" / "info.json").write_text(
-                json.dumps({"features": features, "total_frames": 50})
-            )
+            (root / "meta" / "info.json").write_text(json.dumps({"features": features, "total_frames": 50}))
         elif tool == "lerobot-train":
             if any(arg.startswith("--resume") for arg in command):
                 out = Path(_flag(command, "config_path")).parents[3]
@@ -75,9 +73,7 @@ class FakeTools:
                 ckpt = out / "checkpoints" / f"{step:06d}"
                 (ckpt / "training_state").mkdir(parents=True, exist_ok=True)
                 (ckpt / "pretrained_model").mkdir(exist_ok=True)
-                (ckpt / "training_state" / "training_step.json").write_text(
-                    json.dumps({"step": step})
-                )
+                (ckpt / "training_state" / "training_step.json").write_text(json.dumps({"step": step}))
         elif tool == "lerobot-eval":
             step = int(Path(_flag(command, "policy.path")).parent.name)
             out = Path(_flag(command, "output_dir"))
@@ -99,12 +95,8 @@ def scale():
 
 
 def _run(scale, out, tools):
-    benchmark = SuccessBenchmark(
-        scale, out, "cpu", Ledger(out / "ledger.json", executor=tools)
-    )
-    return benchmark.run(
-        [parse_task("reach-v3")], resolve_arms(["kanweflow"])
-    ), benchmark
+    benchmark = SuccessBenchmark(scale, out, "cpu", Ledger(out / "ledger.json", executor=tools))
+    return benchmark.run([parse_task("reach-v3")], resolve_arms(["kanweflow"])), benchmark
 
 
 def test_first_run_executes_everything_and_computes_sr(scale, tmp_path):
@@ -117,9 +109,7 @@ def test_first_run_executes_everything_and_computes_sr(scale, tmp_path):
         "lerobot-eval",
         "lerobot-eval",
     ]
-    assert benchmark.num_runs(
-        [parse_task("reach-v3")], resolve_arms(["kanweflow"])
-    ) == len(tools.calls)
+    assert benchmark.num_runs([parse_task("reach-v3")], resolve_arms(["kanweflow"])) == len(tools.calls)
     run = results["reach-v3"]["arms"]["kanweflow"]["0"]
     assert [c["step"] for c in run["checkpoints"]] == [10, 20, 25]
     # Checkpoints at 20, 60, 40 %: SR1 = 60, SR3 = SR5 = (20 + 60 + 40) / 3 = 40.
@@ -137,15 +127,7 @@ def test_completed_runs_are_skipped(scale, tmp_path):
 
 def test_a_run_whose_output_is_gone_is_redone(scale, tmp_path):
     _run(scale, tmp_path, FakeTools())
-    eval_info = (
-        tmp_path
-        / "eval"
-        / "reach-v3"
-        / "kanweflow"
-        / "seed0"
-        / "step000020"
-        / "eval_info.json"
-    )
+    eval_info = tmp_path / "eval" / "reach-v3" / "kanweflow" / "seed0" / "step000020" / "eval_info.json"
     eval_info.unlink()
     tools = FakeTools()
     _run(scale, tmp_path, tools)
@@ -155,7 +137,7 @@ def test_a_run_whose_output_is_gone_is_redone(scale, tmp_path):
 
 def test_a_failed_run_is_reported_and_not_recorded(scale, tmp_path):
     with pytest.raises(
-        RunFailed,
+        RunError,
         match=r"train/reach-v3/kanweflow/seed0 failed \(exit status 1\)(.|\n)*something broke",
     ):
         _run(scale, tmp_path, FakeTools(fail_on="lerobot-train"))
@@ -176,9 +158,7 @@ def test_an_interrupted_training_resumes_from_its_last_checkpoint(scale, tmp_pat
     ledger_path.write_text(json.dumps(entries))
     train_dir = tmp_path / "train" / "reach-v3" / "kanweflow" / "seed0"
     (train_dir / "checkpoints" / "last").symlink_to("000010")
-    (
-        train_dir / "checkpoints" / "000010" / "pretrained_model" / "train_config.json"
-    ).write_text("{}")
+    (train_dir / "checkpoints" / "000010" / "pretrained_model" / "train_config.json").write_text("{}")
     tools = FakeTools()
     _run(scale, tmp_path, tools)
     train_calls = [c for c in tools.calls if Path(c[0]).name == "lerobot-train"]
@@ -313,7 +293,11 @@ def test_an_evaluation_variant_evaluates_its_base_arms_checkpoints_without_train
     variant = results["reach-v3"]["arms"]["kanweflow_online_weights"]["0"]
     assert variant["train_dir"] == str(base_dir) and variant["trained_by"] == "kanweflow"
     assert [c["pc_success"] for c in variant["checkpoints"]] == [15.0, 55.0, 35.0]
-    assert [c["pc_success"] for c in results["reach-v3"]["arms"]["kanweflow"]["0"]["checkpoints"]] == [20.0, 60.0, 40.0]
+    assert [c["pc_success"] for c in results["reach-v3"]["arms"]["kanweflow"]["0"]["checkpoints"]] == [
+        20.0,
+        60.0,
+        40.0,
+    ]
 
 
 def test_a_variant_listed_alone_trains_its_base_arm_once_and_resumes(scale, tmp_path):
@@ -371,7 +355,11 @@ class GradualTraining(FakeTools):
         log.write_text("fake log line\n")
         if any(arg.startswith("--resume") for arg in command):
             checkpoints = Path(_flag(command, "config_path")).parents[2]
-            start = int(json.loads((checkpoints / "last" / "training_state" / "training_step.json").read_text())["step"])
+            start = int(
+                json.loads((checkpoints / "last" / "training_state" / "training_step.json").read_text())[
+                    "step"
+                ]
+            )
         else:
             checkpoints, start = Path(_flag(command, "output_dir")) / "checkpoints", 0
         for step in (s for s in (10, 20, 25) if s > start):
@@ -389,7 +377,9 @@ class GradualTraining(FakeTools):
 
 
 def _run_until(scale, out, tools, until):
-    benchmark = SuccessBenchmark(scale, out, "cpu", Ledger(out / "ledger.json", executor=tools), train_until=until)
+    benchmark = SuccessBenchmark(
+        scale, out, "cpu", Ledger(out / "ledger.json", executor=tools), train_until=until
+    )
     results = benchmark.run([parse_task("reach-v3")], resolve_arms(["kanweflow"]))
     return [c["step"] for c in results["reach-v3"]["arms"]["kanweflow"]["0"]["checkpoints"]]
 

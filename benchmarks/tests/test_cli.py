@@ -50,10 +50,21 @@ def test_threads_reach_the_commands_it_runs(tmp_path, monkeypatch):
 
 
 def test_num_points_reach_the_scale_of_the_run(tmp_path):
-    main(["--scale=curves", f"--output_dir={tmp_path}", "--skip_success", "--skip_efficiency", "--num_points=4096"])
+    main(
+        [
+            "--scale=curves",
+            f"--output_dir={tmp_path}",
+            "--skip_success",
+            "--skip_efficiency",
+            "--num_points=4096",
+        ]
+    )
     assert json.loads((tmp_path / "scale.json").read_text())["num_points"] == 4096
     # The same output dir at another cloud size would train on the demos recorded at 4096 points.
-    with pytest.raises(SystemExit, match="--num_points: .* holds runs with 4096 points per cloud, not the env's default cloud size"):
+    with pytest.raises(
+        SystemExit,
+        match="--num_points: .* holds runs with 4096 points per cloud, not the env's default cloud size",
+    ):
         main(["--scale=curves", f"--output_dir={tmp_path}", "--skip_success", "--skip_efficiency"])
 
 
@@ -78,14 +89,9 @@ def test_smoke_scale_end_to_end(tmp_path):
     for arm in runs.values():
         checkpoints = arm["0"]["checkpoints"]
         assert [c["step"] for c in checkpoints] == [10, 20]
-        assert all(
-            0.0 <= c["pc_success"] <= 100.0 and c["n_episodes"] == 2
-            for c in checkpoints
-        )
+        assert all(0.0 <= c["pc_success"] <= 100.0 and c["n_episodes"] == 2 for c in checkpoints)
     assert set(report["efficiency"]["arms"]) == {"kanweflow", "flowpolicy"}
-    assert (out / "success_vs_step.png").stat().st_size > 0 and (
-        out / "efficiency.png"
-    ).stat().st_size > 0
+    assert (out / "success_vs_step.png").stat().st_size > 0 and (out / "efficiency.png").stat().st_size > 0
     # A second invocation finds every run done and only rewrites the report.
     again = subprocess.run(
         command, check=False, capture_output=True, text=True, env=env, cwd=REPO, timeout=600

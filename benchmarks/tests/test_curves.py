@@ -27,12 +27,19 @@ def report_with(runs: dict, commit="abc123", dirty=False) -> dict:
 
 def test_collect_keeps_earlier_checkpoints_and_replaces_re_evaluated_ones():
     record = record_with(
-        {"kanweflow": {"0": {"trained_at": "old", "checkpoints": [checkpoint(2000, 50.0), checkpoint(4000, 55.0)]}}}
+        {
+            "kanweflow": {
+                "0": {"trained_at": "old", "checkpoints": [checkpoint(2000, 50.0), checkpoint(4000, 55.0)]}
+            }
+        }
     )
     report = report_with(
         {
             "kanweflow": {
-                "0": {"total_steps": 20000, "checkpoints": [checkpoint(4000, 60.0, train_s=900.0, sr=1), checkpoint(6000, 65.0)]},
+                "0": {
+                    "total_steps": 20000,
+                    "checkpoints": [checkpoint(4000, 60.0, train_s=900.0, sr=1), checkpoint(6000, 65.0)],
+                },
                 "1": {"total_steps": 20000, "checkpoints": [checkpoint(2000, 45.0, loss=0.05, train_s=None)]},
             },
             "flowpolicy": {"1": {"total_steps": 10000, "checkpoints": []}},
@@ -44,11 +51,17 @@ def test_collect_keeps_earlier_checkpoints_and_replaces_re_evaluated_ones():
     runs = record["success"]["push-wall-v3"]["arms"]
     assert "flowpolicy" not in runs  # a run with nothing evaluated adds nothing
     seed0 = runs["kanweflow"]["0"]
-    assert [(c["step"], c["pc_success"]) for c in seed0["checkpoints"]] == [(2000, 50.0), (4000, 60.0), (6000, 65.0)]
+    assert [(c["step"], c["pc_success"]) for c in seed0["checkpoints"]] == [
+        (2000, 50.0),
+        (4000, 60.0),
+        (6000, 65.0),
+    ]
     assert seed0["checkpoints"][1] == {"step": 4000, "pc_success": 60.0, "n_episodes": 20, "train_s": 900.0}
     assert seed0["trained_at"] == "new" and seed0["evaluated_at"] == "abc123 (with uncommitted changes)"
     assert seed0["total_steps"] == 20000
-    assert runs["kanweflow"]["1"]["checkpoints"] == [{"step": 2000, "pc_success": 45.0, "n_episodes": 20, "loss": 0.05}]
+    assert runs["kanweflow"]["1"]["checkpoints"] == [
+        {"step": 2000, "pc_success": 45.0, "n_episodes": 20, "loss": 0.05}
+    ]
 
 
 def test_collect_defaults_the_training_commit_to_a_new_runs_report():
@@ -83,8 +96,13 @@ def test_table_rows_against_hand_computed_values():
     lines = curves.table(record)
     # Wilson 95% of 10/20: centre (0.5 + z^2/40) / (1 + z^2/20) = 0.5, half-width 0.2009 -> [29.9, 70.1];
     # of 20/20 the lower bound is n / (n + z^2) = 20 / 23.84 = 83.9. Idle hours: 2000 * 0.338 s = 0.19 h.
-    assert lines[2] == "| push-wall-v3 | kanweflow | 0 | 2000 | 10/20: 50.0 [29.9, 70.1] | 0.24 | 0.19 | 0.057 | -2.83 | - | - |"
-    assert lines[3].startswith("| push-wall-v3 | kanweflow | 0 | 4000 | 20/20: 100.0 [83.9, 100.0] | - | 0.38 |")
+    assert (
+        lines[2]
+        == "| push-wall-v3 | kanweflow | 0 | 2000 | 10/20: 50.0 [29.9, 70.1] | 0.24 | 0.19 | 0.057 | -2.83 | - | - |"
+    )
+    assert lines[3].startswith(
+        "| push-wall-v3 | kanweflow | 0 | 4000 | 20/20: 100.0 [83.9, 100.0] | - | 0.38 |"
+    )
     # SR1 the best checkpoint; SR3 and SR5 the mean of the best three (all there are).
     assert lines[-1] == "| push-wall-v3 | kanweflow | 0 | t0 | 100.0 / 75.0 / 75.0 |"
 
@@ -114,7 +132,9 @@ def test_cli_collect_round_trip_and_clear_errors(tmp_path, capsys):
     with pytest.raises(SystemExit, match="--output_dir: .*report.json does not exist"):
         curves.main(["--record", str(record_path), "collect", "--output_dir", str(out)])
     (out / "report.json").write_text(
-        json.dumps(report_with({"kanweflow": {"1": {"total_steps": 2000, "checkpoints": [checkpoint(2000, 5.0)]}}}))
+        json.dumps(
+            report_with({"kanweflow": {"1": {"total_steps": 2000, "checkpoints": [checkpoint(2000, 5.0)]}}})
+        )
     )
     curves.main(["--record", str(record_path), "collect", "--output_dir", str(out), "--trained_at", "t1"])
     assert "push-wall-v3/kanweflow/seed1" in capsys.readouterr().out
@@ -139,7 +159,11 @@ def test_equal_hours_pools_the_seeds_both_arms_ran_at_the_nearest_checkpoints():
     record = record_with(
         {
             # KAN-We-Flow's 4,000 steps take 0.376 h at 0.338 s, the FlowPolicy arm's 2,000 0.385 h at 0.693 s.
-            "kanweflow": {"0": run((2000, 50.0), (4000, 50.0)), "1": run((2000, 0.0), (4000, 70.0)), "2": run((4000, 0.0))},
+            "kanweflow": {
+                "0": run((2000, 50.0), (4000, 50.0)),
+                "1": run((2000, 0.0), (4000, 70.0)),
+                "2": run((4000, 0.0)),
+            },
             "flowpolicy": {"0": run((2000, 45.0)), "1": run((2000, 50.0), (4000, 100.0))},
         }
     )

@@ -14,7 +14,6 @@ from lerobot.datasets.lerobot_dataset import LeRobotDataset
 from benchmarks.speed import data_path
 from lerobot_kanweflow import KANWeFlowConfig
 
-
 BOOKKEEPING = ("timestamp", "frame_index", "episode_index", "index", "task_index")
 
 
@@ -23,7 +22,9 @@ def tiny_root(tmp_path_factory, request):
     """(N, 3) clouds (datasets recorded before) or clouds stored flat (`kanweflow-record`'s)."""
     root = tmp_path_factory.mktemp("data_path") / "tiny_pointcloud"
     if request.param == "flat":
-        return write_synthetic_dataset(root, "local/tiny_pointcloud", num_episodes=3, episode_length=9, flat_clouds=True)
+        return write_synthetic_dataset(
+            root, "local/tiny_pointcloud", num_episodes=3, episode_length=9, flat_clouds=True
+        )
     make_tiny_pointcloud_dataset(root, num_episodes=3, episode_length=9)
     return root
 
@@ -89,8 +90,15 @@ def test_synthetic_dataset_has_the_recorder_features_and_loads_as_lerobot_train_
 
 
 def test_synthetic_dataset_with_a_named_camera_and_no_cloud(tmp_path):
-    root = write_synthetic_dataset(tmp_path / "images", num_episodes=1, episode_length=3, num_points=None,
-                                   image_key="observation.images.front", image_size=8, state_names=[f"s{i}" for i in range(9)])
+    root = write_synthetic_dataset(
+        tmp_path / "images",
+        num_episodes=1,
+        episode_length=3,
+        num_points=None,
+        image_key="observation.images.front",
+        image_size=8,
+        state_names=[f"s{i}" for i in range(9)],
+    )
     meta = LeRobotDataset("local/images", root=root).meta
     assert set(meta.features) >= {"observation.state", "observation.images.front", "action"}
     assert "observation.pointcloud" not in meta.features
@@ -99,14 +107,18 @@ def test_synthetic_dataset_with_a_named_camera_and_no_cloud(tmp_path):
 
 
 def test_a_flat_synthetic_dataset_holds_the_clouds_of_the_n_by_3_one(tmp_path):
-    content = dict(num_episodes=2, episode_length=4, num_points=16, seed=5)
+    content = {"num_episodes": 2, "episode_length": 4, "num_points": 16, "seed": 5}
     n_by_3 = LeRobotDataset("local/a", root=write_synthetic_dataset(tmp_path / "a", **content))
-    flat = LeRobotDataset("local/f", root=write_synthetic_dataset(tmp_path / "f", flat_clouds=True, **content))
+    flat = LeRobotDataset(
+        "local/f", root=write_synthetic_dataset(tmp_path / "f", flat_clouds=True, **content)
+    )
     assert flat.meta.features["observation.pointcloud"]["info"] == {"cloud_shape": [16, 3]}
     for index in range(n_by_3.num_frames):
         flat_cloud = flat[index]["observation.pointcloud"]
         assert flat_cloud.shape == (48,)
-        torch.testing.assert_close(flat_cloud.reshape(16, 3), n_by_3[index]["observation.pointcloud"], rtol=0, atol=0)
+        torch.testing.assert_close(
+            flat_cloud.reshape(16, 3), n_by_3[index]["observation.pointcloud"], rtol=0, atol=0
+        )
 
 
 def test_the_layout_comparison_reports_both_layouts_and_their_ratios(tmp_path):
@@ -116,8 +128,11 @@ def test_the_layout_comparison_reports_both_layouts_and_their_ratios(tmp_path):
     for layout in figures["layouts"].values():
         assert all(layout[name] > 0 for name in measured) and len(layout["rounds"]) == 1
     base, flat = figures["layouts"]["array2d"], figures["layouts"]["flat"]
-    assert figures["flat_speedup"]["cloud_to_tensor_ms"] == pytest.approx(base["cloud_to_tensor_ms"] / flat["cloud_to_tensor_ms"])
+    assert figures["flat_speedup"]["cloud_to_tensor_ms"] == pytest.approx(
+        base["cloud_to_tensor_ms"] / flat["cloud_to_tensor_ms"]
+    )
     assert figures["flat_speedup"]["streaming_samples_per_s"] == pytest.approx(
-        flat["streaming_samples_per_s"] / base["streaming_samples_per_s"])
+        flat["streaming_samples_per_s"] / base["streaming_samples_per_s"]
+    )
     assert figures["dataset"] == {"episodes": 4, "frames": 80, "points": 64}
     assert "load_average_end" in json.loads((tmp_path / "figures.json").read_text())["machine"]

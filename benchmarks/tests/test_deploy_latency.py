@@ -19,7 +19,11 @@ def rows(text: str) -> dict[str, tuple[float, float, int]]:
 def test_the_table_states_the_median_and_p90_of_the_samples_it_was_given():
     rng = np.random.default_rng(0)
     sync = {"observation": [4.0], "tick": list(rng.exponential(2.0, 9)), "chunk": [50.0, 70.0, 60.0, 1000.0]}
-    rtc = {"tick": list(rng.uniform(0, 1, 12)), "chunk": [30.0, 10.0, 20.0], "starved": [0.0, 1.0, 1.0, 0.0, 1.0]}
+    rtc = {
+        "tick": list(rng.uniform(0, 1, 12)),
+        "chunk": [30.0, 10.0, 20.0],
+        "starved": [0.0, 1.0, 1.0, 0.0, 1.0],
+    }
     remote = {"chunk": list(np.arange(1.0, 11.0))}
     table = deploy_latency.report_lines(sync, rtc, remote, fps=10.0)
     found = rows("\n".join(table))

@@ -37,9 +37,7 @@ def test_every_network_evaluation_of_a_chunk_is_counted():
 
 
 def test_tiny_arms_table():
-    table = efficiency_table(
-        [ARMS["kanweflow"]], TINY_WIDTHS, calls=MIN_CALLS, warmup=1, budget_s=5.0
-    )
+    table = efficiency_table([ARMS["kanweflow"]], TINY_WIDTHS, calls=MIN_CALLS, warmup=1, budget_s=5.0)
     assert table["devices"][0] == "cpu"
     assert len(table["load_average_1min"]) == 2
     ours = table["arms"]["kanweflow"]

@@ -15,14 +15,18 @@ TASK = "push-wall-v3"
 
 
 def small_env(episode_length: int):
-    config = MetaworldPointCloudEnvConfig(task=TASK, episode_length=episode_length, num_points=POINTS, image_size=64)
+    config = MetaworldPointCloudEnvConfig(
+        task=TASK, episode_length=episode_length, num_points=POINTS, image_size=64
+    )
     return config, config.make_task_env(TASK), config.make_expert(TASK)
 
 
 def test_the_expert_following_itself_has_no_gap_and_its_own_success():
     config, env, expert = small_env(episode_length=200)
     try:
-        episode = expert_gap.follow(env, lambda _: np.clip(expert(env), -1, 1), expert, seed=1000, near_m=0.04)
+        episode = expert_gap.follow(
+            env, lambda _: np.clip(expert(env), -1, 1), expert, seed=1000, near_m=0.04
+        )
     finally:
         env.close()
     assert episode["success"] and episode["object_moved"]
@@ -84,8 +88,15 @@ def test_the_checkpoint_acts_as_lerobot_eval_runs_it(tmp_path):
 
 def test_the_command_prints_the_expert_and_the_policy_and_refuses_a_wrong_checkpoint(tmp_path, capsys):
     save_checkpoint(tmp_path)
-    results = expert_gap.main([f"--checkpoint={tmp_path}", f"--task={TASK}", "--episodes=2", "--episode_length=3",
-                               f"--num_points={POINTS}"])
+    results = expert_gap.main(
+        [
+            f"--checkpoint={tmp_path}",
+            f"--task={TASK}",
+            "--episodes=2",
+            "--episode_length=3",
+            f"--num_points={POINTS}",
+        ]
+    )
     assert [len(results[name]) for name in ("expert", "policy")] == [2, 2]
     assert all(e["steps"] == 3 for e in results["expert"] + results["policy"])
     out = capsys.readouterr().out
@@ -98,10 +109,14 @@ def test_the_first_moves_correlation_is_pearsons_r_across_episodes():
     wanted = [0.1, -0.5, 0.3, 0.9]
 
     def episodes(ours):
-        return [{"first_action": [a, 0.0, 0, 0], "first_wanted": [w, 0.2, 0, 0]} for a, w in zip(ours, wanted)]
+        return [
+            {"first_action": [a, 0.0, 0, 0], "first_wanted": [w, 0.2, 0, 0]}
+            for a, w in zip(ours, wanted, strict=True)
+        ]
 
     assert expert_gap.first_move_correlation(episodes([2 * w + 1 for w in wanted]), 0) == pytest.approx(1.0)
     assert expert_gap.first_move_correlation(episodes([-w for w in wanted]), 0) == pytest.approx(-1.0)
     assert expert_gap.first_move_correlation(episodes([1.0, 2.0, 1.0, 2.0]), 0) == pytest.approx(
-        np.corrcoef([1.0, 2.0, 1.0, 2.0], wanted)[0, 1])
+        np.corrcoef([1.0, 2.0, 1.0, 2.0], wanted)[0, 1]
+    )
     assert expert_gap.first_move_correlation(episodes(wanted), 1) is None  # both constant on y

@@ -13,8 +13,7 @@ def _run(rates, episodes=10):
         "train_dir": "t",
         "total_steps": 30,
         "checkpoints": [
-            {"step": 10 * (i + 1), "pc_success": r, "n_episodes": episodes}
-            for i, r in enumerate(rates)
+            {"step": 10 * (i + 1), "pc_success": r, "n_episodes": episodes} for i, r in enumerate(rates)
         ],
         "sr": sr_metrics(rates),
     }
@@ -48,9 +47,7 @@ SUCCESS = {
         "env_type": "metaworld_pointcloud",
         "column": "metaworld/very_hard",
         "same_episodes": None,
-        "arms": {
-            "kanweflow": {"0": _run([5.0, 15.0, 10.0], 20), "42": _run([0.0, 5.0, 5.0], 20)}
-        },
+        "arms": {"kanweflow": {"0": _run([5.0, 15.0, 10.0], 20), "42": _run([0.0, 5.0, 5.0], 20)}},
     },
 }
 EFFICIENCY = {
@@ -131,29 +128,19 @@ def test_report_files_label_ours_and_paper(tmp_path):
     assert "| paper: KAN-We-Flow | 90.2 |" in md
     # Checkpoints pooled over the two seeds (10 episodes each) with Wilson 95% intervals, by hand:
     # reach-v3 step 10: 1 + 4 = 5/20, centre (0.25 + z^2/40) / (1 + z^2/20) = 0.2903, half width 0.1784.
-    assert "| ours: KAN-We-Flow | 5/20: 25.0 [11.2, 46.9] | 8/20: 40.0 [21.9, 61.3] | 5/20: 25.0 [11.2, 46.9] |" in md
+    assert (
+        "| ours: KAN-We-Flow | 5/20: 25.0 [11.2, 46.9] | 8/20: 40.0 [21.9, 61.3] | 5/20: 25.0 [11.2, 46.9] |"
+        in md
+    )
     assert "| ours: FlowPolicy (its CFM + DP3 UNet) | 0/20: 0.0 [0.0, 16.1] | 1/20: 5.0 [0.9, 23.6] |" in md
     # Copy-pasteable: the JSON flag is shell-quoted.
     assert "`lerobot-train --steps=30 '--policy.input_features={\"a\": 1}'`" in md
-    assert (
-        paths["success"].stat().st_size > 0 and paths["efficiency"].stat().st_size > 0
-    )
+    assert paths["success"].stat().st_size > 0 and paths["efficiency"].stat().st_size > 0
     report = json.loads(paths["json"].read_text())
-    assert (
-        report["success"]["reach-v3"]["arms"]["kanweflow"]["42"]["checkpoints"][1][
-            "pc_success"
-        ]
-        == 50.0
-    )
+    assert report["success"]["reach-v3"]["arms"]["kanweflow"]["42"]["checkpoints"][1]["pc_success"] == 50.0
     assert report["efficiency"]["arms"]["flowpolicy"]["params"] == 255_000_000
-    assert (
-        report["runs"] == ledger
-        and report["scale"]["name"] == "cpu"
-        and "cpu" in report["hardware"]
-    )
-    assert (
-        report["paper_reference"]["table3"]["rows"]["KAN-We-Flow"]["params_m"] == 33.6
-    )
+    assert report["runs"] == ledger and report["scale"]["name"] == "cpu" and "cpu" in report["hardware"]
+    assert report["paper_reference"]["table3"]["rows"]["KAN-We-Flow"]["params_m"] == 33.6
 
 
 def test_the_report_records_the_commit_and_dirty_state_of_the_code(tmp_path):
@@ -162,7 +149,9 @@ def test_the_report_records_the_commit_and_dirty_state_of_the_code(tmp_path):
     from benchmarks.figures import source_revision
 
     def git(*args):
-        return subprocess.run(["git", *args], cwd=repo, check=True, capture_output=True, text=True).stdout.strip()
+        return subprocess.run(
+            ["git", *args], cwd=repo, check=True, capture_output=True, text=True
+        ).stdout.strip()
 
     repo = tmp_path / "checkout"
     repo.mkdir()
@@ -182,7 +171,15 @@ def test_the_report_records_the_commit_and_dirty_state_of_the_code(tmp_path):
     from dataclasses import asdict
 
     (tmp_path / "report").mkdir()
-    paths = write_report(tmp_path / "report", asdict(get_scale("smoke")), ["python", "-m", "benchmarks"], {}, {}, {}, "complete")
+    paths = write_report(
+        tmp_path / "report",
+        asdict(get_scale("smoke")),
+        ["python", "-m", "benchmarks"],
+        {},
+        {},
+        {},
+        "complete",
+    )
     ours = source_revision()
     report = json.loads(paths["json"].read_text())
     assert report["source"] == ours and len(ours["commit"]) == 40
@@ -196,10 +193,17 @@ def test_timed_checkpoints_get_a_wall_clock_row_and_plot(tmp_path):
     for checkpoint, seconds in zip(run["checkpoints"], (1800.0, 3600.0, None), strict=True):
         checkpoint["train_s"] = seconds  # the last checkpoint's log is gone
     run["checkpoints"][0]["log10_acr_loss"] = -1.234
-    success = {"sweep-into-v3": {"env_type": "metaworld_pointcloud", "column": "metaworld/medium",
-                                 "same_episodes": None, "arms": {"kanweflow": {"0": run}}}}
-    paths = write_report(tmp_path, asdict(get_scale("curves")), ["python", "-m", "benchmarks"], success, {}, {},
-                         "running")
+    success = {
+        "sweep-into-v3": {
+            "env_type": "metaworld_pointcloud",
+            "column": "metaworld/medium",
+            "same_episodes": None,
+            "arms": {"kanweflow": {"0": run}},
+        }
+    }
+    paths = write_report(
+        tmp_path, asdict(get_scale("curves")), ["python", "-m", "benchmarks"], success, {}, {}, "running"
+    )
     md = paths["markdown"].read_text()
     assert "| training wall-clock (h), seed 0 | 0.50 | 1.00 | - |" in md
     assert "| log10 ACR loss, seed 0 | -1.23 | - | - |" in md

@@ -8,9 +8,9 @@ import numpy as np
 import pytest
 import torch
 
-from benchmarks.speed import data_path
-from benchmarks.speed import overview as speed
+from benchmarks.speed import data_path, overview as speed
 from benchmarks.speed.overview import count_ops, measure_latency
+
 
 class FakeClock:
     """`time.perf_counter` / `time.process_time` stand-ins that only move when `sleep` is called: the
@@ -90,28 +90,53 @@ class Streaming(torch.utils.data.IterableDataset):
 def test_loader_rate_of_a_loader_with_known_batch_times(clock):
     batch, batches, first_ms, each_ms = 8, 5, 100.0, 10.0
     # Map-style: the slow first batch is the untimed warm-up; five batches of 10 ms are timed.
-    rate = data_path.loader_throughput(TimedLoader(clock, [], batch, first_ms, each_ms), batches, warmup_batches=1)
+    rate = data_path.loader_throughput(
+        TimedLoader(clock, [], batch, first_ms, each_ms), batches, warmup_batches=1
+    )
     assert rate == pytest.approx(batch * batches / (batches * each_ms / 1e3))
     # Streaming: a training run waits for the buffer to fill, so by default the first batch is timed too.
     rate = data_path.loader_throughput(TimedLoader(clock, Streaming(), batch, first_ms, each_ms), batches)
     assert rate == pytest.approx(batch * batches / ((first_ms + (batches - 1) * each_ms) / 1e3))
     # Its steady state: an explicit warm-up batch leaves the buffer's filling out.
-    rate = data_path.loader_throughput(TimedLoader(clock, Streaming(), batch, first_ms, each_ms), batches, warmup_batches=1)
+    rate = data_path.loader_throughput(
+        TimedLoader(clock, Streaming(), batch, first_ms, each_ms), batches, warmup_batches=1
+    )
     assert rate == pytest.approx(batch * batches / (batches * each_ms / 1e3))
 
 
 def test_quick_run_reports_every_figure_and_the_backends_agree(tmp_path):
     pytest.importorskip("onnxruntime")
     out = tmp_path / "speed.json"
-    speed.main([
-        "--quick", "--compile-backend=eager", "--onnx-threads=1", "--onnx-profile", "--no-lerobot-train", "--json", str(out),
-    ])
+    speed.main(
+        [
+            "--quick",
+            "--compile-backend=eager",
+            "--onnx-threads=1",
+            "--onnx-profile",
+            "--no-lerobot-train",
+            "--json",
+            str(out),
+        ]
+    )
     figures = json.loads(out.read_text())
-    assert {"machine", "params", "act", "dp3_unet", "train", "diffusion_train", "train_over_diffusion", "data", "bounds"} <= set(figures)
+    assert {
+        "machine",
+        "params",
+        "act",
+        "dp3_unet",
+        "train",
+        "diffusion_train",
+        "train_over_diffusion",
+        "data",
+        "bounds",
+    } <= set(figures)
     assert "load_average" in figures["machine"] and "git_commit" in figures["machine"]
     backends = figures["act"]["backends"]
     assert set(backends) == {
-        "eager", "torch.compile (eager)", "onnxruntime cpu, 1 threads", "onnxruntime int8, 1 threads"
+        "eager",
+        "torch.compile (eager)",
+        "onnxruntime cpu, 1 threads",
+        "onnxruntime int8, 1 threads",
     }
     for name, row in backends.items():
         assert row["p10_ms"] <= row["median_ms"] <= row["p90_ms"], name

@@ -12,8 +12,9 @@ from benchmarks.speed.checkout import REPOSITORY, unpack_commit
 def test_the_baseline_is_the_commits_files(tmp_path):
     root = unpack_commit("HEAD", tmp_path / "baseline")
     path = "lerobot_kanweflow/configuration_kanweflow.py"
-    committed = subprocess.run(["git", "-C", str(REPOSITORY), "show", f"HEAD:{path}"],
-                               capture_output=True, check=True).stdout
+    committed = subprocess.run(
+        ["git", "-C", str(REPOSITORY), "show", f"HEAD:{path}"], capture_output=True, check=True
+    ).stdout
     assert (root / path).read_bytes() == committed
     assert (root / "lerobot_policy_kanweflow").is_dir()  # the module LeRobot's plugin discovery imports
 

@@ -7,7 +7,9 @@ from benchmarks.speed import training_step
 from lerobot_kanweflow.model import point_encoder
 
 
-def test_quick_run_times_every_setting_and_the_chunked_losses_equal_the_whole_batch_ones(tmp_path, monkeypatch):
+def test_quick_run_times_every_setting_and_the_chunked_losses_equal_the_whole_batch_ones(
+    tmp_path, monkeypatch
+):
     calls = []
     original = point_encoder.PointCloudEncoder._reduce_over_points
 
@@ -33,7 +35,7 @@ def test_quick_run_times_every_setting_and_the_chunked_losses_equal_the_whole_ba
         assert row["samples_per_s"] == 32 / (row["median_ms"] / 1e3)
     before, chunked = run["losses"]["before"], run["losses"]["no_grad_chunks"]
     assert len(before) == 3 and len(set(before)) == 3  # a trajectory, not one repeated value
-    assert max(abs(a - b) / abs(b) for a, b in zip(chunked, before)) < 1e-6
+    assert max(abs(a - b) / abs(b) for a, b in zip(chunked, before, strict=True)) < 1e-6
     # The target pass and the averages on a second thread and one intra-op thread keep the trajectory too.
     for setting in ("target_thread", "averages_thread", "one_thread"):
         losses = run["losses"][setting]

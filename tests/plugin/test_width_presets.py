@@ -2,6 +2,7 @@
 
 import draccus
 import pytest
+
 from lerobot.configs.types import FeatureType, PolicyFeature
 
 from lerobot_kanweflow import KANWeFlowConfig, KANWeFlowPolicy

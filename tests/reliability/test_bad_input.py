@@ -7,13 +7,11 @@ import logging
 import numpy as np
 import pytest
 import torch
-from tiny_policy import TINY_POLICY_KWARGS
-from tiny_policy import POINTS, STATE, fixed_noise, make_policy, observations, stats
+from tiny_policy import POINTS, STATE, TINY_POLICY_KWARGS, fixed_noise, make_policy, observations, stats
 
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
 from lerobot.envs.utils import preprocess_observation
-from lerobot.policies.factory import make_policy as lerobot_make_policy
-from lerobot.policies.factory import make_pre_post_processors
+from lerobot.policies.factory import make_policy as lerobot_make_policy, make_pre_post_processors
 
 from lerobot_kanweflow import KANWeFlowConfig, observation_checks
 
@@ -24,23 +22,33 @@ STATE_ONLY = {
 
 
 def test_make_policy_from_a_dataset_without_cloud_or_images_names_what_is_missing(tmp_path):
-    dataset = LeRobotDataset.create(repo_id="local/state_only", fps=10, features=STATE_ONLY, root=tmp_path / "d",
-                                    use_videos=False)
+    dataset = LeRobotDataset.create(
+        repo_id="local/state_only", fps=10, features=STATE_ONLY, root=tmp_path / "d", use_videos=False
+    )
     for _ in range(3):
-        dataset.add_frame({"observation.state": np.zeros(STATE, np.float32), "action": np.zeros(4, np.float32),
-                           "task": "t"})
+        dataset.add_frame(
+            {"observation.state": np.zeros(STATE, np.float32), "action": np.zeros(4, np.float32), "task": "t"}
+        )
     dataset.save_episode()
     dataset.finalize()
     meta = LeRobotDataset("local/state_only", root=tmp_path / "d").meta
-    with pytest.raises(ValueError, match=r"needs a point cloud \(`observation.pointcloud`.*got inputs \['observation.state'\]"):
+    with pytest.raises(
+        ValueError,
+        match=r"needs a point cloud \(`observation.pointcloud`.*got inputs \['observation.state'\]",
+    ):
         lerobot_make_policy(KANWeFlowConfig(**TINY_POLICY_KWARGS), ds_meta=meta)
 
 
 def test_an_empty_dataset_is_refused_when_loaded_for_training(tmp_path):
     """`lerobot-train` loads the dataset before building the policy; LeRobot 0.6.1 refuses a dataset with no
     episodes there. It does so by treating it as not downloaded: offline, the error names the repo id."""
-    features = {**STATE_ONLY, "observation.pointcloud": {"dtype": "float32", "shape": (POINTS, 3), "names": None}}
-    LeRobotDataset.create(repo_id="local/empty", fps=10, features=features, root=tmp_path / "e", use_videos=False).finalize()
+    features = {
+        **STATE_ONLY,
+        "observation.pointcloud": {"dtype": "float32", "shape": (POINTS, 3), "names": None},
+    }
+    LeRobotDataset.create(
+        repo_id="local/empty", fps=10, features=features, root=tmp_path / "e", use_videos=False
+    ).finalize()
     with pytest.raises(Exception, match="local/empty"):
         LeRobotDataset("local/empty", root=tmp_path / "e")
 
@@ -63,7 +71,9 @@ def checkpoint_pipeline():
 
 def test_env_without_a_cloud_is_refused_naming_the_feature(checkpoint_pipeline):
     policy, pre, _ = checkpoint_pipeline
-    with pytest.raises(ValueError, match=r"Missing observation features \['observation.pointcloud'\].*\(32, 3\)"):
+    with pytest.raises(
+        ValueError, match=r"Missing observation features \['observation.pointcloud'\].*\(32, 3\)"
+    ):
         policy.select_action(pre(env_step(np.zeros(STATE), None)))
 
 
@@ -75,7 +85,10 @@ def test_env_with_an_xyzrgb_cloud_for_an_xyz_checkpoint_is_refused_naming_the_fe
 
 def test_policy_refuses_a_state_of_the_wrong_size_naming_the_feature(checkpoint_pipeline):
     policy, _, _ = checkpoint_pipeline
-    observation = {"observation.state": torch.zeros(1, 4), "observation.pointcloud": torch.zeros(1, POINTS, 3)}
+    observation = {
+        "observation.state": torch.zeros(1, 4),
+        "observation.pointcloud": torch.zeros(1, POINTS, 3),
+    }
     with pytest.raises(ValueError, match=r"`observation.state` must have shape \(\.\.\., 9\), got \(1, 4\)"):
         policy.select_action(observation)
 
@@ -93,7 +106,9 @@ def test_fewer_points_than_configured_are_used_as_they_are_with_a_warning(caplog
     policy = make_policy()
     few = observations(batch=2, seed=3)
     few["observation.pointcloud"] = few["observation.pointcloud"][:, :, :7]
-    repeated = dict(few, **{"observation.pointcloud": few["observation.pointcloud"][:, :, [i % 7 for i in range(POINTS)]]})
+    repeated = dict(
+        few, **{"observation.pointcloud": few["observation.pointcloud"][:, :, [i % 7 for i in range(POINTS)]]}
+    )
     noise = fixed_noise()
     with caplog.at_level(logging.WARNING):
         got = policy.predict_action_chunk(few, noise=noise)

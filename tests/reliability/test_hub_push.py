@@ -14,10 +14,10 @@ from types import SimpleNamespace
 
 import pytest
 import torch
-from tiny_policy import TINY_POLICY_KWARGS
-from safetensors.torch import load_file
 from huggingface_hub import HfApi, ModelCard
 from huggingface_hub.utils import filter_repo_objects
+from safetensors.torch import load_file
+from tiny_policy import TINY_POLICY_KWARGS
 
 from lerobot.configs.default import DatasetConfig
 from lerobot.configs.train import TrainPipelineConfig
@@ -42,13 +42,24 @@ class FakeHub:
             (hub.root / repo_id).mkdir(parents=True, exist_ok=True)
             return SimpleNamespace(repo_id=repo_id, url=f"https://huggingface.co/{repo_id}")
 
-        def upload_folder(api, *, repo_id, folder_path, allow_patterns=None, ignore_patterns=None,
-                          path_in_repo=None, delete_patterns=None, **kwargs):
+        def upload_folder(
+            api,
+            *,
+            repo_id,
+            folder_path,
+            allow_patterns=None,
+            ignore_patterns=None,
+            path_in_repo=None,
+            delete_patterns=None,
+            **kwargs,
+        ):
             hub.calls.append(("upload_folder", repo_id))
             folder = Path(folder_path)
             files = [p.relative_to(folder).as_posix() for p in folder.rglob("*") if p.is_file()]
             target = hub.root / repo_id / (path_in_repo or "")
-            for name in filter_repo_objects(files, allow_patterns=allow_patterns, ignore_patterns=ignore_patterns):
+            for name in filter_repo_objects(
+                files, allow_patterns=allow_patterns, ignore_patterns=ignore_patterns
+            ):
                 (target / name).parent.mkdir(parents=True, exist_ok=True)
                 shutil.copy2(folder / name, target / name)
             return SimpleNamespace(repo_url=SimpleNamespace(url=f"https://huggingface.co/{repo_id}"))
@@ -85,11 +96,21 @@ def test_push_uploads_config_weights_processors_and_a_card_naming_paper_and_plug
     policy, _, _, hub = pushed
     repo = hub.repo(REPO_ID)
     files = sorted(p.name for p in repo.iterdir())
-    assert {"config.json", "model.safetensors", "train_config.json", "README.md",
-            "policy_preprocessor.json", "policy_postprocessor.json"} <= set(files), files
+    assert {
+        "config.json",
+        "model.safetensors",
+        "train_config.json",
+        "README.md",
+        "policy_preprocessor.json",
+        "policy_postprocessor.json",
+    } <= set(files), files
     # The stateful processor steps (state/action min-max, per-coordinate cloud stats) travel as safetensors.
-    assert any(f.startswith("policy_preprocessor_step_") and "pointcloud_normalizer" in f for f in files), files
-    assert any(f.startswith("policy_postprocessor_step_") and f.endswith(".safetensors") for f in files), files
+    assert any(f.startswith("policy_preprocessor_step_") and "pointcloud_normalizer" in f for f in files), (
+        files
+    )
+    assert any(f.startswith("policy_postprocessor_step_") and f.endswith(".safetensors") for f in files), (
+        files
+    )
     assert ("create_repo", REPO_ID) in hub.calls and hub.calls.count(("upload_folder", REPO_ID)) == 3
     # The weights users download: the online network only (the EMA target is training state).
     pushed = load_file(str(repo / "model.safetensors"))
@@ -100,12 +121,16 @@ def test_push_uploads_config_weights_processors_and_a_card_naming_paper_and_plug
     assert "kanweflow" in ModelCard(card).data.tags  # LeRobot's part of the card is still there
 
 
-def test_a_snapshot_of_the_pushed_repo_loads_offline_and_acts_like_the_pushed_policy(pushed, tiny_dataset, tmp_path, monkeypatch):
+def test_a_snapshot_of_the_pushed_repo_loads_offline_and_acts_like_the_pushed_policy(
+    pushed, tiny_dataset, tmp_path, monkeypatch
+):
     """Lay the pushed files out as huggingface_hub's cache does after a download, then load by repo id offline."""
     import huggingface_hub.constants
 
     policy, pre, post, hub = pushed
-    assert huggingface_hub.constants.HF_HUB_OFFLINE, "conftest sets HF_HUB_OFFLINE=1 before huggingface_hub is imported"
+    assert huggingface_hub.constants.HF_HUB_OFFLINE, (
+        "conftest sets HF_HUB_OFFLINE=1 before huggingface_hub is imported"
+    )
     cache = tmp_path / "hf_cache"
     revision = "0123456789abcdef0123456789abcdef01234567"
     repo_cache = cache / f"models--{REPO_ID.replace('/', '--')}"
@@ -119,10 +144,23 @@ def test_a_snapshot_of_the_pushed_repo_loads_offline_and_acts_like_the_pushed_po
 
     frame = tiny_dataset[5]
     observation = {k: frame[k] for k in policy.config.input_features}
-    noise = torch.randn(1, policy.config.horizon, policy.config.action_feature.shape[0], generator=torch.Generator().manual_seed(3))
+    noise = torch.randn(
+        1,
+        policy.config.horizon,
+        policy.config.action_feature.shape[0],
+        generator=torch.Generator().manual_seed(3),
+    )
     policy.eval()
-    expected = post(policy.predict_action_chunk(_stack_obs(pre(dict(observation)), policy.config.n_obs_steps), noise=noise))
-    got = loaded_post(loaded.predict_action_chunk(_stack_obs(loaded_pre(dict(observation)), policy.config.n_obs_steps), noise=noise))
+    expected = post(
+        policy.predict_action_chunk(
+            _stack_obs(pre(dict(observation)), policy.config.n_obs_steps), noise=noise
+        )
+    )
+    got = loaded_post(
+        loaded.predict_action_chunk(
+            _stack_obs(loaded_pre(dict(observation)), policy.config.n_obs_steps), noise=noise
+        )
+    )
     assert torch.equal(expected, got)
     state = policy.state_dict()
     assert all(torch.equal(state[k], v) for k, v in loaded.state_dict().items())
@@ -130,5 +168,8 @@ def test_a_snapshot_of_the_pushed_repo_loads_offline_and_acts_like_the_pushed_po
 
 def _stack_obs(batch: dict, n_obs: int) -> dict:
     """(1, ...) observation features -> (1, n_obs, ...) by repeating the single step (as `select_action` does at reset)."""
-    return {k: v.unsqueeze(1).expand(-1, n_obs, *v.shape[1:]) for k, v in batch.items() if k.startswith("observation.")}
-
+    return {
+        k: v.unsqueeze(1).expand(-1, n_obs, *v.shape[1:])
+        for k, v in batch.items()
+        if k.startswith("observation.")
+    }

@@ -8,7 +8,16 @@ import copy
 
 import pytest
 import torch
-from tiny_policy import ACTION_DIM, POINTS, STATE, fixed_noise, make_policy, observations, stats, training_batch
+from tiny_policy import (
+    ACTION_DIM,
+    POINTS,
+    STATE,
+    fixed_noise,
+    make_policy,
+    observations,
+    stats,
+    training_batch,
+)
 
 from lerobot.policies.factory import make_pre_post_processors
 
@@ -37,8 +46,10 @@ def test_extreme_keys_and_decays_give_float32_actions_equal_to_float64(decay_log
     policy = with_wkv_parameters(make_policy(), decay_log, key_scale)
     obs, noise = observations(), fixed_noise()
     actions = policy.predict_action_chunk(obs, noise=noise)
-    reference = copy.deepcopy(policy).double().predict_action_chunk(
-        {k: v.double() for k, v in obs.items()}, noise=noise.double()
+    reference = (
+        copy.deepcopy(policy)
+        .double()
+        .predict_action_chunk({k: v.double() for k, v in obs.items()}, noise=noise.double())
     )
     # Measured <= 7e-7 on these cases: float32 round-off only. An overflowing exp would give NaN/inf
     # (or, if clamped, errors of order 1), far beyond 1e-5.
@@ -108,7 +119,9 @@ def act(dataset_stats, state, cloud):
     policy = make_policy()
     pre, post = make_pre_post_processors(policy.config, dataset_stats=dataset_stats)
     noise = fixed_noise(batch=1)
-    return post(policy.select_action(pre({"observation.state": state, "observation.pointcloud": cloud}), noise=noise))
+    return post(
+        policy.select_action(pre({"observation.state": state, "observation.pointcloud": cloud}), noise=noise)
+    )
 
 
 def assert_in_action_range(action, low=-2.0, high=3.0):
@@ -141,7 +154,9 @@ def test_cloud_whose_points_are_all_identical():
 def test_zero_variance_stats_give_finite_actions_and_the_constant_action():
     # Every stat has min == max (a constant state, action and scene): LeRobot substitutes eps for the
     # range, the cloud step clamps it; raw inputs off the constant normalise to ~1e8 and are bounded.
-    constant = stats(state_low=0.7, state_high=0.7, action_low=0.25, action_high=0.25, cloud_low=0.1, cloud_high=0.1)
+    constant = stats(
+        state_low=0.7, state_high=0.7, action_low=0.25, action_high=0.25, cloud_low=0.1, cloud_high=0.1
+    )
     g = torch.Generator().manual_seed(0)
     action = act(constant, torch.rand(1, STATE, generator=g), torch.rand(1, POINTS, 3, generator=g))
     # Closed form of min-max unnormalisation with max == min: (a + 1) / 2 * 0 + min = min for any a in [-1, 1].

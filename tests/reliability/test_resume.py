@@ -38,7 +38,9 @@ STEPS, BATCH = 4, 36  # 72 frames / 36 = 2 steps per epoch: step 2 is an epoch b
 def straight(tiny_dataset, tmp_path_factory):
     """The uninterrupted run: probe records (before each step) and its checkpoints."""
     root = tmp_path_factory.mktemp("resume")
-    run(probe_cmd(root / "dump_straight", *train_flags(tiny_dataset, root / "run", STEPS, BATCH, save_freq=1)))
+    run(
+        probe_cmd(root / "dump_straight", *train_flags(tiny_dataset, root / "run", STEPS, BATCH, save_freq=1))
+    )
     final = root / "straight_final"
     shutil.copytree(root / "run" / "checkpoints" / f"{STEPS:06d}", final)
     return root
@@ -65,14 +67,21 @@ def resumed_at_epoch_boundary(straight):
     return resume(straight, 2, "boundary_fixed", "--fix-resume-epoch")
 
 
-def test_resume_restores_weights_target_optimizer_scheduler_and_rng_bit_exactly(straight, resumed_at_epoch_boundary):
+def test_resume_restores_weights_target_optimizer_scheduler_and_rng_bit_exactly(
+    straight, resumed_at_epoch_boundary
+):
     dump, _ = resumed_at_epoch_boundary
     before_straight, before_resumed = load_step(straight / "dump_straight", 2), load_step(dump, 2)
     # `lr` is the scheduler's output at the restored step; `online`/`target`/`ema` are the whole state dict.
     assert group(before_straight, "ema"), "the probe recorded no acting EMA: is `ema.enable` on by default?"
-    assert_equal_groups(before_straight, before_resumed, ["online", "target", "ema", "optim", "lr", "rng", "batch"])
+    assert_equal_groups(
+        before_straight, before_resumed, ["online", "target", "ema", "optim", "lr", "rng", "batch"]
+    )
     # The resumed process really started at step 2 (no earlier step recorded).
-    assert sorted(p.name for p in dump.iterdir()) == ["rank0_step0002.safetensors", "rank0_step0003.safetensors"]
+    assert sorted(p.name for p in dump.iterdir()) == [
+        "rank0_step0002.safetensors",
+        "rank0_step0003.safetensors",
+    ]
 
 
 def test_n_steps_straight_equal_half_plus_resume_plus_half(straight, resumed_at_epoch_boundary):
@@ -84,13 +93,22 @@ def test_n_steps_straight_equal_half_plus_resume_plus_half(straight, resumed_at_
     assert expected.keys() == got.keys()
     # The deployed weights are the acting EMA alone, not the online weights (training state, below).
     assert expected and all(k.startswith("model.") for k in expected)
-    online = load_file(str(straight / "straight_final" / "training_state" / "kanweflow_online_weights.safetensors"))
+    online = load_file(
+        str(straight / "straight_final" / "training_state" / "kanweflow_online_weights.safetensors")
+    )
     assert any(not torch.equal(expected[k], online[k]) for k in expected)
     differing = [k for k in expected if not torch.equal(expected[k], got[k])]
     assert not differing, f"{len(differing)} tensors differ, e.g. {differing[:3]}"
     # The training state written at the end (EMA target, optimizer, scheduler, RNG, step) matches too.
-    for name in ("kanweflow_ema_target.safetensors", "kanweflow_online_weights.safetensors", "optimizer_state.safetensors", "optimizer_param_groups.json",
-                 "scheduler_state.json", "rng_state.safetensors", "training_step.json"):
+    for name in (
+        "kanweflow_ema_target.safetensors",
+        "kanweflow_online_weights.safetensors",
+        "optimizer_state.safetensors",
+        "optimizer_param_groups.json",
+        "scheduler_state.json",
+        "rng_state.safetensors",
+        "training_step.json",
+    ):
         a = straight / "straight_final" / "training_state" / name
         b = out / "checkpoints" / f"{STEPS:06d}" / "training_state" / name
         if name.endswith(".safetensors"):

@@ -59,7 +59,9 @@ def install(dump_dir: Path, fix_resume_epoch: bool) -> None:
     dump_dir.mkdir(parents=True, exist_ok=True)
     original_update = lerobot_train.update_policy
 
-    def recording_update(train_metrics, policy, batch, optimizer, grad_clip_norm, accelerator, lr_scheduler=None, **kw):
+    def recording_update(
+        train_metrics, policy, batch, optimizer, grad_clip_norm, accelerator, lr_scheduler=None, **kw
+    ):
         step = lr_scheduler.scheduler.last_epoch  # AcceleratedScheduler wraps the LambdaLR
         rank = accelerator.process_index
         unwrapped = accelerator.unwrap_model(policy)
@@ -70,11 +72,23 @@ def install(dump_dir: Path, fix_resume_epoch: bool) -> None:
             **{f"batch.{k}": v.detach().clone() for k, v in batch.items() if isinstance(v, torch.Tensor)},
         }
         result = original_update(
-            train_metrics, policy, batch, optimizer, grad_clip_norm, accelerator, lr_scheduler=lr_scheduler, **kw
+            train_metrics,
+            policy,
+            batch,
+            optimizer,
+            grad_clip_norm,
+            accelerator,
+            lr_scheduler=lr_scheduler,
+            **kw,
         )
         record["loss"] = torch.tensor([train_metrics.loss.val], dtype=torch.float64)
-        record.update({f"after.{k}": v.detach().clone() for k, v in unwrapped.state_dict().items()
-                       if k.startswith("target_model.")})
+        record.update(
+            {
+                f"after.{k}": v.detach().clone()
+                for k, v in unwrapped.state_dict().items()
+                if k.startswith("target_model.")
+            }
+        )
         if accelerator.num_processes > 1:
             state = unwrapped.state_dict()
             agree = []
