@@ -23,7 +23,7 @@ the same overrides build the policy for the efficiency tables (`efficiency.py`) 
   a better default with ACR on), and the literal loss reduction (`literal_reduction`).
 - Evaluation variants: an arm that trains nothing and evaluates another arm's checkpoints with extra
   `lerobot-eval` flags, so both read the same training run. `kanweflow_online_weights` acts with the
-  online weights of `kanweflow`'s run instead of their EMA (`--policy.ema.enable=false`): the acting
+  online weights of `kanweflow`'s run instead of their EMA (`--policy.acting_ema.enable=false`): the acting
   EMA's effect, same data, steps and optimizer trajectory.
 """
 
@@ -200,7 +200,7 @@ ARMS = {
         _TRAINED_ARMS["kanweflow"],
         "kanweflow_online_weights",
         "KAN-We-Flow, acting with the online weights (no EMA)",
-        ("--policy.ema.enable=false",),
+        ("--policy.acting_ema.enable=false",),
     ),
 }
 

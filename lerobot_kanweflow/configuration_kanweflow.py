@@ -7,24 +7,19 @@ Every switch the paper varies in its ablations (Tables IV and V, Fig. 5) is a fi
 ablation is one command-line flag, e.g. `--policy.mixer=attention`.
 """
 
-import logging
 from dataclasses import dataclass, field
-from typing import Any, ClassVar
 
 from lerobot.configs import NormalizationMode, PreTrainedConfig
-from lerobot.configs.types import FeatureType, PolicyFeature
-from lerobot.configs.video import DEFAULT_DEPTH_MIN
+from lerobot.configs.types import PolicyFeature
 from lerobot.optim import CosineDecayWithWarmupSchedulerConfig
-from lerobot.utils.constants import ACTION, OBS_STATE
 
-from .cloud_layout import is_flat_cloud, recorded_cloud_shape
-from .config_compat import LegacyFlatFields, register_encoder
-from .constants import OBS_POINTCLOUD, OBS_TASK_INDEX, POLICY_TYPE, is_depth_key, is_image_key
-from .depth.calibration import check_calibration_features
+from .config_compat import OldInferenceNames, OldNames, migrate_old_names, register_encoder
+from .constants import POLICY_TYPE
 from .depth.config import DepthConfig
 from .model.flow_matching import LOSS_REDUCTIONS, TIME_SAMPLINGS
 from .model.unet_inputs import check_horizon
 from .optim import FusedAdamWConfig
+from .policy import features
 from .policy.task_vocabulary import check_task_vocabulary
 
 BACKBONES = ("rwkv_kan", "unet")
@@ -41,16 +36,16 @@ def _check_choice(name: str, value: str, choices: tuple[str, ...]) -> None:
 
 
 @dataclass
-class WeightEMAConfig:
-    """The weights the policy acts with and checkpoints: an EMA of the trained weights (`--policy.ema.*`).
+class ActingEMAConfig:
+    """The weights the policy acts with and checkpoints: an EMA of the trained weights
+    (`--policy.acting_ema.*`).
 
     DP3 and FlowPolicy evaluate and save `ema_model`, an EMA of the policy's weights stepped after every
     optimizer step, never the raw weights; their success rates are those of the average. The decay
-    after k updates follows their warm-up schedule (diffusers' `EMAModel` with `use_ema_warmup`):
-    with s = k - update_after_step - 1, decay = 0 for s <= 0, else
-    clip(1 - (1 + s / inv_gamma)^-power, min_decay, max_decay); power 3/4 reaches 0.999 after about 10k
-    updates. This is not the consistency target theta^- (`target_ema_decay`, a fixed 0.95), which only
-    provides regression targets in training.
+    after k updates follows their warm-up schedule (`model/ema.py`, `warmup_decay`): with
+    s = k - update_after_step - 1, decay = 0 for s <= 0, else
+    clip(1 - (1 + s / inv_gamma)^-power, min_decay, max_decay). This is not the consistency target
+    theta^- (`consistency_target_decay`, a fixed 0.95), which only provides regression targets in training.
 
     LeRobot releases after 0.6.1 add a trainer-side `--ema.enable`, an EMA of the online weights only;
     with this one on as well it saves the same acting weights twice (docs/design.md, "LeRobot's main
@@ -66,28 +61,28 @@ class WeightEMAConfig:
 
     def __post_init__(self):
         if self.update_after_step < 0:
-            raise ValueError(f"`ema.update_after_step` must be >= 0, got {self.update_after_step}.")
+            raise ValueError(f"`acting_ema.update_after_step` must be >= 0, got {self.update_after_step}.")
         if not self.inv_gamma > 0:
-            raise ValueError(f"`ema.inv_gamma` must be > 0, got {self.inv_gamma}.")
+            raise ValueError(f"`acting_ema.inv_gamma` must be > 0, got {self.inv_gamma}.")
         if not self.power > 0:
-            raise ValueError(f"`ema.power` must be > 0, got {self.power}.")
+            raise ValueError(f"`acting_ema.power` must be > 0, got {self.power}.")
         if not 0.0 <= self.min_decay <= self.max_decay < 1.0:
             raise ValueError(
-                f"`ema.min_decay` and `ema.max_decay` must satisfy 0 <= min <= max < 1, got {self.min_decay}, "
-                f"{self.max_decay}."
+                "`acting_ema.min_decay` and `acting_ema.max_decay` must satisfy 0 <= min <= max < 1, got "
+                f"{self.min_decay}, {self.max_decay}."
             )
-
-    def decay(self, updates_done: int) -> float:
-        """The decay of the next update after `updates_done` earlier ones."""
-        step = updates_done - self.update_after_step - 1
-        if step <= 0:
-            return 0.0
-        return min(max(1.0 - (1.0 + step / self.inv_gamma) ** -self.power, self.min_decay), self.max_decay)
 
 
 @dataclass
-class InferenceConfig:
-    """How `predict_action_chunk` / `select_action` compute a chunk (`--policy.inference.*`). Training is unaffected."""
+class InferenceConfig(OldInferenceNames):
+    """How `predict_action_chunk` / `select_action` compute a chunk (`--policy.inference.*`). Training is
+    unaffected. Compiling is set by LeRobot's names, `compile_model` and `compile_mode`, at the top level."""
+
+    # One network evaluation per chunk (the paper's point); more Euler steps are allowed.
+    num_inference_steps: int = 1
+    # The projection Pi_a onto the action space (Section III-E, after Eq. 26): clip normalised actions
+    # to [-1, 1].
+    clip_actions: bool = True
 
     # "torch": this policy's modules; "onnxruntime": the act path (encoders + `num_inference_steps` Euler
     # steps + clip) exported by `kanweflow-export`, run by ONNX Runtime (`pip install
@@ -99,11 +94,6 @@ class InferenceConfig:
     onnx_path: str | None = None
     # ONNX Runtime intra-op threads; None = one per physical core (ONNX Runtime's default).
     onnx_threads: int | None = None
-    # Compile the torch act path (encoders + velocity network + Euler step) with
-    # torch.compile(fullgraph=True, mode=torch_compile_mode) on the first chunk. fullgraph makes a graph
-    # break an error, not a silent slowdown.
-    torch_compile: bool = False
-    torch_compile_mode: str = "default"  # "default" | "reduce-overhead" | "max-autotune" | ...
     # Real-Time Chunking (`lerobot-rollout --inference.type=rtc`): the next chunk's flow starts at this
     # time from (1 - t0) noise + t0 * (the previous chunk's unexecuted actions, moved to the new chunk's
     # time steps) instead of from noise at t = time_eps, and one network evaluation decodes it to t = 1;
@@ -115,14 +105,15 @@ class InferenceConfig:
 
     def __post_init__(self):
         _check_choice("inference.backend", self.backend, INFERENCE_BACKENDS)
-        _check_choice("inference.torch_compile_mode", self.torch_compile_mode, COMPILE_MODES)
+        if self.num_inference_steps < 1:
+            raise ValueError(f"`inference.num_inference_steps` must be >= 1, got {self.num_inference_steps}.")
         if self.onnx_threads is not None and self.onnx_threads < 1:
             raise ValueError(f"`inference.onnx_threads` must be >= 1 or None, got {self.onnx_threads}.")
 
 
 @PreTrainedConfig.register_subclass(POLICY_TYPE)
 @dataclass
-class KANWeFlowConfig(PreTrainedConfig, LegacyFlatFields):
+class KANWeFlowConfig(PreTrainedConfig, OldNames):
     """KAN-We-Flow: DP3-style encoders + RWKV-KAN UNet velocity field + consistency flow matching + ACR.
 
     Inputs: `observation.pointcloud` (N, 3|6) and/or camera images (`observation.image`,
@@ -220,16 +211,14 @@ class KANWeFlowConfig(PreTrainedConfig, LegacyFlatFields):
     # summed over the chunk, Eq. 25 per step).
     loss_reduction: str = "mean"
     acr_weight: float = 1.0  # lambda_ACR of Eq. 26 (0 turns ACR off)
-    target_ema_decay: float = 0.95  # the EMA target network theta^- (paper IV-C); unused with "online"
+    # The decay of theta^-, the EMA of the weights that is the consistency target (paper IV-C: "an EMA
+    # decay of 0.95"); unused with consistency_target="online". Not the acting EMA (`acting_ema`).
+    consistency_target_decay: float = 0.95
     # On a CPU, run the step's work without gradient on a second thread beside the online network's pass:
     # theta^-'s pass (its encoders and velocity; the intra-op threads split between the two) and the updates of
     # the weight averages after the optimizer step. The same values, in less time on more than one core
     # (policy/no_grad_thread.py, docs/speed.md).
     no_grad_thread: bool = True
-    # One network evaluation per chunk (the paper's point); more Euler steps are allowed.
-    num_inference_steps: int = 1
-    # The projection Pi_a onto the action space (Section III-E, after Eq. 26): clip normalised actions to [-1, 1].
-    clip_actions: bool = True
 
     # --- One policy for several tasks (policy/task_conditioning.py; not in the paper, which trains one
     # policy per task). Off: the task string of a frame is ignored, as in the paper.
@@ -243,8 +232,8 @@ class KANWeFlowConfig(PreTrainedConfig, LegacyFlatFields):
     # --- Depth cameras as the cloud input (see `DepthConfig`).
     depth: DepthConfig = field(default_factory=DepthConfig)
 
-    # --- The weights the policy acts with: an EMA of the trained weights (see `WeightEMAConfig`).
-    ema: WeightEMAConfig = field(default_factory=WeightEMAConfig)
+    # --- The weights the policy acts with: an EMA of the trained weights (see `ActingEMAConfig`).
+    acting_ema: ActingEMAConfig = field(default_factory=ActingEMAConfig)
 
     # --- Training presets (paper: AdamW, lr 1e-4; betas / weight decay / warm-up from DP3).
     optimizer_lr: float = 1e-4
@@ -260,16 +249,28 @@ class KANWeFlowConfig(PreTrainedConfig, LegacyFlatFields):
 
     # --- How a chunk is computed when acting (deployment; docs/deploy.md, docs/speed.md).
     inference: InferenceConfig = field(default_factory=InferenceConfig)
+    # Compile the torch act path (encoders + velocity network + Euler steps) with
+    # torch.compile(fullgraph=True, mode=compile_mode) on the first chunk; fullgraph makes a graph break
+    # an error, not a silent slowdown. LeRobot's names, as its policies have them: `lerobot-rollout
+    # --use_torch_compile=true` sets `compile_model`.
+    compile_model: bool = False
+    compile_mode: str = "default"  # "default" | "reduce-overhead" | "max-autotune" | ...
 
     def __post_init__(self):
+        migrate_old_names(self)
         super().__post_init__()
+        # What the training dataset says of its depth maps (`set_dataset_feature_metadata`): per instance,
+        # not a field (never saved), and kept if `__post_init__` runs again.
+        if not hasattr(self, "dataset_depth"):
+            self.dataset_depth = features.DatasetDepth()
         _check_choice("backbone", self.backbone, BACKBONES)
         _check_choice("mixer", self.mixer, MIXERS)
         _check_choice("channel_calibration", self.channel_calibration, CALIBRATIONS)
         _check_choice("time_sampling", self.time_sampling, TIME_SAMPLINGS)
         _check_choice("consistency_target", self.consistency_target, CONSISTENCY_TARGETS)
         _check_choice("loss_reduction", self.loss_reduction, LOSS_REDUCTIONS)
-        for name in ("n_obs_steps", "horizon", "n_action_steps", "num_segments", "num_inference_steps"):
+        _check_choice("compile_mode", self.compile_mode, COMPILE_MODES)
+        for name in ("n_obs_steps", "horizon", "n_action_steps", "num_segments"):
             if getattr(self, name) < 1:
                 raise ValueError(f"`{name}` must be >= 1, got {getattr(self, name)}.")
         if self.n_obs_steps - 1 + self.n_action_steps > self.horizon:
@@ -279,8 +280,10 @@ class KANWeFlowConfig(PreTrainedConfig, LegacyFlatFields):
                 f"{self.n_action_steps=}, {self.horizon=}."
             )
         check_horizon(self.horizon, len(self.down_dims if self.backbone == "rwkv_kan" else self.unet_down_dims))
-        if not 0.0 <= self.target_ema_decay < 1.0:
-            raise ValueError(f"`target_ema_decay` must be in [0, 1), got {self.target_ema_decay}.")
+        if not 0.0 <= self.consistency_target_decay < 1.0:
+            raise ValueError(
+                f"`consistency_target_decay` must be in [0, 1), got {self.consistency_target_decay}."
+            )
         if not 0.0 < self.delta_t < 1.0 / self.num_segments:
             raise ValueError(
                 f"`delta_t` must be in (0, 1/num_segments) = (0, {1.0 / self.num_segments}), got {self.delta_t}."
@@ -315,137 +318,34 @@ class KANWeFlowConfig(PreTrainedConfig, LegacyFlatFields):
                 f"[{self.time_eps}, {1.0 - self.delta_t}], got {self.inference.rtc_start_time}."
             )
 
-    # --- Features.
-    # Set by `set_dataset_feature_metadata` (LeRobot's `make_policy` calls it with the dataset's features):
-    # the keys the dataset flags as depth maps, and the depth each stores a missing reading as. It also
-    # gives a cloud stored flat its (N, D) input feature.
-    _dataset_depth_keys: ClassVar[frozenset[str]] = frozenset()
-    _dataset_depth_floors_m: ClassVar[dict[str, float]] = {}
-
+    # --- Features (`policy/features.py`).
     def set_dataset_feature_metadata(self, dataset_features: dict[str, dict]) -> None:
-        # LeRobot reads a flat cloud's input feature as its stored (N*D,) shape; the network reads (N, D).
-        cloud, stored = (self.input_features or {}).get(OBS_POINTCLOUD), dataset_features.get(OBS_POINTCLOUD)
-        flat = stored is not None and is_flat_cloud(stored)
-        if cloud is not None and flat and tuple(cloud.shape) == tuple(stored["shape"]):
-            self.input_features[OBS_POINTCLOUD] = PolicyFeature(cloud.type, recorded_cloud_shape(stored))
-        flagged = {key: ft for key, ft in dataset_features.items() if (ft.get("info") or {}).get("is_depth_map")}
-        self._dataset_depth_keys = frozenset(flagged)
-        # Video depth is quantised with codes clamped to [depth_min, depth_max]: a 0 comes back as depth_min.
-        self._dataset_depth_floors_m = {
-            key: float(ft["info"].get("video.depth_min", DEFAULT_DEPTH_MIN))
-            for key, ft in flagged.items()
-            if ft.get("dtype") == "video"
-        }
+        """LeRobot's `make_policy` calls this with the dataset's features (`adopt_dataset_features`)."""
+        features.adopt_dataset_features(self, dataset_features)
 
     @property
     def depth_input_keys(self) -> set[str]:
         """Input features that are depth maps: named `*_depth`, flagged by the dataset, or calibrated."""
-        inputs = set(self.input_features or {})
-        keys = {key for key in inputs if is_depth_key(key)} | (inputs & self._dataset_depth_keys)
-        calibration = self.depth.cameras
-        if calibration is not None:
-            keys |= inputs & set(calibration.depth_keys)
-        return keys
+        return features.depth_input_keys(self)
 
     @property
     def pointcloud_feature(self) -> PolicyFeature | None:
         """The cloud the network reads: built from depth with a calibration, else the `observation.pointcloud` input."""
-        if self.depth.calibration is not None:
-            return PolicyFeature(FeatureType.STATE, (self.depth.num_points, 6 if self.depth.use_rgb else 3))
-        return (self.input_features or {}).get(OBS_POINTCLOUD)
+        return features.pointcloud_feature(self)
 
     @property
     def image_features(self) -> dict[str, PolicyFeature]:
-        """Image encoder inputs: every camera except depth maps and (unless `depth.rgb_as_image`) the RGB
-        cameras that colour the cloud."""
-        excluded = self.depth_input_keys
-        calibration = self.depth.cameras
-        if calibration is not None and not self.depth.rgb_as_image:
-            excluded |= set(calibration.rgb_keys)
-        # Images are recognised by key as well as by type: a dataset written without video/image dtype
-        # still reports its cameras under these names.
-        return {
-            k: ft
-            for k, ft in (self.input_features or {}).items()
-            if (is_image_key(k) or ft.type is FeatureType.VISUAL) and k not in excluded
-        }
+        """Image encoder inputs: the cameras except depth maps and the RGB ones that only colour the cloud."""
+        return features.image_features(self)
 
     @property
     def observation_features(self) -> dict[str, PolicyFeature]:
-        """What the network reads, i.e. the observations after the preprocessor: state, cloud, images, and
-        the task's index with `task_conditioning`."""
-        features = {}
-        if OBS_STATE in (self.input_features or {}):
-            features[OBS_STATE] = self.input_features[OBS_STATE]
-        if self.pointcloud_feature is not None:
-            features[OBS_POINTCLOUD] = self.pointcloud_feature
-        if self.task_conditioning:
-            features[OBS_TASK_INDEX] = PolicyFeature(FeatureType.STATE, (1,))
-        return {**features, **self.image_features}
+        """What the network reads, i.e. the observations after the preprocessor."""
+        return features.observation_features(self)
 
     def validate_features(self) -> None:
         """Check the input/output features once, when the policy is built (names the bad field)."""
-        inputs = dict(self.input_features or {})
-        outputs = dict(self.output_features or {})
-        if ACTION not in outputs:
-            raise ValueError(f"KAN-We-Flow needs an `{ACTION}` output feature; got outputs {sorted(outputs)}.")
-        action_shape = tuple(outputs[ACTION].shape)
-        if len(action_shape) != 1 or action_shape[0] < 1:
-            raise ValueError(f"`{ACTION}` must be a vector of shape (action_dim,), got shape {action_shape}.")
-
-        depth_keys = self.depth_input_keys
-        calibration = self.depth.cameras
-        if depth_keys and calibration is None:
-            raise ValueError(
-                f"The input features {sorted(depth_keys)} are depth maps. KAN-We-Flow turns depth maps into a point "
-                "cloud given the cameras' calibration: pass --policy.depth.calibration_path=<calibration.json> (format: "
-                "docs/depth.md), or leave them out of --policy.input_features. Depth maps are never fed to the image "
-                "encoder."
-            )
-        colour_keys = set()
-        if calibration is not None:
-            check_calibration_features(calibration, inputs, depth_keys, self.depth.use_rgb)
-            colour_keys = set(calibration.rgb_keys)
-            for key in calibration.depth_keys:
-                floor = self._dataset_depth_floors_m.get(key)
-                if floor is not None and floor > self.depth.min_valid_m:
-                    raise ValueError(
-                        f"The dataset stores `{key}` with depth_min={floor} m, so its missing readings (0) load as "
-                        f"{floor} m; pass --policy.depth.min_valid_m={floor} to keep them invalid."
-                    )
-            if OBS_POINTCLOUD in inputs:
-                logging.warning(
-                    f"The inputs have a stored `{OBS_POINTCLOUD}` and a depth calibration: the policy uses the cloud it "
-                    "builds from the depth maps and ignores the stored one."
-                )
-        supported = {OBS_POINTCLOUD, OBS_STATE, *self.image_features, *depth_keys, *colour_keys}
-        extra = sorted(set(inputs) - supported)
-        if extra:
-            raise ValueError(
-                f"KAN-We-Flow does not know what to do with input features {extra}. It reads "
-                f"`{OBS_POINTCLOUD}` (N, 3|6), `{OBS_STATE}` (S,), and images `observation.image` / "
-                "`observation.images.<camera>` (C, H, W). Rename them (`--rename_map`) or pass "
-                "`--policy.input_features` with the ones to use."
-            )
-        if self.pointcloud_feature is None and not self.image_features:
-            raise ValueError(
-                f"KAN-We-Flow needs a point cloud (`{OBS_POINTCLOUD}`, shape (N, 3) or (N, 6)) or at least one "
-                f"camera image (`observation.image`, `observation.images.*`); got inputs {sorted(inputs)}."
-            )
-        if self.pointcloud_feature is not None:
-            shape = tuple(self.pointcloud_feature.shape)
-            if len(shape) != 2 or shape[1] not in (3, 6) or shape[0] < 1:
-                raise ValueError(
-                    f"`{OBS_POINTCLOUD}` must have shape (N, 3) for xyz or (N, 6) for xyz + rgb, got {shape}."
-                )
-        if OBS_STATE in inputs:
-            shape = tuple(inputs[OBS_STATE].shape)
-            if len(shape) != 1 or shape[0] < 1:
-                raise ValueError(f"`{OBS_STATE}` must be a vector of shape (state_dim,), got {shape}.")
-        for key, ft in self.image_features.items():
-            shape = tuple(ft.shape)
-            if len(shape) != 3 or shape[0] not in (1, 3):
-                raise ValueError(f"`{key}` must be an image of shape (C, H, W) with C in (1, 3), got {shape}.")
+        features.check_features(self)
 
     # --- LeRobot training hooks.
     def get_optimizer_preset(self) -> FusedAdamWConfig:
@@ -479,16 +379,10 @@ class KANWeFlowConfig(PreTrainedConfig, LegacyFlatFields):
         return None
 
     @property
-    def compile_model(self) -> bool:
-        """`inference.torch_compile` under the name LeRobot's tools use: `lerobot-rollout --use_torch_compile`
-        sets `config.compile_model`, which `config_compat` forwards to the group."""
-        return self.inference.torch_compile
-
-    @property
     def executed_window(self) -> tuple[int, int]:
         """[start, stop) of the executed actions in the predicted chunk (also the ACR window, Eq. 25)."""
         start = self.n_obs_steps - 1
         return start, start + self.n_action_steps
 
 
-register_encoder(KANWeFlowConfig)
+register_encoder(KANWeFlowConfig, InferenceConfig)

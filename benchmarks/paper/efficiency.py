@@ -123,8 +123,9 @@ def measure_arm(
         "flops_per_chunk": flops,
         "flops_by_module": flops_by_module,
         "backbone_flops_per_chunk": backbone_flops(flops_by_module),
+        # KAN-We-Flow keeps its acting settings in the `inference` group, LeRobot's policies at the top.
         "network_evaluations_per_chunk": getattr(
-            policy.config, "num_inference_steps", None
+            getattr(policy.config, "inference", policy.config), "num_inference_steps", None
         )
         or getattr(policy.config, "num_train_timesteps", None),
         "latency": {},

@@ -230,7 +230,8 @@ def eager_chunk_fn(policy) -> Callable[[dict[str, Tensor], Tensor], Tensor]:
 
     def chunk(observations, noise):
         return policy.model.sample_chunk(
-            observations, noise, policy.objective, config.num_inference_steps, config.clip_actions
+            observations, noise, policy.objective, config.inference.num_inference_steps,
+            config.inference.clip_actions,
         )
 
     return chunk

@@ -72,8 +72,8 @@ class ActGraph(nn.Module):
         self.model = activations_first_copy(policy.acting_model).eval()
         self.objective = policy.objective
         self.observation_keys = list(policy.observation_keys)
-        self.num_steps = policy.config.num_inference_steps
-        self.clip = policy.config.clip_actions
+        self.num_steps = policy.config.inference.num_inference_steps
+        self.clip = policy.config.inference.clip_actions
 
     def forward(self, *inputs: Tensor) -> Tensor:
         *observations, start, start_time = inputs

@@ -35,8 +35,8 @@ def export_metadata(policy) -> dict[str, str]:
         "n_obs_steps": str(config.n_obs_steps),
         "horizon": str(config.horizon),
         "action_dim": str(config.action_feature.shape[0]),
-        "num_inference_steps": str(config.num_inference_steps),
-        "clip_actions": str(config.clip_actions),
+        "num_inference_steps": str(config.inference.num_inference_steps),
+        "clip_actions": str(config.inference.clip_actions),
         "time_eps": repr(float(config.time_eps)),
         "weights_sha256": weights_digest(policy.acting_model),
         # The vocabulary of a task-conditioned policy: the task index input is a position in it.

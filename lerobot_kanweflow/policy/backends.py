@@ -12,18 +12,19 @@ from torch import Tensor
 
 
 class TorchChunk:
-    """`KANWeFlowModel.sample_chunk` of the acting model: `num_inference_steps` Euler steps, then the clip.
+    """`KANWeFlowModel.sample_chunk` of the acting model: `inference.num_inference_steps` Euler steps,
+    then the clip (`inference.clip_actions`).
 
-    With `inference.torch_compile` the computation is compiled (fullgraph) on the first chunk, and again
+    With `compile_model` the computation is compiled (fullgraph) on the first chunk, and again
     for the Real-Time Chunking start time, a second constant.
     """
 
     def __init__(self, policy):
         self._policy = policy
-        inference = policy.config.inference
+        config = policy.config
         self.compute = (
-            torch.compile(self._sample, fullgraph=True, mode=inference.torch_compile_mode)
-            if inference.torch_compile
+            torch.compile(self._sample, fullgraph=True, mode=config.compile_mode)
+            if config.compile_model
             else self._sample
         )
 
@@ -33,8 +34,8 @@ class TorchChunk:
             observations,
             start,
             policy.objective,
-            policy.config.num_inference_steps,
-            policy.config.clip_actions,
+            policy.config.inference.num_inference_steps,
+            policy.config.inference.clip_actions,
             start_time=start_time,
         )
 

@@ -2,11 +2,12 @@
 
 Both are copies of the online network that move towards it after every optimizer step (`update`)
 and are never trained (no gradients, always in eval mode):
-- theta^- (`target`, paper Eq. 17-18): decay `target_ema_decay`, fixed. Its velocity at (a_r, r) is
+- theta^- (`target`, paper Eq. 17-18): decay `consistency_target_decay`, fixed. Its velocity at (a_r, r) is
   the regression target of consistency training (`target_velocity`). None with
   `consistency_target="online"` (FlowPolicy's: the online network is its own target).
-- the acting EMA (`ema`, DP3/FlowPolicy's `ema_model`): the warm-up schedule of `--policy.ema.*`
-  over its update count. The policy acts with it and saves it. None with `ema.enable=false`.
+- the acting EMA (`ema`, DP3/FlowPolicy's `ema_model`): the warm-up schedule of
+  `--policy.acting_ema.*` over its update count. The policy acts with it and saves it. None with
+  `acting_ema.enable=false`.
 
 They are stored on the policy, as the submodules `target_model` and `ema_model` and the buffer
 `ema_updates` (the acting EMA's update count), so that `.to()`, DDP and `state_dict()` see them
@@ -32,7 +33,7 @@ from contextlib import contextmanager
 import torch
 from torch import Tensor, nn
 
-from ..model.ema import update_ema_
+from ..model.ema import update_ema_, warmup_decay
 from .checkpoint import EMA_UPDATES_KEY
 from .no_grad_thread import beside
 
@@ -46,14 +47,14 @@ class WeightAverages:
     """theta^- and the acting EMA of `policy.model` (see the module docstring).
 
     policy: the module the averages are registered on; `config`: its `KANWeFlowConfig`, read at
-    each call (`target_ema_decay`, `ema`, `no_grad_thread`).
+    each call (`consistency_target_decay`, `acting_ema`, `no_grad_thread`).
     """
 
     def __init__(self, policy: nn.Module, config):
         self._policy = policy
         self._config = config
         policy.target_model = frozen_copy(policy.model) if config.consistency_target == "ema" else None
-        policy.ema_model = frozen_copy(policy.model) if config.ema.enable else None
+        policy.ema_model = frozen_copy(policy.model) if config.acting_ema.enable else None
         if policy.ema_model is not None:
             policy.register_buffer(EMA_UPDATES_KEY, torch.zeros((), dtype=torch.long))
 
@@ -79,7 +80,7 @@ class WeightAverages:
         if target is None:
             self._update_ema(online, ema)
             return
-        decay = self._config.target_ema_decay
+        decay = self._config.consistency_target_decay
         with beside(update_ema_, target, online, decay, on_thread=self._on_thread(device)) as target_moved:
             self._update_ema(online, ema)
         target_moved.result()
@@ -88,7 +89,16 @@ class WeightAverages:
         if ema is None:
             return
         updates = getattr(self._policy, EMA_UPDATES_KEY)
-        update_ema_(ema, online, self._config.ema.decay(int(updates)))
+        schedule = self._config.acting_ema
+        decay = warmup_decay(
+            int(updates),
+            update_after_step=schedule.update_after_step,
+            inv_gamma=schedule.inv_gamma,
+            power=schedule.power,
+            min_decay=schedule.min_decay,
+            max_decay=schedule.max_decay,
+        )
+        update_ema_(ema, online, decay)
         updates += 1
 
     @contextmanager

@@ -1,4 +1,4 @@
-"""The compile hook: the one-step act path traces as one graph; `inference.torch_compile` compiles it (fullgraph)."""
+"""The compile hook: the one-step act path traces as one graph; `compile_model` compiles it (fullgraph)."""
 
 import pytest
 import torch
@@ -44,22 +44,17 @@ def test_the_act_path_traces_without_graph_breaks(start_time):
     assert explanation.graph_count == 1
 
 
-def test_torch_compile_wraps_the_act_path():
+def test_compile_model_wraps_the_act_path():
+    """`lerobot-rollout --use_torch_compile=true` sets `config.compile_model` when the config has one, the
+    name LeRobot's policies give it."""
     assert not hasattr(make_policy().chunk_backend.compute, "_torchdynamo_orig_callable")
-    compiled = make_policy(inference=InferenceConfig(torch_compile=True))
+    compiled = make_policy(compile_model=True)
     assert hasattr(compiled.chunk_backend.compute, "_torchdynamo_orig_callable")
 
 
-def test_lerobot_rollouts_compile_flag_reaches_the_inference_group():
-    """`lerobot-rollout --use_torch_compile=true` sets `config.compile_model` when the config has one."""
-    config = KANWeFlowConfig()
-    config.compile_model = True
-    assert config.inference.torch_compile and config.compile_model
-
-
 def test_compile_settings_are_validated():
-    with pytest.raises(ValueError, match="inference.torch_compile_mode"):
-        InferenceConfig(torch_compile_mode="fastest")
+    with pytest.raises(ValueError, match="`compile_mode`"):
+        KANWeFlowConfig(compile_mode="fastest")
     with pytest.raises(ValueError, match="inference.rtc_start_time"):
         make_policy(inference=InferenceConfig(rtc_start_time=1.0))
 
@@ -67,7 +62,7 @@ def test_compile_settings_are_validated():
 @pytest.mark.slow
 def test_compiled_chunks_equal_eager_chunks():
     """Inductor compilation (minutes for the paper-size model on a CPU; seconds for this one)."""
-    eager, compiled = make_policy(), make_policy(inference=InferenceConfig(torch_compile=True))
+    eager, compiled = make_policy(), make_policy(compile_model=True)
     noise = torch.randn(2, eager.config.horizon, ACTION_DIM)
     prev = torch.rand(2, 3, ACTION_DIM) * 2 - 1
     for kwargs in ({}, {"inference_delay": 1, "prev_chunk_left_over": prev}):

@@ -1,4 +1,5 @@
-"""The acting EMA (`--policy.ema.*`): DP3/FlowPolicy's `ema_model`, what the policy acts with and saves.
+"""The acting EMA (`--policy.acting_ema.*`): DP3/FlowPolicy's `ema_model`, what the policy acts with and
+saves.
 
 References: the decay schedule of diffusers' `EMAModel` (DP3's and FlowPolicy's `update_after_step 0,
 inv_gamma 1, power 0.75, max 0.9999`) written out by hand, and a plain per-parameter loop of
@@ -11,7 +12,8 @@ from safetensors.torch import load_file
 from tiny_policy import fixed_noise, make_policy, observations, training_batch
 
 from lerobot_kanweflow import KANWeFlowPolicy
-from lerobot_kanweflow.configuration_kanweflow import WeightEMAConfig
+from lerobot_kanweflow.configuration_kanweflow import ActingEMAConfig
+from lerobot_kanweflow.model.ema import warmup_decay
 
 
 def train_steps(policy, steps: int, seed: int = 0, lr: float = 1e-2):
@@ -27,15 +29,19 @@ def train_steps(policy, steps: int, seed: int = 0, lr: float = 1e-2):
 
 
 def test_the_decay_schedule_is_the_anchors_warm_up():
-    ema = WeightEMAConfig()
     # s = k - 1: the first two updates copy the online weights, then 1 - (1 + s)^-0.75.
-    assert [ema.decay(k) for k in (0, 1)] == [0.0, 0.0]
-    assert ema.decay(2) == pytest.approx(1 - 2**-0.75)  # 0.405
-    assert ema.decay(10) == pytest.approx(1 - 10**-0.75)  # 0.822
-    assert ema.decay(10_001) == pytest.approx(0.999, abs=1e-6)  # the anchors' "0.999 at 10K steps"
-    assert ema.decay(10**9) == 0.9999  # clipped to max_decay
-    late = WeightEMAConfig(update_after_step=5, inv_gamma=2.0, power=0.5, min_decay=0.3)
-    assert late.decay(6) == 0.0 and late.decay(7) == pytest.approx(max(0.3, 1 - 1.5**-0.5))
+    assert [warmup_decay(k) for k in (0, 1)] == [0.0, 0.0]
+    assert warmup_decay(2) == pytest.approx(1 - 2**-0.75)  # 0.405
+    assert warmup_decay(10) == pytest.approx(1 - 10**-0.75)  # 0.822
+    assert warmup_decay(10_001) == pytest.approx(0.999, abs=1e-6)  # the anchors' "0.999 at 10K steps"
+    assert warmup_decay(10**9) == 0.9999  # clipped to max_decay
+    late = {"update_after_step": 5, "inv_gamma": 2.0, "power": 0.5, "min_decay": 0.3}
+    assert warmup_decay(6, **late) == 0.0
+    assert warmup_decay(7, **late) == pytest.approx(max(0.3, 1 - 1.5**-0.5))
+    # The config's defaults are the schedule's.
+    defaults = ActingEMAConfig()
+    assert (defaults.update_after_step, defaults.inv_gamma, defaults.power, defaults.min_decay,
+            defaults.max_decay) == (0, 1.0, 0.75, 0.0, 0.9999)
 
 
 def test_the_ema_follows_a_plain_loop_over_the_parameters():
@@ -78,7 +84,7 @@ def test_the_policy_acts_with_the_ema_and_with_the_online_weights_when_it_is_off
     torch.testing.assert_close(chunk, one_step(policy.ema_model), rtol=0, atol=1e-6)
     assert not torch.allclose(chunk, one_step(policy.model), atol=1e-4)
 
-    off = make_policy(ema=WeightEMAConfig(enable=False))
+    off = make_policy(acting_ema=ActingEMAConfig(enable=False))
     assert off.ema_model is None and off.acting_model is off.model
     assert not any(k.startswith("ema_model.") or k == "ema_updates" for k in off.state_dict())
 
@@ -131,6 +137,6 @@ def test_a_policy_folder_without_training_state_acts_with_its_saved_weights(tmp_
 )
 def test_bad_ema_settings_name_the_field(field, value):
     kwargs = {field: value, **({"max_decay": 0.4} if field == "min_decay" else {})}
-    with pytest.raises(ValueError, match=f"ema.{field}"):
-        WeightEMAConfig(**kwargs)
+    with pytest.raises(ValueError, match=f"acting_ema.{field}"):
+        ActingEMAConfig(**kwargs)
 

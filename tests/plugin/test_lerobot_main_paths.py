@@ -28,7 +28,7 @@ from lerobot.utils.constants import PRETRAINED_MODEL_DIR, TRAINING_STATE_DIR
 
 from lerobot_kanweflow import KANWeFlowPolicy
 from lerobot_kanweflow.policy import weight_averages
-from lerobot_kanweflow.configuration_kanweflow import WeightEMAConfig
+from lerobot_kanweflow.configuration_kanweflow import ActingEMAConfig
 from lerobot_kanweflow.policy.checkpoint import ONLINE_STATE_FILE, TARGET_STATE_FILE
 
 REPO_ROOT = Path(__file__).resolve().parents[2]
@@ -203,9 +203,9 @@ def test_lerobots_ema_reads_the_averages_after_the_update_on_the_no_grad_thread(
 
 @pytest.mark.parametrize("plugin_ema", [True, False])
 def test_pretrained_model_ema_holds_the_plugins_ema_when_on_else_lerobots(plugin_ema, tmp_path):
-    """docs/design.md: with `--policy.ema.enable=true` LeRobot's `pretrained_model_ema/` holds the
+    """docs/design.md: with `--policy.acting_ema.enable=true` LeRobot's `pretrained_model_ema/` holds the
     plugin's EMA (what `pretrained_model/` holds); with it off, LeRobot's EMA of the online weights."""
-    policy = tiny_policy.make_policy(ema=WeightEMAConfig(enable=plugin_ema)).train()
+    policy = tiny_policy.make_policy(acting_ema=ActingEMAConfig(enable=plugin_ema)).train()
     ema = train_with_lerobot_ema(policy, steps=3)
     live = {k: v.clone() for k, v in policy.state_dict().items()}
     policy.save_pretrained(tmp_path / PRETRAINED_MODEL_DIR)

@@ -8,8 +8,8 @@ import copy
 import threading
 
 import pytest
-import torch
 import tiny_policy
+import torch
 
 from lerobot_kanweflow.policy import weight_averages
 
@@ -169,7 +169,7 @@ def test_update_returns_with_both_averages_moved(monkeypatch, tmp_path):
     ema_before = {n: p.detach().clone() for n, p in policy.ema_model.named_parameters()}
     target_before = {n: p.detach().clone() for n, p in policy.target_model.named_parameters()}
     s = 3 - 1  # DP3's warm-up schedule after 3 updates: 1 - (1 + s)^-0.75
-    decay, target_decay = 1 - (1 + s) ** -0.75, policy.config.target_ema_decay
+    decay, target_decay = 1 - (1 + s) ** -0.75, policy.config.consistency_target_decay
     expected_ema = {n: torch.lerp(ema_before[n], online[n], 1 - decay) for n in online}
     expected_target = {n: torch.lerp(target_before[n], online[n], 1 - target_decay) for n in online}
     calls = record_update_threads(monkeypatch, delay_s=0.3)
@@ -215,7 +215,7 @@ def test_training_is_bit_identical_to_a_plain_loop_on_one_thread(threaded):
         policy.config.no_grad_thread = threaded
         online, target, ema = map(copy.deepcopy, (policy.model, policy.target_model, policy.ema_model))
         objective, window = policy.objective, policy.config.executed_window
-        target_decay = policy.config.target_ema_decay
+        target_decay = policy.config.consistency_target_decay
         optimizer = torch.optim.SGD(policy.get_optim_params(), lr=1e-2)
         reference_optimizer = torch.optim.SGD(online.parameters(), lr=1e-2)
         for k in range(4):

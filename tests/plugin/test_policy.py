@@ -172,7 +172,7 @@ def test_update_moves_the_target_by_the_ema_rule():
             p.add_(1.0)
     target_before = {k: v.clone() for k, v in policy.target_model.state_dict().items()}
     policy.update()
-    decay = policy.config.target_ema_decay
+    decay = policy.config.consistency_target_decay
     online = dict(policy.model.named_parameters())
     for name, p in policy.target_model.named_parameters():
         torch.testing.assert_close(p, decay * target_before[name] + (1 - decay) * online[name])
@@ -276,7 +276,7 @@ PAPER = {
     "horizon": 4,  # "prediction horizon to 4"
     "n_action_steps": 3,  # "action prediction length to 3"
     "num_segments": 2,  # K = 2 (Sec. III-C, "In practice we use K=2")
-    "target_ema_decay": 0.95,  # "We use an EMA decay of 0.95"
+    "consistency_target_decay": 0.95,  # "We use an EMA decay of 0.95"
     "acr_weight": 1.0,  # lambda_ACR "set to 1 in our experiments" (after Eq. 26)
     # Not stated in the paper; FlowPolicy's values (github.com/zql-kk/FlowPolicy), which the paper builds on.
     "delta_t": 0.01,

@@ -13,7 +13,7 @@ from tiny_policy import fixed_noise, make_config, stats
 from lerobot.configs.policies import PreTrainedConfig
 
 from lerobot_kanweflow import KANWeFlowConfig, KANWeFlowPolicy
-from lerobot_kanweflow.configuration_kanweflow import OBS_TASK_INDEX
+from lerobot_kanweflow.constants import OBS_TASK_INDEX
 from lerobot_kanweflow.policy.task_vocabulary import dataset_task_vocabulary, task_indices
 from lerobot_kanweflow.processor_kanweflow import make_kanweflow_pre_post_processors
 
