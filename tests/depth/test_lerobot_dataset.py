@@ -3,6 +3,7 @@ factories in-process: features, stats, training windows, one training step; and 
 
 import json
 
+import draccus
 import numpy as np
 import pytest
 import torch
@@ -14,8 +15,8 @@ from lerobot.datasets.lerobot_dataset import LeRobotDataset
 from lerobot.policies.factory import make_policy, make_pre_post_processors
 
 from lerobot_kanweflow import KANWeFlowConfig
-from lerobot_kanweflow.depth import preview
 from lerobot_kanweflow.depth.config import DepthConfig
+from lerobot_kanweflow.scripts.kanweflow_preview_depth import PreviewDepthConfig, preview_main
 
 H, W, STATE = 8, 10, 4
 
@@ -72,8 +73,10 @@ def test_the_preview_command_reports_the_cloud_of_a_recorded_frame(rgbd_dataset,
     path = tmp_path / "calibration.json"
     path.write_text(json.dumps(calibration()))
     output = tmp_path / "cloud.png"
-    preview.main([f"--repo_id=local/tiny_rgbd", f"--root={rgbd_dataset}", f"--calibration={path}",
-                  "--frame=2", "--num_points=32", "--use_rgb", f"--output={output}"])
+    preview_main(draccus.parse(PreviewDepthConfig, args=[
+        "--repo_id=local/tiny_rgbd", f"--root={rgbd_dataset}", f"--depth.calibration_path={path}",
+        "--frame=2", "--depth.num_points=32", "--depth.use_rgb=true", f"--output={output}",
+    ]))
     printed = capsys.readouterr().out
     assert f"camera top: {H * W} of {H * W} pixels valid, {H * W} inside the crop box" in printed
     assert "cloud: 80 valid points -> 32" in printed
