@@ -42,6 +42,7 @@ INTEGRATION = (
     "tests/envs/test_minari_conversion.py",
     "tests/envs/test_depth_observation.py",
     "tests/envs/test_view_cloud.py",
+    "tests/deploy/test_rtc.py::test_chunk_boundaries_are_smoother_with_rtc_on_the_sim_robot",
     # A fresh interpreter.
     "tests/plugin/test_factory.py::test_factory_resolves_kanweflow_after_plugin_discovery_in_fresh_interpreter",
     "tests/plugin/test_lerobot_main_paths.py::test_the_hub_card_of_lerobot_mains_publish_carries_the_install_section",
@@ -49,6 +50,10 @@ INTEGRATION = (
     "benchmarks/tests/test_speed.py::test_quick_run_reports_every_figure_and_the_backends_agree",
     "benchmarks/tests/test_object_points.py",
     "benchmarks/tests/test_expert_gap.py",
+    "benchmarks/tests/test_training_step.py",
+    "benchmarks/tests/test_deploy_latency.py::test_a_run_times_each_path_where_its_row_says",
+    "benchmarks/tests/test_data_path.py::test_the_layout_comparison_reports_both_layouts_and_their_ratios",
+    "benchmarks/tests/test_cli.py::test_efficiency_only_run_and_its_cache",
 )
 
 
@@ -62,7 +67,7 @@ def tier(item: pytest.Item, root) -> str:
     if item.get_closest_marker("slow") is not None:
         return "slow"
     path = item.path.relative_to(root).as_posix()
-    name = f"{path}::{item.originalname if hasattr(item, 'originalname') else item.name}"
+    name = f"{path}::{getattr(item, 'originalname', item.name)}"
     return "integration" if path in INTEGRATION or name in INTEGRATION else "unit"
 
 
