@@ -81,7 +81,9 @@ def evaluation_variant(base: Arm, name: str, label: str, eval_flags: tuple[str, 
     """An arm that evaluates `base`'s checkpoints with `eval_flags` added: the same network and
     training, so its config and widths are `base`'s."""
     if base.evaluates is not None:
-        raise ValueError(f"arm {name!r}: {base.name!r} is itself a variant of {base.evaluates!r}; name that arm")
+        raise ValueError(
+            f"arm {name!r}: {base.name!r} is itself a variant of {base.evaluates!r}; name that arm"
+        )
     return replace(base, name=name, label=label, evaluates=base.name, eval_flags=tuple(eval_flags))
 
 
@@ -155,12 +157,8 @@ _TRAINED_ARMS = {
             "kanweflow",
             {"mixer": "attention"},
         ),
-        Arm(
-            "kan_calibration", "T5 GroupKAN -> KAN", "kanweflow", {"channel_calibration": "kan"}
-        ),
-        Arm(
-            "mlp_calibration", "T5 GroupKAN -> MLP", "kanweflow", {"channel_calibration": "mlp"}
-        ),
+        Arm("kan_calibration", "T5 GroupKAN -> KAN", "kanweflow", {"channel_calibration": "kan"}),
+        Arm("mlp_calibration", "T5 GroupKAN -> MLP", "kanweflow", {"channel_calibration": "mlp"}),
         # The objective study.
         Arm(
             "kanweflow_fp_rule",
@@ -213,9 +211,7 @@ def training_arm(arm: Arm) -> Arm:
 def resolve_arms(names: list[str]) -> list[Arm]:
     unknown = [n for n in names if n not in ARMS]
     if unknown:
-        raise ValueError(
-            f"--arms: unknown arm(s) {unknown}; expected a comma list of {sorted(ARMS)}"
-        )
+        raise ValueError(f"--arms: unknown arm(s) {unknown}; expected a comma list of {sorted(ARMS)}")
     return [ARMS[n] for n in names]
 
 
@@ -240,9 +236,7 @@ def _flag_value(value) -> str:
     return str(value)
 
 
-def policy_flags(
-    arm: Arm, overrides: dict, feature_shapes: dict[str, tuple]
-) -> list[str]:
+def policy_flags(arm: Arm, overrides: dict, feature_shapes: dict[str, tuple]) -> list[str]:
     """`lerobot-train` flags selecting the arm: type, overrides, and the input features it reads.
 
     The inputs are given explicitly because one dataset may hold both clouds and images: without them

@@ -19,6 +19,7 @@ import os
 import time
 
 import torch
+
 from lerobot.configs.types import FeatureType, PolicyFeature
 
 from ..arms import Arm, arm_overrides
@@ -158,9 +159,7 @@ def efficiency_table(
     load_before = os.getloadavg()[0]
     rows = {}
     for arm in arms:
-        rows[arm.name] = measure_arm(
-            arm, width_overrides, devices, calls, warmup, budget_s
-        )
+        rows[arm.name] = measure_arm(arm, width_overrides, devices, calls, warmup, budget_s)
         if progress is not None:
             progress(arm.name)
     return {

@@ -102,7 +102,12 @@ def measure_latency(fn: Callable[[], object], repeats: int = 50, warmup: int = 5
     samples.sort()
     deciles = statistics.quantiles(samples, n=10, method="inclusive") if len(samples) > 1 else samples * 9
     return Timing(
-        statistics.median(samples), deciles[0], deciles[-1], samples[0], repeats, statistics.median(cpu_samples)
+        statistics.median(samples),
+        deciles[0],
+        deciles[-1],
+        samples[0],
+        repeats,
+        statistics.median(cpu_samples),
     )
 
 
@@ -191,7 +196,9 @@ def build_policy(arm_name: str, device: str, quick: bool):
 
     arm = ARMS[arm_name]
     features = {
-        key: PolicyFeature(FeatureType.VISUAL if key == "observation.image" else FeatureType.STATE, FEATURE_SHAPES[key])
+        key: PolicyFeature(
+            FeatureType.VISUAL if key == "observation.image" else FeatureType.STATE, FEATURE_SHAPES[key]
+        )
         for key in arm.inputs
     }
     config = make_policy_config(
@@ -212,7 +219,9 @@ def random_batch(policy, batch_size: int, device: str, seed: int = 0) -> dict[st
         key: torch.rand(batch_size, config.n_obs_steps, *ft.shape, generator=generator) * 2 - 1
         for key, ft in config.input_features.items()
     }
-    batch["action"] = torch.rand(batch_size, config.horizon, config.action_feature.shape[0], generator=generator) * 2 - 1
+    batch["action"] = (
+        torch.rand(batch_size, config.horizon, config.action_feature.shape[0], generator=generator) * 2 - 1
+    )
     batch["action_is_pad"] = torch.zeros(batch_size, config.horizon, dtype=torch.bool)
     return {key: value.to(device) for key, value in batch.items()}
 
@@ -230,7 +239,10 @@ def eager_chunk_fn(policy) -> Callable[[dict[str, Tensor], Tensor], Tensor]:
 
     def chunk(observations, noise):
         return policy.model.sample_chunk(
-            observations, noise, policy.objective, config.inference.num_inference_steps,
+            observations,
+            noise,
+            policy.objective,
+            config.inference.num_inference_steps,
             config.inference.clip_actions,
         )
 
@@ -262,7 +274,9 @@ def act_figures(policy, device: str, args) -> dict:
             # The exported graph's module (one Dynamo graph, no graph breaks); on CUDA with CUDA graphs.
             mode = "reduce-overhead" if device.startswith("cuda") else None
             graph = ActGraph(policy).to(device).eval()
-            compiled = torch.compile(graph, mode=mode, backend=args.compile_backend, fullgraph=True, dynamic=False)
+            compiled = torch.compile(
+                graph, mode=mode, backend=args.compile_backend, fullgraph=True, dynamic=False
+            )
             # The graph's last input is the flow's start time: time_eps, a chunk from pure noise.
             start_time = torch.full((noise.shape[0],), policy.config.time_eps, device=device)
             inputs = (*observations.values(), noise, start_time)
@@ -320,7 +334,14 @@ def onnx_figures(policy, device, observations, noise, reference, record, args) -
         print(f"  (kanweflow-export: {out['onnx_export_s']:.1f} s, {out['onnx_file_mb']:.0f} MB)")
         variants = [(f"onnxruntime cpu, {n} threads", n, "cpu", False) for n in args.onnx_threads]
         if max(args.onnx_threads) > 1:  # idle threads spin: faster on idle cores, much slower on shared ones
-            variants.append((f"onnxruntime cpu, {max(args.onnx_threads)} threads, spinning", max(args.onnx_threads), "cpu", True))
+            variants.append(
+                (
+                    f"onnxruntime cpu, {max(args.onnx_threads)} threads, spinning",
+                    max(args.onnx_threads),
+                    "cpu",
+                    True,
+                )
+            )
         if device.startswith("cuda") and "CUDAExecutionProvider" in ort.get_available_providers():
             variants.append(("onnxruntime cuda", None, "cuda", False))
         for name, threads, provider_device, spinning in variants:
@@ -328,7 +349,12 @@ def onnx_figures(policy, device, observations, noise, reference, record, args) -
             runtime = OnnxRuntimeChunk(path, threads=threads, device=provider_device, spinning=spinning)
             setup_s = time.perf_counter() - start
             difference = (runtime(observations, noise) - reference).abs().max().item()
-            record(name, lambda runtime=runtime: runtime(observations, noise), setup_s, max_abs_action_difference=difference)
+            record(
+                name,
+                lambda runtime=runtime: runtime(observations, noise),
+                setup_s,
+                max_abs_action_difference=difference,
+            )
         if args.onnx_profile:
             out["onnx_profile"] = onnx_op_profile(path, observations, noise, threads=max(args.onnx_threads))
         quantized = quantize_onnx(path, Path(tmp) / "model.int8.onnx")
@@ -345,8 +371,10 @@ def onnx_figures(policy, device, observations, noise, reference, record, args) -
             max_abs_action_difference=change.max().item(),
             mean_abs_action_difference=change.mean().item(),
         )
-        print(f"    int8: max |action change| {change.max().item():.4f} (mean {change.mean().item():.4f}) "
-              "in normalised units [-1, 1], over 32 observations")
+        print(
+            f"    int8: max |action change| {change.max().item():.4f} (mean {change.mean().item():.4f}) "
+            "in normalised units [-1, 1], over 32 observations"
+        )
     return out
 
 
@@ -370,11 +398,17 @@ def onnx_op_profile(path: Path, observations, noise, threads: int, calls: int = 
             per_op[op] = per_op.get(op, 0.0) + event["dur"] / calls
             nodes.setdefault(op, set()).add(event["name"])
     total = sum(per_op.values())
-    rows = {op: {"us_per_call": us, "nodes": len(nodes[op]), "share": us / total} for op, us in per_op.items()}
-    print(f"    ONNX Runtime profile ({threads} threads, {sum(len(n) for n in nodes.values())} nodes, "
-          f"kernel time {total / 1e3:.1f} ms per call with profiling on):")
+    rows = {
+        op: {"us_per_call": us, "nodes": len(nodes[op]), "share": us / total} for op, us in per_op.items()
+    }
+    print(
+        f"    ONNX Runtime profile ({threads} threads, {sum(len(n) for n in nodes.values())} nodes, "
+        f"kernel time {total / 1e3:.1f} ms per call with profiling on):"
+    )
     for op, row in sorted(rows.items(), key=lambda item: -item[1]["us_per_call"])[:10]:
-        print(f"      {op:22s} {row['us_per_call'] / 1e3:6.2f} ms  {100 * row['share']:4.1f}%  {row['nodes']:4d} nodes")
+        print(
+            f"      {op:22s} {row['us_per_call'] / 1e3:6.2f} ms  {100 * row['share']:4.1f}%  {row['nodes']:4d} nodes"
+        )
     return rows
 
 
@@ -383,7 +417,9 @@ def unet_figures(device: str, args) -> dict:
     observations, noise = act_inputs(policy, 1, device)
     eager = eager_chunk_fn(policy)
     with torch.inference_mode():
-        timing = measure_latency(_synchronised(lambda: eager(observations, noise), device), args.unet_repeats, warmup=2)
+        timing = measure_latency(
+            _synchronised(lambda: eager(observations, noise), device), args.unet_repeats, warmup=2
+        )
     print(f"DP3 ConditionalUnet1D ({count_parameters(policy.model) / 1e6:.1f}M), batch 1, eager: {timing}")
     return {"params": count_parameters(policy.model), "latency": timing.as_dict()}
 
@@ -425,9 +461,15 @@ def train_figures(arm_name: str, batch_sizes: tuple[int, ...], device: str, args
             torch.cuda.reset_peak_memory_stats()
         timing = measure_latency(step, args.train_steps, warmup=2)
         rate = batch_size / (timing.median_ms / 1e3)
-        out[batch_size] = {**timing.as_dict(), "samples_per_s": rate, "peak_memory_mb": peak_memory_mb(device)}
-        print(f"  {arm_name} update step, batch {batch_size:3d}: {timing} -> {rate:.1f} samples/s, "
-              f"peak memory {out[batch_size]['peak_memory_mb']:.0f} MB")
+        out[batch_size] = {
+            **timing.as_dict(),
+            "samples_per_s": rate,
+            "peak_memory_mb": peak_memory_mb(device),
+        }
+        print(
+            f"  {arm_name} update step, batch {batch_size:3d}: {timing} -> {rate:.1f} samples/s, "
+            f"peak memory {out[batch_size]['peak_memory_mb']:.0f} MB"
+        )
         del policy, step
         gc.collect()
     return out
@@ -436,39 +478,56 @@ def train_figures(arm_name: str, batch_sizes: tuple[int, ...], device: str, args
 # --- 3. Data.
 def data_figures(device: str, args) -> dict:
     """Loader samples/s per process (map-style and streaming) and a short lerobot-train run."""
-    from . import data_path
     from tests.synthetic_dataset import write_synthetic_dataset
+
+    from . import data_path
     from .train_run import train_run
 
     config = build_policy("kanweflow", "cpu", quick=True).config  # only its delta indices matter here
     episodes, length = (2, 20) if args.quick else (10, 100)
     out: dict = {}
     with tempfile.TemporaryDirectory() as tmp:
-        root = write_synthetic_dataset(Path(tmp) / "clouds", num_episodes=episodes, episode_length=length,
-                                       num_points=NUM_POINTS)
+        root = write_synthetic_dataset(
+            Path(tmp) / "clouds", num_episodes=episodes, episode_length=length, num_points=NUM_POINTS
+        )
         out["dataset"] = {"episodes": episodes, "frames": episodes * length, "points": NUM_POINTS}
         for streaming in (False, True):
             # Streaming in LeRobot 0.6.1 shards over min(files, num_workers): 0 workers would serve nothing.
-            dataset = data_path.training_dataset(root, config, streaming=streaming, num_workers=1 if streaming else 0)
+            dataset = data_path.training_dataset(
+                root, config, streaming=streaming, num_workers=1 if streaming else 0
+            )
             loader = data_path.training_loader(dataset, 32, num_workers=0)
             batches = episodes * length // 32 if streaming else (2 if args.quick else 8)
             rate = data_path.loader_throughput(loader, batches)
             name = "streaming" if streaming else "map_style"
             out[f"loader_{name}_samples_per_s"] = rate
-            print(f"  LeRobot loader, {name}, 1 process: {rate:.0f} samples/s ({NUM_POINTS}-point clouds, batch 32)")
+            print(
+                f"  LeRobot loader, {name}, 1 process: {rate:.0f} samples/s ({NUM_POINTS}-point clouds, batch 32)"
+            )
         if not args.no_lerobot_train:
             batch_size = args.e2e_batch or (128 if device.startswith("cuda") else 32)
             flags = override_flags(QUICK_WIDTHS["rwkv_kan"] if args.quick else {})
             for streaming, workers in ((False, args.e2e_workers), (True, max(1, args.e2e_workers))):
-                run = train_run(root, Path(tmp) / f"train_{streaming}", flags, batch_size, args.e2e_steps,
-                                log_freq=max(1, args.e2e_steps // 2), num_workers=workers, streaming=streaming,
-                                device=device, timeout_s=900)
+                run = train_run(
+                    root,
+                    Path(tmp) / f"train_{streaming}",
+                    flags,
+                    batch_size,
+                    args.e2e_steps,
+                    log_freq=max(1, args.e2e_steps // 2),
+                    num_workers=workers,
+                    streaming=streaming,
+                    device=device,
+                    timeout_s=900,
+                )
                 name = f"lerobot_train_{'streaming' if streaming else 'map_style'}_{workers}_workers"
                 ratio = run["samples_per_s"] * run["update_s"] / batch_size
                 out[name] = {**run, "batch_size": batch_size, "end_to_end_over_model_only": ratio}
-                print(f"  lerobot-train, batch {batch_size}, {'streaming' if streaming else 'map-style'}, {workers} workers: "
-                      f"updt_s {run['update_s']:.3f}, data_s {run['data_s']:.3f} -> {run['samples_per_s']:.1f} samples/s "
-                      f"(wall clock) = {100 * ratio:.0f}% of its updt_s's rate")
+                print(
+                    f"  lerobot-train, batch {batch_size}, {'streaming' if streaming else 'map-style'}, {workers} workers: "
+                    f"updt_s {run['update_s']:.3f}, data_s {run['data_s']:.3f} -> {run['samples_per_s']:.1f} samples/s "
+                    f"(wall clock) = {100 * ratio:.0f}% of its updt_s's rate"
+                )
     return out
 
 
@@ -482,7 +541,9 @@ def machine_description(device: str) -> dict:
     }
     try:
         with open("/proc/cpuinfo") as handle:
-            info["cpu"] = next(line.split(":", 1)[1].strip() for line in handle if line.startswith("model name"))
+            info["cpu"] = next(
+                line.split(":", 1)[1].strip() for line in handle if line.startswith("model name")
+            )
     except (OSError, StopIteration):
         pass
     if device.startswith("cuda"):
@@ -496,7 +557,9 @@ def machine_description(device: str) -> dict:
 def parse_args(argv: list[str] | None):
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--device", default="cpu", help="cpu or cuda[:N]")
-    parser.add_argument("--quick", action="store_true", help="tiny widths, few calls: a check that everything runs")
+    parser.add_argument(
+        "--quick", action="store_true", help="tiny widths, few calls: a check that everything runs"
+    )
     parser.add_argument("--sections", default=",".join(SECTIONS), help=f"comma list of {SECTIONS}")
     parser.add_argument("--json", type=Path, default=None, help="write every figure here")
     parser.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's)")
@@ -507,11 +570,24 @@ def parse_args(argv: list[str] | None):
     parser.add_argument("--compile-backend", default="inductor", help="torch.compile backend")
     parser.add_argument("--no-compile", action="store_true")
     parser.add_argument("--no-onnx", action="store_true")
-    parser.add_argument("--onnx-profile", action="store_true", help="print ONNX Runtime's per-op-type kernel times")
-    parser.add_argument("--no-lerobot-train", action="store_true", help="skip the end-to-end lerobot-train runs")
-    parser.add_argument("--e2e-batch", type=int, default=None, help="lerobot-train batch (default 128 on CUDA, 32 on CPU)")
-    parser.add_argument("--e2e-steps", type=int, default=10, help="lerobot-train steps (the last half is timed)")
-    parser.add_argument("--e2e-workers", type=int, default=None, help="lerobot-train --num_workers (default 0 on CPU, 4 on CUDA)")
+    parser.add_argument(
+        "--onnx-profile", action="store_true", help="print ONNX Runtime's per-op-type kernel times"
+    )
+    parser.add_argument(
+        "--no-lerobot-train", action="store_true", help="skip the end-to-end lerobot-train runs"
+    )
+    parser.add_argument(
+        "--e2e-batch", type=int, default=None, help="lerobot-train batch (default 128 on CUDA, 32 on CPU)"
+    )
+    parser.add_argument(
+        "--e2e-steps", type=int, default=10, help="lerobot-train steps (the last half is timed)"
+    )
+    parser.add_argument(
+        "--e2e-workers",
+        type=int,
+        default=None,
+        help="lerobot-train --num_workers (default 0 on CPU, 4 on CUDA)",
+    )
     args = parser.parse_args(argv)
     args.sections = [s for s in args.sections.split(",") if s]
     unknown = sorted(set(args.sections) - set(SECTIONS))
@@ -519,7 +595,9 @@ def parse_args(argv: list[str] | None):
         parser.error(f"--sections: unknown {unknown}; expected a comma list of {SECTIONS}")
     cores = os.cpu_count() or 1
     args.onnx_threads = (
-        [int(n) for n in args.onnx_threads.split(",")] if args.onnx_threads else sorted({1, min(2, cores), cores})
+        [int(n) for n in args.onnx_threads.split(",")]
+        if args.onnx_threads
+        else sorted({1, min(2, cores), cores})
     )
     if args.e2e_workers is None:
         args.e2e_workers = 4 if args.device.startswith("cuda") else 0
@@ -540,13 +618,17 @@ def main(argv: list[str] | None = None) -> dict:
     figures: dict = {"machine": machine_description(device), "device": device, "quick": args.quick}
     machine = figures["machine"]
     # Other processes on the same cores inflate every figure below; the load average says how much.
-    print(f"{machine.get('gpu', machine['cpu'])}; torch {machine['torch']}, {machine['threads']} threads, "
-          f"{machine['cpu_count']} CPUs, load average {', '.join(f'{x:.1f}' for x in machine['load_average'])}, "
-          f"commit {machine.get('git_commit', '?')}")
+    print(
+        f"{machine.get('gpu', machine['cpu'])}; torch {machine['torch']}, {machine['threads']} threads, "
+        f"{machine['cpu_count']} CPUs, load average {', '.join(f'{x:.1f}' for x in machine['load_average'])}, "
+        f"commit {machine.get('git_commit', '?')}"
+    )
     policy = build_policy("kanweflow", device, args.quick).eval()
     figures["params"] = count_parameters(policy.model)
-    print(f"KAN-We-Flow policy parameters: {figures['params'] / 1e6:.2f}M "
-          f"(encoders {count_parameters(policy.model.observation_encoder) / 1e6:.3f}M)")
+    print(
+        f"KAN-We-Flow policy parameters: {figures['params'] / 1e6:.2f}M "
+        f"(encoders {count_parameters(policy.model.observation_encoder) / 1e6:.3f}M)"
+    )
 
     if "act" in args.sections:
         figures["act"] = act_figures(policy, device, args)
@@ -559,10 +641,14 @@ def main(argv: list[str] | None = None) -> dict:
         # LeRobot's Diffusion Policy as the benchmark trains it: the reference for training speed.
         figures["diffusion_train"] = train_figures("diffusion", (8,) if args.quick else (32,), device, args)
     if "train" in figures and "diffusion_train" in figures:
-        ours, theirs = (figures[key][min(figures[key])]["samples_per_s"] for key in ("train", "diffusion_train"))
+        ours, theirs = (
+            figures[key][min(figures[key])]["samples_per_s"] for key in ("train", "diffusion_train")
+        )
         figures["train_over_diffusion"] = ours / theirs
-        print(f"  KAN-We-Flow / LeRobot Diffusion Policy training samples/s at batch {min(figures['train'])}: "
-              f"{ours / theirs:.1f}x")
+        print(
+            f"  KAN-We-Flow / LeRobot Diffusion Policy training samples/s at batch {min(figures['train'])}: "
+            f"{ours / theirs:.1f}x"
+        )
     if "data" in args.sections:
         print("data path:")
         figures["data"] = data_figures(device, args)
@@ -585,15 +671,19 @@ def bounds(policy, figures: dict) -> dict:
     gflops = matmul_gflops()
     out = {"act_ops": ops, "tiny_op_us": op_cost.median_ms * 1e3, "matmul_gflops": gflops}
     print("bounds:")
-    print(f"  batch-1 chunk, eager: {ops} tensor ops x {op_cost.median_ms * 1e3:.1f} us per tiny op = "
-          f"{ops * op_cost.median_ms:.1f} ms of per-op overhead")
+    print(
+        f"  batch-1 chunk, eager: {ops} tensor ops x {op_cost.median_ms * 1e3:.1f} us per tiny op = "
+        f"{ops * op_cost.median_ms:.1f} ms of per-op overhead"
+    )
     for batch_size, row in figures.get("train", {}).items():
         step = update_step(build_policy("kanweflow", "cpu", figures["quick"]), batch_size, "cpu")
         flops = count_flops(step)
         out[f"train_gflop_batch_{batch_size}"] = flops / 1e9
-        print(f"  update step, batch {batch_size:3d}: {flops / 1e9:.1f} GFLOP / {gflops:.0f} GFLOP/s (1024^3 float32 "
-              f"matmul) = {flops / gflops / 1e6:.0f} ms if every op ran at matmul speed (measured "
-              f"{row['median_ms']:.0f} ms)")
+        print(
+            f"  update step, batch {batch_size:3d}: {flops / 1e9:.1f} GFLOP / {gflops:.0f} GFLOP/s (1024^3 float32 "
+            f"matmul) = {flops / gflops / 1e6:.0f} ms if every op ran at matmul speed (measured "
+            f"{row['median_ms']:.0f} ms)"
+        )
     return out
 
 
