@@ -43,9 +43,16 @@ def load_config(directory: Path, config: dict) -> PreTrainedConfig:
 
 def test_artifact_is_small_and_complete():
     files = {p.name: p.stat().st_size for p in ARTIFACT.iterdir()}
-    assert {"config.json", "model.safetensors", "policy_preprocessor.json", "policy_postprocessor.json",
-            "fixtures.safetensors"} <= set(files), sorted(files)
-    assert any(name.startswith("policy_preprocessor_step_") and name.endswith(".safetensors") for name in files)
+    assert {
+        "config.json",
+        "model.safetensors",
+        "policy_preprocessor.json",
+        "policy_postprocessor.json",
+        "fixtures.safetensors",
+    } <= set(files), sorted(files)
+    assert any(
+        name.startswith("policy_preprocessor_step_") and name.endswith(".safetensors") for name in files
+    )
     assert sum(files.values()) < 300 * 1024, files
 
 
@@ -57,8 +64,12 @@ def test_compat_checkpoint_loads_and_gives_the_saved_actions_for_the_saved_noise
     expected = fixtures["expected_actions"]  # (n_action_steps, B, A)
 
     policy.reset()
-    got = torch.stack([post(policy.select_action(pre(dict(observation)), noise=fixtures["noise"]))
-                       for _ in range(expected.shape[0])])
+    got = torch.stack(
+        [
+            post(policy.select_action(pre(dict(observation)), noise=fixtures["noise"]))
+            for _ in range(expected.shape[0])
+        ]
+    )
     torch.testing.assert_close(got, expected, rtol=0, atol=1e-6)
 
 
@@ -77,26 +88,44 @@ def test_compat_checkpoint_restores_online_and_target_weights_exactly():
     assert any(not torch.equal(saved[k], saved["target_" + k]) for k in saved if k.startswith("model."))
 
 
-
 def test_the_flat_names_of_old_configs_land_in_their_groups_and_are_not_saved_again(tmp_path):
     """The artifact's flat `calibration`/`cam_reduction`, plus the flat deployment names configs had
     before the groups and the renamed `target_pass_thread` (as `config.json` of such a checkpoint
     lists them), load into their new places, with a warning that names them."""
     flat = json.loads((ARTIFACT / "config.json").read_text())
     assert {"calibration", "cam_reduction"} <= flat.keys()
-    flat.update(inference_backend="onnxruntime", onnx_path="exported.onnx", onnx_threads=3, compile_model=True,
-                compile_mode="max-autotune", rtc_start_time=0.3, depth_calibration=None, depth_num_points=256,
-                depth_sampling="random", depth_max_empty_frames=5, target_pass_thread=False)
+    flat.update(
+        inference_backend="onnxruntime",
+        onnx_path="exported.onnx",
+        onnx_threads=3,
+        compile_model=True,
+        compile_mode="max-autotune",
+        rtc_start_time=0.3,
+        depth_calibration=None,
+        depth_num_points=256,
+        depth_sampling="random",
+        depth_max_empty_frames=5,
+        target_pass_thread=False,
+    )
     with pytest.warns(FutureWarning, match="calibration -> channel_calibration, cam_reduction -> "):
         config = load_config(tmp_path / "old", flat)
     assert config.channel_calibration == flat["calibration"]
     assert config.channel_affinity_reduction == flat["cam_reduction"] != 4  # not the default: really read
     inference = config.inference
-    assert (inference.backend, inference.onnx_path, inference.onnx_threads) == ("onnxruntime", "exported.onnx", 3)
+    assert (inference.backend, inference.onnx_path, inference.onnx_threads) == (
+        "onnxruntime",
+        "exported.onnx",
+        3,
+    )
     assert (config.compile_model, config.compile_mode) == (True, "max-autotune")
     assert inference.rtc_start_time == 0.3
     depth = config.depth
-    assert (depth.calibration, depth.num_points, depth.sampling, depth.max_empty_frames) == (None, 256, "random", 5)
+    assert (depth.calibration, depth.num_points, depth.sampling, depth.max_empty_frames) == (
+        None,
+        256,
+        "random",
+        5,
+    )
     assert config.no_grad_thread is False
     (tmp_path / "new").mkdir()
     config._save_pretrained(tmp_path / "new")
