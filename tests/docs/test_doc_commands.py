@@ -326,7 +326,7 @@ COMMANDS: dict[str, Run | Covered] = {
     '--dataset.root=outputs/datasets/reach_pc --dataset.num_episodes=10': Run(),
     'kanweflow-view-cloud --repo_id=local/reach_pc --root=outputs/datasets/reach_pc --episode=0 --frame=0 '
     '--output=outputs/reach_cloud.png': Run(creates=("outputs/reach_cloud.png",)),
-    'python -m lerobot_kanweflow.cloud_layout --root=outputs/datasets/reach_pc_old '
+    'kanweflow-flatten-clouds --root=outputs/datasets/reach_pc_old '
     '--output_root=outputs/datasets/reach_pc_flat': Covered(
         "tests/plugin/test_cloud_layout.py::test_the_converted_dataset_yields_the_same_clouds_frame_for_frame",
         "needs a dataset with (N, D) clouds, which the recorder no longer writes; the test converts one written so"),
@@ -346,8 +346,8 @@ COMMANDS: dict[str, Run | Covered] = {
     'lerobot-train --policy.type=kanweflow --dataset.repo_id=local/reach_rgbd --dataset.root=data/reach_rgbd '
     '--policy.depth.calibration_path=calibration.json --batch_size=64 --steps=20000 '
     '--output_dir=outputs/train/kanweflow_depth --policy.push_to_hub=false': Run(),
-    'python -m lerobot_kanweflow.depth.preview --repo_id=local/reach_rgbd --root=data/reach_rgbd '
-    '--calibration=calibration.json --episode=0 --frame=0 --output=cloud.png': Run(creates=("cloud.png",)),
+    'kanweflow-preview-depth --repo_id=local/reach_rgbd --root=data/reach_rgbd '
+    '--depth.calibration_path=calibration.json --episode=0 --frame=0 --output=cloud.png': Run(creates=("cloud.png",)),
     'lerobot-eval --policy.path=outputs/train/kanweflow_depth/checkpoints/last/pretrained_model '
     '--env.type=metaworld_pointcloud --env.task=reach-v3 --env.include_depth=true '
     '--env.include_pointcloud=false --eval.n_episodes=20': Run(),
@@ -360,9 +360,9 @@ COMMANDS: dict[str, Run | Covered] = {
     'kanweflow-set-calibration --policy.path=outputs/train/kanweflow_depth/checkpoints/last/pretrained_model '
     '--calibration=calibration.json --output=outputs/train/kanweflow_depth_recalibrated': Run(
         creates=("outputs/train/kanweflow_depth_recalibrated/config.json",)),
-    'python -m lerobot_kanweflow.depth.conversion --repo_id=local/reach_rgbd --root=data/reach_rgbd '
-    '--calibration=calibration.json --output_repo_id=local/reach_clouds --output_root=data/reach_clouds '
-    '--depth_num_points=1024 --depth_sampling=fps': Run(),
+    'kanweflow-depth-to-clouds --repo_id=local/reach_rgbd --root=data/reach_rgbd '
+    '--depth.calibration_path=calibration.json --output_repo_id=local/reach_clouds --output_root=data/reach_clouds '
+    '--depth.num_points=1024 --depth.sampling=fps': Run(),
     'lerobot-train --policy.type=kanweflow --dataset.repo_id=local/reach_clouds '
     '--dataset.root=data/reach_clouds --batch_size=64 --steps=20000 '
     '--output_dir=outputs/train/kanweflow_clouds --policy.push_to_hub=false': Run(),
