@@ -118,17 +118,17 @@ OVERRIDES: dict[str, dict[str, str]] = {
     "python -m benchmarks.speed": {"--quick": "", "--repeats": "2", "--train-steps": "1",
                                    "--unet-repeats": "1", "--e2e-steps": "2",
                                    "--compile-backend": "eager"},
-    "python -m benchmarks.deploy_latency": {"--ticks": "6"},
-    "python -m benchmarks.depth_speed": {"--repeats": "1", "--batches": "1"},
-    "python -m benchmarks.server_decode": {"--repeats": "20"},
-    "python -m benchmarks.training_step": {"--quick": ""},
+    "python -m benchmarks.speed.deploy_latency": {"--ticks": "6"},
+    "python -m benchmarks.speed.depth_speed": {"--repeats": "1", "--batches": "1"},
+    "python -m benchmarks.speed.server_decode": {"--repeats": "20"},
+    "python -m benchmarks.speed.training_step": {"--quick": ""},
     # HEAD: a commit every checkout has (a shallow clone may lack the docs' baseline).
-    "python -m benchmarks.train_throughput": {"--quick": "", "--baseline": "HEAD"},
-    "python -m benchmarks.data_path": {"--quick": ""},
-    "python -m benchmarks.env_step": {"--baseline": "HEAD", "--steps": "3", "--warmup": "1", "--rounds": "1",
+    "python -m benchmarks.speed.train_throughput": {"--quick": "", "--baseline": "HEAD"},
+    "python -m benchmarks.speed.data_path": {"--quick": ""},
+    "python -m benchmarks.speed.env_step": {"--baseline": "HEAD", "--steps": "3", "--warmup": "1", "--rounds": "1",
                                       "--points": "64", "--eval_episodes": "1", "--eval_points": "64",
                                       "--eval_episode_length": "3"},
-    "python -m benchmarks.object_points": {"--episodes": "1", "--episode_length": "2", "--points": "64"},
+    "python -m benchmarks.diagnostics.object_points": {"--episodes": "1", "--episode_length": "2", "--points": "64"},
     # Beyond smoke, the benchmark's success stage runs for hours: these run its scale selection and the
     # efficiency stage (paper widths) for one arm; the success stage is the smoke test's.
     "python -m benchmarks": {"--skip_success": "", "--efficiency_arms": "kanweflow", "--device": "cpu"},
@@ -172,31 +172,31 @@ COMMANDS: dict[str, Run | Covered] = {
     '--skip_efficiency --output_dir=outputs/ema_study &': Run(),
     'python -m benchmarks.speed --json outputs/speed/cpu.json': Run(),
     'python -m benchmarks.speed --sections=act --no-compile --onnx-profile': Run(),
-    'python -m benchmarks.training_step': Run(expect=r"no_grad_chunks"),
-    'python -m benchmarks.train_throughput --baseline=f85cbf1': Run(expect=r"quick/current/1 +: .* the baseline's"),
-    'python -m benchmarks.data_path': Run(expect=r"streaming_samples_per_s +: Array2D .* flat"),
-    'python -m benchmarks.env_step --baseline=7f42e96 --steps=150 --eval_episodes=20': Run(
+    'python -m benchmarks.speed.training_step': Run(expect=r"no_grad_chunks"),
+    'python -m benchmarks.speed.train_throughput --baseline=f85cbf1': Run(expect=r"quick/current/1 +: .* the baseline's"),
+    'python -m benchmarks.speed.data_path': Run(expect=r"streaming_samples_per_s +: Array2D .* flat"),
+    'python -m benchmarks.speed.env_step --baseline=7f42e96 --steps=150 --eval_episodes=20': Run(
         expect=r"lerobot-eval: .* s per episode"),
-    'python -m benchmarks.depth_speed --device=cpu': Run(),
-    'python -m benchmarks.server_decode': Run(expect=r"restricted_pickle\.loads +median"),
-    'python -m benchmarks.deploy_latency --ticks=60': Run(),
+    'python -m benchmarks.speed.depth_speed --device=cpu': Run(),
+    'python -m benchmarks.speed.server_decode': Run(expect=r"restricted_pickle\.loads +median"),
+    'python -m benchmarks.speed.deploy_latency --ticks=60': Run(),
     'make benchmark-gpu': Covered(
         "benchmarks/tests/test_speed.py::test_quick_run_reports_every_figure_and_the_backends_agree",
         "needs a GPU; its two commands run at --quick sizes on the CPU there and in "
         "benchmarks/tests/test_training_step.py"),
     'python -m benchmarks.speed --quick --compile-backend=eager --json '
     'outputs/speed/quick.json': Run(),
-    'python -m benchmarks.object_points --tasks=sweep-into-v3,push-wall-v3 --points=1024,2048': Run(
+    'python -m benchmarks.diagnostics.object_points --tasks=sweep-into-v3,push-wall-v3 --points=1024,2048': Run(
         expect=r"\| sweep-into-v3 \| 64 \|"),
     'nohup python -m benchmarks --scale=curves --tasks=push-wall-v3 --arms=kanweflow --skip_efficiency '
     '--threads=1 --output_dir=outputs/curves/push-wall-v3 &': Run(),
     'python -m benchmarks --scale=curves --tasks=push-wall-v3 --arms=kanweflow,flowpolicy --skip_efficiency '
     '--threads=1 --evaluate_saved --output_dir=outputs/curves/push-wall-v3': Run(),
-    'python -m benchmarks.curves collect --output_dir=outputs/curves/push-wall-v3 --trained_at=6fc3bb7': Covered(
+    'python -m benchmarks.paper.curves collect --output_dir=outputs/curves/push-wall-v3 --trained_at=6fc3bb7': Covered(
         "benchmarks/tests/test_curves.py::test_cli_collect_round_trip_and_clear_errors",
         "it writes the repository's record; the test merges a report into a scratch one"),
-    'python -m benchmarks.curves table': Run(expect=r"\| push-wall-v3 \| kanweflow \| 0 \| 20000 \| 20/20"),
-    'python -m benchmarks.curves plot': Run(overrides={"--out": "outputs/curves.png"}, creates=("outputs/curves.png",)),
+    'python -m benchmarks.paper.curves table': Run(expect=r"\| push-wall-v3 \| kanweflow \| 0 \| 20000 \| 20/20"),
+    'python -m benchmarks.paper.curves plot': Run(overrides={"--out": "outputs/curves.png"}, creates=("outputs/curves.png",)),
     # docs/deploy.md
     'pip install ".[sim,async]"': Covered(
         ".ci/run",
@@ -307,7 +307,7 @@ COMMANDS: dict[str, Run | Covered] = {
     '--env.type=metaworld_pointcloud --env.task=sweep-into-v3 --eval.n_episodes=20 --eval.batch_size=1 '
     '--policy.device=cpu --seed=1000 --env.episode_length=200 --output_dir=outputs/tier/sweep-into-v3/eval/step002000': Run(
         overrides={"--policy.path": "outputs/tier/sweep-into-v3/train/seed0/checkpoints/last/pretrained_model"}),
-    'python -m benchmarks.train_throughput --baseline=f85cbf1 --widths=demo': Run(
+    'python -m benchmarks.speed.train_throughput --baseline=f85cbf1 --widths=demo': Run(
         expect=r"quick/current_array2d/default +: .* the baseline's"),
     # docs/training.md
     'lerobot-train --policy.type=kanweflow --dataset.repo_id=local/button-press-v3_pointcloud '
