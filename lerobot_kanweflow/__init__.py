@@ -10,11 +10,12 @@ and the env and robot types register without them too (their configs import no s
 an env or the robot without the `sim` extra raises an ImportError that says `pip install "lerobot_policy_kanweflow[sim]"`.
 """
 
+from . import (
+    envs,  # noqa: E402,F401  (registers the point-cloud env types; imports no simulator)
+    robots,  # noqa: E402,F401  (registers the kanweflow_sim_metaworld robot type; imports no simulator)
+)
 from .configuration_kanweflow import KANWeFlowConfig
 from .modeling_kanweflow import KANWeFlowPolicy
 from .processor_kanweflow import make_kanweflow_pre_post_processors
-
-from . import envs  # noqa: E402,F401  (registers the point-cloud env types; imports no simulator)
-from . import robots  # noqa: E402,F401  (registers the kanweflow_sim_metaworld robot type; imports no simulator)
 
 __all__ = ["KANWeFlowConfig", "KANWeFlowPolicy", "make_kanweflow_pre_post_processors"]

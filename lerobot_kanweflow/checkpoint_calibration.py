@@ -84,9 +84,13 @@ def cloud_range_outside_crop_box(stats_min, stats_max, calibration: DepthCalibra
         "xyz", stats_min[:3], stats_max[:3], calibration.crop_min, calibration.crop_max, strict=True
     ):
         if low < box_low - CROP_TOLERANCE_M:
-            problems.append(f"{axis}: the training clouds reach {low:.4g} m, the crop box keeps {axis} > {box_low:.4g} m")
+            problems.append(
+                f"{axis}: the training clouds reach {low:.4g} m, the crop box keeps {axis} > {box_low:.4g} m"
+            )
         if high > box_high + CROP_TOLERANCE_M:
-            problems.append(f"{axis}: the training clouds reach {high:.4g} m, the crop box keeps {axis} < {box_high:.4g} m")
+            problems.append(
+                f"{axis}: the training clouds reach {high:.4g} m, the crop box keeps {axis} < {box_high:.4g} m"
+            )
     return problems
 
 
@@ -109,16 +113,22 @@ def set_calibration(
             f"--policy.path: {checkpoint} is not a checkpoint directory (needs config.json and {PREPROCESSOR_FILE})."
         )
     if output.exists():
-        raise FileExistsError(f"--output: {output} already exists; give a new directory (nothing is overwritten).")
+        raise FileExistsError(
+            f"--output: {output} already exists; give a new directory (nothing is overwritten)."
+        )
     saved = PreTrainedConfig.from_pretrained(checkpoint)
     config = saved if config is None else config
     if not isinstance(config, KANWeFlowConfig):
-        raise ValueError(f"--policy.path: {checkpoint} holds a {config.type!r} policy; this command is for kanweflow.")
+        raise ValueError(
+            f"--policy.path: {checkpoint} holds a {config.type!r} policy; this command is for kanweflow."
+        )
     changed = sorted(
-        f.name for f in dataclasses.fields(KANWeFlowConfig)
+        f.name
+        for f in dataclasses.fields(KANWeFlowConfig)
         if f.init and f.name != "depth" and getattr(config, f.name) != getattr(saved, f.name)
     ) + sorted(
-        f"depth.{f.name}" for f in dataclasses.fields(config.depth)
+        f"depth.{f.name}"
+        for f in dataclasses.fields(config.depth)
         if f.name not in STEP_SETTINGS and getattr(config.depth, f.name) != getattr(saved.depth, f.name)
     )
     if changed:
@@ -131,7 +141,10 @@ def set_calibration(
     new_calibration = parse_calibration(data, source)
 
     preprocessor = PolicyProcessorPipeline.from_pretrained(
-        checkpoint, config_filename=PREPROCESSOR_FILE, to_transition=batch_to_transition, to_output=transition_to_batch
+        checkpoint,
+        config_filename=PREPROCESSOR_FILE,
+        to_transition=batch_to_transition,
+        to_output=transition_to_batch,
     )
     saved_step = [step for step in preprocessor.steps if isinstance(step, DepthToPointCloudStep)]
     if saved_step and config.depth.support_planes == saved.depth.support_planes:
@@ -214,7 +227,9 @@ def _cloud_to_depth(
     for camera in calibration.cameras:
         inputs[camera.depth_key] = PolicyFeature(FeatureType.VISUAL, camera.depth_shape)
         if use_rgb:
-            inputs.setdefault(camera.rgb_key, PolicyFeature(FeatureType.VISUAL, (3, camera.height, camera.width)))
+            inputs.setdefault(
+                camera.rgb_key, PolicyFeature(FeatureType.VISUAL, (3, camera.height, camera.width))
+            )
     # An RGB camera the policy already feeds its image encoder keeps feeding it.
     images = set(config.image_features)
     depth = dataclasses.replace(
@@ -227,7 +242,9 @@ def _cloud_to_depth(
     return dataclasses.replace(config, input_features=inputs, depth=depth)
 
 
-def _replace_calibration(config: KANWeFlowConfig, calibration: DepthCalibration, source: str) -> KANWeFlowConfig:
+def _replace_calibration(
+    config: KANWeFlowConfig, calibration: DepthCalibration, source: str
+) -> KANWeFlowConfig:
     """A depth checkpoint's config with `calibration` instead of its own, which must describe the same images."""
     old = config.depth.cameras
 
@@ -249,7 +266,9 @@ def _replace_calibration(config: KANWeFlowConfig, calibration: DepthCalibration,
     for field in ("crop_min", "crop_max"):
         if not np.allclose(getattr(calibration, field), getattr(old, field), rtol=0, atol=1e-9):
             refuse(f"`{field}`", list(getattr(old, field)), list(getattr(calibration, field)))
-    return dataclasses.replace(config, depth=dataclasses.replace(config.depth, calibration=calibration.to_dict()))
+    return dataclasses.replace(
+        config, depth=dataclasses.replace(config.depth, calibration=calibration.to_dict())
+    )
 
 
 def _only_step(pipeline: PolicyProcessorPipeline, step_type: type) -> Any:

@@ -99,15 +99,21 @@ def flatten_cloud_dataset(root: str | Path, output_root: str | Path, key: str = 
 
     root, output_root = Path(root), Path(output_root)
     if output_root.exists():
-        raise FileExistsError(f"--output_root {output_root} exists; choose a new folder (nothing was written).")
+        raise FileExistsError(
+            f"--output_root {output_root} exists; choose a new folder (nothing was written)."
+        )
     if output_root.resolve().is_relative_to(root.resolve()):
-        raise ValueError(f"--output_root {output_root} lies inside --root {root}; choose a folder outside it.")
+        raise ValueError(
+            f"--output_root {output_root} lies inside --root {root}; choose a folder outside it."
+        )
     info = load_info(root)
     feature = info.features.get(key)
     if feature is None:
         raise ValueError(f"--root {root}: the dataset has no `{key}`; its features: {sorted(info.features)}")
     if is_flat_cloud(feature):
-        raise ValueError(f"--root {root}: `{key}` is stored flat already (info.{CLOUD_SHAPE_INFO}); nothing to convert.")
+        raise ValueError(
+            f"--root {root}: `{key}` is stored flat already (info.{CLOUD_SHAPE_INFO}); nothing to convert."
+        )
     shape = recorded_cloud_shape(feature, key)
     flat = flat_cloud_feature(shape)
     info.features[key] = flat
@@ -121,13 +127,17 @@ def flatten_cloud_dataset(root: str | Path, output_root: str | Path, key: str = 
         for path in sorted((scratch / "data").rglob("*.parquet")):
             table = pq.read_table(path)
             index = table.schema.get_field_index(key)
-            table = table.set_column(index, schema.field(key), _flat_column(table.column(key), int(np.prod(shape))))
+            table = table.set_column(
+                index, schema.field(key), _flat_column(table.column(key), int(np.prod(shape)))
+            )
             table = table.replace_schema_metadata(schema.metadata)
             write_table_one_row_group_per_episode(table, path)
             clouds = table.column(key).combine_chunks().flatten().to_numpy().reshape(len(table), -1)
             episodes = table.column("episode_index").to_numpy()
             for episode in np.unique(episodes):
-                episode_stats[int(episode)] = compute_episode_stats({key: clouds[episodes == episode]}, {key: flat})[key]
+                episode_stats[int(episode)] = compute_episode_stats(
+                    {key: clouds[episodes == episode]}, {key: flat}
+                )[key]
         _write_episode_stats(scratch, key, episode_stats)
         # Pooled one episode at a time, in episode order, as LeRobot pools them when recording.
         pooled = None
@@ -140,7 +150,9 @@ def flatten_cloud_dataset(root: str | Path, output_root: str | Path, key: str = 
     except BaseException:
         shutil.rmtree(scratch, ignore_errors=True)
         raise
-    logging.info("Wrote %s: `%s` %s stored flat (%d values per frame).", output_root, key, shape, int(np.prod(shape)))
+    logging.info(
+        "Wrote %s: `%s` %s stored flat (%d values per frame).", output_root, key, shape, int(np.prod(shape))
+    )
     return output_root
 
 

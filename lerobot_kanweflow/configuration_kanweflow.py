@@ -279,7 +279,9 @@ class KANWeFlowConfig(PreTrainedConfig, OldNames):
                 f"chunk: need n_obs_steps - 1 + n_action_steps <= horizon, got {self.n_obs_steps=}, "
                 f"{self.n_action_steps=}, {self.horizon=}."
             )
-        check_horizon(self.horizon, len(self.down_dims if self.backbone == "rwkv_kan" else self.unet_down_dims))
+        check_horizon(
+            self.horizon, len(self.down_dims if self.backbone == "rwkv_kan" else self.unet_down_dims)
+        )
         if not 0.0 <= self.consistency_target_decay < 1.0:
             raise ValueError(
                 f"`consistency_target_decay` must be in [0, 1), got {self.consistency_target_decay}."
@@ -311,7 +313,9 @@ class KANWeFlowConfig(PreTrainedConfig, OldNames):
             if self.tasks is not None:
                 check_task_vocabulary(self.tasks)
         elif self.tasks is not None:
-            raise ValueError("`tasks` is the vocabulary of `task_conditioning`; set --policy.task_conditioning=true to use it.")
+            raise ValueError(
+                "`tasks` is the vocabulary of `task_conditioning`; set --policy.task_conditioning=true to use it."
+            )
         if not self.time_eps <= self.inference.rtc_start_time <= 1.0 - self.delta_t:
             raise ValueError(
                 "`inference.rtc_start_time` must lie in the trained time range [time_eps, 1 - delta_t] = "

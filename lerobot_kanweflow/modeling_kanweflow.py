@@ -56,7 +56,11 @@ def loss_logs_for_lerobot(logs: dict[str, float]) -> dict[str, float]:
     """
     return {
         "loss": logs["loss"],
-        **{f"log10_{name}": math.log10(value) if value > 0 else -math.inf for name, value in logs.items() if name != "loss"},
+        **{
+            f"log10_{name}": math.log10(value) if value > 0 else -math.inf
+            for name, value in logs.items()
+            if name != "loss"
+        },
     }
 
 
@@ -235,7 +239,9 @@ class KANWeFlowPolicy(PreTrainedPolicy):
         actions = batch[ACTION]
         expected = (self.config.horizon, self.config.action_feature.shape[0])
         if actions.ndim != 3 or tuple(actions.shape[1:]) != expected:
-            raise ValueError(f"`{ACTION}` must have shape (B, {expected[0]}, {expected[1]}), got {tuple(actions.shape)}.")
+            raise ValueError(
+                f"`{ACTION}` must have shape (B, {expected[0]}, {expected[1]}), got {tuple(actions.shape)}."
+            )
         pair = self.objective.training_pair(actions, batch.get("action_is_pad"))
         v_t, v_r = self._velocities(observations, pair)
         loss, logs = self.objective.pair_loss(pair, v_t, v_r, self.config.executed_window)
@@ -293,7 +299,9 @@ class KANWeFlowPolicy(PreTrainedPolicy):
         LeRobot's main branch has no such method and renders the card without the policy: there the
         section comes in through `add_section_to_lerobot_cards`, called when this module is imported.
         """
-        card = super().generate_model_card(dataset_repo_id, model_type, license, tags, cfg=cfg, dataset_meta=dataset_meta)
+        card = super().generate_model_card(
+            dataset_repo_id, model_type, license, tags, cfg=cfg, dataset_meta=dataset_meta
+        )
         return with_plugin_section(card)
 
     # --- Acting.
@@ -396,13 +404,18 @@ class KANWeFlowPolicy(PreTrainedPolicy):
             observations[OBS_TASK_INDEX] = task_index.unsqueeze(1).expand(-1, steps, -1)
         checked = check_observations(observations, self.observation_features, leading_dims)
         task_index = checked.get(OBS_TASK_INDEX)
-        if task_index is not None and (task_index.is_floating_point() or not bool(((task_index >= 0) & (task_index < len(self.config.tasks))).all())):
+        if task_index is not None and (
+            task_index.is_floating_point()
+            or not bool(((task_index >= 0) & (task_index < len(self.config.tasks))).all())
+        ):
             raise ValueError(
                 f"`{OBS_TASK_INDEX}` must hold integer positions in `tasks` (0..{len(self.config.tasks) - 1}); the "
                 "preprocessor sets it from the batch's `task` strings."
             )
         return {
-            key: value.clamp(-NORMALISED_INPUT_BOUND, NORMALISED_INPUT_BOUND) if value.is_floating_point() else value
+            key: value.clamp(-NORMALISED_INPUT_BOUND, NORMALISED_INPUT_BOUND)
+            if value.is_floating_point()
+            else value
             for key, value in checked.items()
         }
 

@@ -71,7 +71,9 @@ def check_observations(
                     f"width), got {tuple(value.shape)}."
                 )
         elif got != expected:
-            raise ValueError(f"`{key}` must have shape (..., {', '.join(map(str, expected))}), got {tuple(value.shape)}.")
+            raise ValueError(
+                f"`{key}` must have shape (..., {', '.join(map(str, expected))}), got {tuple(value.shape)}."
+            )
         if value.is_floating_point() and not torch.isfinite(value).all():
             raise ValueError(f"`{key}` contains NaN or infinite values; expected finite values.")
     return cleaned
@@ -98,7 +100,9 @@ def check_trailing_shapes(
             ok = value.dim() >= 3 and value.shape[-3] == expected[0]
             wanted = f"(..., {expected[0]}, H, W) ({expected[0]} channels, any height and width)"
         else:
-            ok = value.dim() >= len(expected) and tuple(value.shape[value.dim() - len(expected):]) == expected
+            ok = (
+                value.dim() >= len(expected) and tuple(value.shape[value.dim() - len(expected) :]) == expected
+            )
             wanted = f"(..., {', '.join(map(str, expected))})"
         if not ok:
             raise ValueError(

@@ -37,6 +37,7 @@ from lerobot.processor.factory import make_default_policy_processor_steps, make_
 
 from .configuration_kanweflow import KANWeFlowConfig
 from .constants import OBS_POINTCLOUD, OBS_TASK_INDEX, is_image_key
+
 # Importing the depth step registers it (`kanweflow_depth_to_pointcloud`), so that saved
 # preprocessors that contain it load.
 from .depth.processor import check_depth_units, crop_box_cloud_stats, depth_step_from_config
@@ -124,12 +125,14 @@ class ObservationShapeCheckStep(ObservationProcessorStep):
 
     def observation(self, observation: dict[str, Any]) -> dict[str, Any]:
         cloud, shape = observation.get(OBS_POINTCLOUD), self.shapes.get(OBS_POINTCLOUD)
-        if isinstance(cloud, torch.Tensor) and shape is not None and shape[0] > 1 and cloud.dim() >= 1:
-            if cloud.shape[-1] == shape[0] * shape[1]:
-                cloud = cloud.unflatten(-1, tuple(shape))
-                # A single frame: the batch dim `AddPointCloudBatchDimStep` gives an (N, D) one.
-                observation = {**observation, OBS_POINTCLOUD: cloud.unsqueeze(0) if cloud.dim() == 2 else cloud}
-        image_keys = self.image_keys if self.image_keys is not None else [k for k in self.shapes if is_image_key(k)]
+        flat = isinstance(cloud, torch.Tensor) and shape is not None and shape[0] > 1 and cloud.dim() >= 1
+        if flat and cloud.shape[-1] == shape[0] * shape[1]:
+            cloud = cloud.unflatten(-1, tuple(shape))
+            # A single frame: the batch dim `AddPointCloudBatchDimStep` gives an (N, D) one.
+            observation = {**observation, OBS_POINTCLOUD: cloud.unsqueeze(0) if cloud.dim() == 2 else cloud}
+        image_keys = (
+            self.image_keys if self.image_keys is not None else [k for k in self.shapes if is_image_key(k)]
+        )
         check_trailing_shapes(observation, {k: tuple(v) for k, v in self.shapes.items()}, image_keys)
         return observation
 
@@ -286,7 +289,9 @@ def make_kanweflow_pre_post_processors(
     task_steps = []
     if config.task_conditioning:
         if not config.tasks:
-            raise ValueError("task_conditioning: `tasks` is not set; build the policy from the dataset first (make_policy).")
+            raise ValueError(
+                "task_conditioning: `tasks` is not set; build the policy from the dataset first (make_policy)."
+            )
         task_steps.append(TaskIndexStep(tasks=list(config.tasks)))
     return make_policy_processor_pipelines(
         input_steps=[*input_steps, steps.normalize, normalize_cloud, *task_steps],

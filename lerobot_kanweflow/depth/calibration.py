@@ -112,7 +112,9 @@ def load_calibration_file(path: str | Path) -> dict[str, Any]:
     try:
         data = json.loads(path.read_text())
     except json.JSONDecodeError as error:
-        raise CalibrationError(f"depth.calibration_path: {str(path)!r} is not valid JSON ({error}).") from error
+        raise CalibrationError(
+            f"depth.calibration_path: {str(path)!r} is not valid JSON ({error})."
+        ) from error
     return data
 
 
@@ -140,7 +142,9 @@ def parse_calibration(data: Mapping[str, Any], source: str = "depth.calibration"
         raise CalibrationError(f"{source}: `{field}` must be {expected}{got}.")
 
     if not isinstance(data, Mapping):
-        raise CalibrationError(f"{source}: expected a JSON object with fields {sorted(_TOP_FIELDS)}, got {type(data).__name__}.")
+        raise CalibrationError(
+            f"{source}: expected a JSON object with fields {sorted(_TOP_FIELDS)}, got {type(data).__name__}."
+        )
     unknown = sorted(set(data) - _TOP_FIELDS)
     if unknown:
         raise CalibrationError(f"{source}: unknown fields {unknown}; expected only {sorted(_TOP_FIELDS)}.")
@@ -163,7 +167,7 @@ def parse_calibration(data: Mapping[str, Any], source: str = "depth.calibration"
         return tuple(number(f"{field}[{i}]", v) for i, v in enumerate(value))
 
     crop_min, crop_max = vector3("crop_min", data["crop_min"]), vector3("crop_max", data["crop_max"])
-    for axis, (low, high) in zip("xyz", zip(crop_min, crop_max)):
+    for axis, (low, high) in zip("xyz", zip(crop_min, crop_max, strict=True), strict=True):
         if low >= high:
             raise CalibrationError(
                 f"{source}: the crop box is empty along {axis}: `crop_min` {list(crop_min)} must be < `crop_max` "
@@ -199,19 +203,31 @@ def parse_calibration(data: Mapping[str, Any], source: str = "depth.calibration"
         # A principal point off the image means swapped width/height or intrinsics of another resolution.
         for field, value, extent in (("cx", cx, size["width"]), ("cy", cy, size["height"])):
             if not -0.5 <= value <= extent - 0.5:
-                fail(f"{prefix}.{field}", f"inside the image, in [-0.5, {extent - 0.5}] (pixel centres at integers)", value)
+                fail(
+                    f"{prefix}.{field}",
+                    f"inside the image, in [-0.5, {extent - 0.5}] (pixel centres at integers)",
+                    value,
+                )
         camera_to_base = _rigid_transform(f"{prefix}.camera_to_base", cam["camera_to_base"], fail, number)
         depth_key = cam.get("depth_key")
         if depth_key is None:
             depth_key = f"observation.images.{name}_depth"
         elif not isinstance(depth_key, str) or not depth_key:
-            fail(f"{prefix}.depth_key", "a feature name (string), or null for observation.images.<camera>_depth", depth_key)
+            fail(
+                f"{prefix}.depth_key",
+                "a feature name (string), or null for observation.images.<camera>_depth",
+                depth_key,
+            )
         rgb_key = cam.get("rgb_key")
         if rgb_key is not None and (not isinstance(rgb_key, str) or not rgb_key):
             fail(f"{prefix}.rgb_key", "a feature name (string) or null", rgb_key)
         depth_unit = cam.get("depth_unit", "mm")
         if depth_unit not in DEPTH_UNITS:
-            fail(f"{prefix}.depth_unit", f"one of {list(DEPTH_UNITS)} (the unit of floating-point depth input)", depth_unit)
+            fail(
+                f"{prefix}.depth_unit",
+                f"one of {list(DEPTH_UNITS)} (the unit of floating-point depth input)",
+                depth_unit,
+            )
         max_depth_m = cam.get("max_depth_m")
         if max_depth_m is not None:
             max_depth_m = number(f"{prefix}.max_depth_m", max_depth_m, positive=True)
@@ -234,7 +250,9 @@ def parse_calibration(data: Mapping[str, Any], source: str = "depth.calibration"
     depth_keys = [camera.depth_key for camera in cameras]
     duplicated = sorted({key for key in depth_keys if depth_keys.count(key) > 1})
     if duplicated:
-        raise CalibrationError(f"{source}: several cameras read the same depth feature {duplicated} (`cameras.*.depth_key`).")
+        raise CalibrationError(
+            f"{source}: several cameras read the same depth feature {duplicated} (`cameras.*.depth_key`)."
+        )
     shared = sorted(set(depth_keys) & {camera.rgb_key for camera in cameras})
     if shared:
         raise CalibrationError(f"{source}: {shared} is both a depth_key and an rgb_key (`cameras.*`).")
@@ -243,12 +261,16 @@ def parse_calibration(data: Mapping[str, Any], source: str = "depth.calibration"
 
 def _rigid_transform(field: str, value: Any, fail, number) -> tuple[tuple[float, float, float, float], ...]:
     """A 4x4 list of lists that is a rotation (orthonormal, det +1) plus a translation, last row [0, 0, 0, 1]."""
-    if not isinstance(value, (list, tuple)) or len(value) != 4 or any(
-        not isinstance(row, (list, tuple)) or len(row) != 4 for row in value
+    if (
+        not isinstance(value, (list, tuple))
+        or len(value) != 4
+        or any(not isinstance(row, (list, tuple)) or len(row) != 4 for row in value)
     ):
         fail(field, "a 4x4 matrix (list of 4 rows of 4 numbers)", value)
-    matrix = tuple(tuple(number(f"{field}[{i}][{j}]", v) for j, v in enumerate(row)) for i, row in enumerate(value))
-    if any(abs(a - b) > 1e-9 for a, b in zip(matrix[3], (0.0, 0.0, 0.0, 1.0))):
+    matrix = tuple(
+        tuple(number(f"{field}[{i}][{j}]", v) for j, v in enumerate(row)) for i, row in enumerate(value)
+    )
+    if any(abs(a - b) > 1e-9 for a, b in zip(matrix[3], (0.0, 0.0, 0.0, 1.0), strict=True)):
         fail(field, "a rigid transform whose last row is [0, 0, 0, 1]", list(matrix[3]))
     rotation = [row[:3] for row in matrix[:3]]
     gram_error = max(

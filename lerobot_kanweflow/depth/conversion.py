@@ -43,7 +43,9 @@ def dataset_clouds(
 ) -> np.ndarray:
     """(num_frames, N, D) float32: the step's cloud of every frame of `dataset` (reading `keys`: its
     depth and, with colour, RGB features), in index order."""
-    loader = torch.utils.data.DataLoader(dataset, batch_size=batch_size, shuffle=False, num_workers=num_workers)
+    loader = torch.utils.data.DataLoader(
+        dataset, batch_size=batch_size, shuffle=False, num_workers=num_workers
+    )
     clouds = []
     for batch in loader:
         # One observation step per frame, (B, 1, C, H, W): a training window, where a frame without a
@@ -73,7 +75,9 @@ def convert(
 
     output_root = Path(output_root)
     if output_root.exists():
-        raise FileExistsError(f"--output_root {output_root} exists; choose a new folder (nothing was written).")
+        raise FileExistsError(
+            f"--output_root {output_root} exists; choose a new folder (nothing was written)."
+        )
     provenance = {"repo_id": source.repo_id, "root": str(source.root), "depth_output_unit": depth_output_unit}
     calibration = parse_calibration(step.calibration, "depth.calibration")
     depth_keys = calibration.depth_keys
@@ -85,7 +89,9 @@ def convert(
     try:
         if OBS_POINTCLOUD in source.meta.features:
             # LeRobot adds a feature only under a new name: drop the stored cloud in a first copy.
-            logging.warning(f"Replacing the dataset's stored `{OBS_POINTCLOUD}` by the clouds built from {depth_keys}.")
+            logging.warning(
+                f"Replacing the dataset's stored `{OBS_POINTCLOUD}` by the clouds built from {depth_keys}."
+            )
             source = remove_feature(source, OBS_POINTCLOUD, output_dir=scratch, repo_id=output_repo_id)
         converted = modify_features(
             source,
@@ -99,10 +105,12 @@ def convert(
     # The copy keeps the other features' statistics; the cloud's are computed per episode and pooled as
     # the recorder's are (LeRobot's recompute_stats cannot select rows of a 2-D feature's column).
     episodes = np.asarray(source.hf_dataset["episode_index"])
-    cloud_stats = aggregate_stats([
-        compute_episode_stats({OBS_POINTCLOUD: clouds[episodes == episode]}, {OBS_POINTCLOUD: feature})
-        for episode in np.unique(episodes)
-    ])
+    cloud_stats = aggregate_stats(
+        [
+            compute_episode_stats({OBS_POINTCLOUD: clouds[episodes == episode]}, {OBS_POINTCLOUD: feature})
+            for episode in np.unique(episodes)
+        ]
+    )
     write_stats({**converted.meta.stats, **cloud_stats}, output_root)
     record = {"source": provenance, "step": step.get_config()}
     (output_root / CONVERSION_FILE).write_text(json.dumps(record, indent=1) + "\n")

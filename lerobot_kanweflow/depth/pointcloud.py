@@ -29,8 +29,9 @@ import functools
 from collections.abc import Mapping
 
 import torch
-from lerobot.configs.video import DEFAULT_DEPTH_MIN
 from torch import Tensor
+
+from lerobot.configs.video import DEFAULT_DEPTH_MIN
 
 from .calibration import CameraCalibration, DepthCalibration
 from .sampling import pack_valid, sample_points
@@ -45,11 +46,15 @@ def depth_to_metres(depth: Tensor, float_unit: str) -> Tensor:
     """Depth of any dtype -> float32 metres. Integer input (uint16 from a live camera) is millimetres,
     floating-point input is in `float_unit` ("mm" or "m")."""
     if depth.dtype == torch.bool or depth.is_complex():
-        raise ValueError(f"depth must be an integer (millimetres) or floating-point tensor, got dtype {depth.dtype}.")
+        raise ValueError(
+            f"depth must be an integer (millimetres) or floating-point tensor, got dtype {depth.dtype}."
+        )
     if depth.is_floating_point() and float_unit == "m":
         return depth.to(torch.float32)
     # uint16 has few kernels in torch: widen before arithmetic.
-    widened = depth.to(torch.float32) if depth.is_floating_point() else depth.to(torch.int32).to(torch.float32)
+    widened = (
+        depth.to(torch.float32) if depth.is_floating_point() else depth.to(torch.int32).to(torch.float32)
+    )
     return widened / MM_PER_METRE
 
 
@@ -98,7 +103,9 @@ def inside_box(xyz: Tensor, box_min, box_max) -> Tensor:
     return ((xyz > low) & (xyz < high)).all(dim=-1)
 
 
-def _frames(value: Tensor, key: str, channels: int, height: int, width: int) -> tuple[Tensor, tuple[int, ...]]:
+def _frames(
+    value: Tensor, key: str, channels: int, height: int, width: int
+) -> tuple[Tensor, tuple[int, ...]]:
     """(*lead, C, H, W) -> ((F, C, H, W), lead), checking C, H and W."""
     if not isinstance(value, Tensor):
         raise ValueError(f"`{key}` must be a torch.Tensor, got {type(value).__name__}.")
@@ -165,7 +172,9 @@ def depth_to_pointcloud(
                 f"Missing depth feature `{camera.depth_key}` (camera `{camera.name}` of the depth calibration); got "
                 f"{sorted(depths)}."
             )
-        frames, camera_lead = _frames(depths[camera.depth_key], camera.depth_key, 1, camera.height, camera.width)
+        frames, camera_lead = _frames(
+            depths[camera.depth_key], camera.depth_key, 1, camera.height, camera.width
+        )
         if lead is None:
             lead = camera_lead
         elif camera_lead != lead:

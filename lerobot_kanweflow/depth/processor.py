@@ -77,7 +77,9 @@ class DepthToPointCloudStep(ObservationProcessorStep):
         if self.use_rgb:
             uncoloured = [camera.name for camera in self._calibration.cameras if camera.rgb_key is None]
             if uncoloured:
-                raise ValueError(f"`use_rgb` needs an `rgb_key` for every camera; cameras {uncoloured} have none.")
+                raise ValueError(
+                    f"`use_rgb` needs an `rgb_key` for every camera; cameras {uncoloured} have none."
+                )
 
     @property
     def point_dim(self) -> int:
@@ -85,10 +87,18 @@ class DepthToPointCloudStep(ObservationProcessorStep):
 
     def observation(self, observation: dict[str, Any]) -> dict[str, Any]:
         cameras = self._calibration.cameras
-        depths = {camera.depth_key: observation[camera.depth_key] for camera in cameras if camera.depth_key in observation}
+        depths = {
+            camera.depth_key: observation[camera.depth_key]
+            for camera in cameras
+            if camera.depth_key in observation
+        }
         rgbs = None
         if self.use_rgb:
-            rgbs = {camera.rgb_key: observation[camera.rgb_key] for camera in cameras if camera.rgb_key in observation}
+            rgbs = {
+                camera.rgb_key: observation[camera.rgb_key]
+                for camera in cameras
+                if camera.rgb_key in observation
+            }
         cloud, counts = depth_to_pointcloud(
             depths,
             self._calibration,
@@ -123,7 +133,9 @@ class DepthToPointCloudStep(ObservationProcessorStep):
             self._held, self._empty_run = None, torch.zeros_like(counts)
         if bool(empty.any()):
             if self._held is None:
-                raise RuntimeError(f"The first depth frame of {keys} has no valid pixel inside the crop box; {advice}")
+                raise RuntimeError(
+                    f"The first depth frame of {keys} has no valid pixel inside the crop box; {advice}"
+                )
             self._empty_run = torch.where(empty, self._empty_run + 1, 0)
             longest = int(self._empty_run.max())
             if longest > self.max_empty_frames:
@@ -161,7 +173,9 @@ class DepthToPointCloudStep(ObservationProcessorStep):
         self, features: dict[PipelineFeatureType, dict[str, PolicyFeature]]
     ) -> dict[PipelineFeatureType, dict[str, PolicyFeature]]:
         observation = {
-            k: v for k, v in features.get(PipelineFeatureType.OBSERVATION, {}).items() if k not in self._calibration.depth_keys
+            k: v
+            for k, v in features.get(PipelineFeatureType.OBSERVATION, {}).items()
+            if k not in self._calibration.depth_keys
         }
         observation[self.key] = PolicyFeature(FeatureType.STATE, (self.num_points, self.point_dim))
         return {**features, PipelineFeatureType.OBSERVATION: observation}

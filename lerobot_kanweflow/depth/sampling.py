@@ -239,7 +239,9 @@ def _pruned_farthest_point_indices(xyz: Tensor, counts: Tensor, num_samples: int
     for _ in range(num_samples):
         chosen.append(farthest)
         centre = points.index_select(0, farthest).T.unsqueeze(2)  # (3, F, 1)
-        gap = centre.clamp(box_low, box_high).sub_(centre)  # (3, F, C): centre to the nearest point of each box
+        gap = centre.clamp(box_low, box_high).sub_(
+            centre
+        )  # (3, F, C): centre to the nearest point of each box
         to_box = gap[0].square().addcmul_(gap[1], gap[1]).addcmul_(gap[2], gap[2])
         active = (to_box < frame_max).view(-1).nonzero().squeeze(1)
         active_centre = centre[..., 0].index_select(1, chunk_frame.index_select(0, active)).unsqueeze(2)
@@ -248,7 +250,9 @@ def _pruned_farthest_point_indices(xyz: Tensor, counts: Tensor, num_samples: int
         )
         distance.index_copy_(0, active, updated)
         chunk_max.index_copy_(0, active, updated.amax(dim=1))
-        chunk_key.index_copy_(0, active, _farthest_keys(updated, slot_rank.index_select(0, active)).amax(dim=1))
+        chunk_key.index_copy_(
+            0, active, _farthest_keys(updated, slot_rank.index_select(0, active)).amax(dim=1)
+        )
         farthest = _INDEX_MASK - (frame_key.amax(dim=1) & _INDEX_MASK)
     return torch.stack(chosen, dim=1) - offsets[:, None]
 
@@ -266,13 +270,19 @@ def voxel_first_points(xyz: Tensor, counts: Tensor, voxel_size_m: float, origin)
     """
     frames, width, _ = xyz.shape
     valid = torch.arange(width, device=xyz.device) < counts[:, None]
-    cells = torch.floor((xyz - torch.as_tensor(origin, dtype=xyz.dtype, device=xyz.device)) / voxel_size_m).long()
+    cells = torch.floor(
+        (xyz - torch.as_tensor(origin, dtype=xyz.dtype, device=xyz.device)) / voxel_size_m
+    ).long()
     cells = cells.clamp_min(0)
     extent = cells.amax(dim=(0, 1)) + 1 if width else torch.ones(3, dtype=torch.long, device=xyz.device)
     if frames * float(extent.double().prod()) >= 2.0**62:
-        raise ValueError(f"voxel_size_m={voxel_size_m} is too fine for the crop box: the voxel ids overflow int64.")
+        raise ValueError(
+            f"voxel_size_m={voxel_size_m} is too fine for the crop box: the voxel ids overflow int64."
+        )
     frame_index = torch.arange(frames, device=xyz.device)[:, None].expand(frames, width)
-    voxel_id = ((frame_index * extent[0] + cells[..., 0]) * extent[1] + cells[..., 1]) * extent[2] + cells[..., 2]
+    voxel_id = ((frame_index * extent[0] + cells[..., 0]) * extent[1] + cells[..., 1]) * extent[2] + cells[
+        ..., 2
+    ]
     flat_id, flat_pos = voxel_id[valid], torch.nonzero(valid.reshape(-1)).squeeze(1)
     first = torch.zeros(frames * width, dtype=torch.bool, device=xyz.device)
     if flat_id.numel():
@@ -323,7 +333,9 @@ def sample_points(
             # get keys in [0, 1) and the others [1, 2), so they are taken first; padding never (3).
             keys = torch.rand(frames, width, device=packed.device)
             if method == "voxel":
-                keys = keys + (~voxel_first_points(packed[..., :3], counts, voxel_size_m, voxel_origin)).to(keys.dtype)
+                keys = keys + (~voxel_first_points(packed[..., :3], counts, voxel_size_m, voxel_origin)).to(
+                    keys.dtype
+                )
             keys = torch.where(valid, keys, 3.0)
             sampled = keys.topk(num_points, dim=1, largest=False).indices
         indices = torch.where(counts[:, None] > num_points, sampled, indices)

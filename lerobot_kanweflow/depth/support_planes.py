@@ -40,7 +40,7 @@ def check_support_planes(name: str, value: str) -> None:
     """Raise naming the config field `name` unless `value` is one of `SUPPORT_PLANE_MODES`."""
     if value not in SUPPORT_PLANE_MODES:
         raise ValueError(
-            f"`{name}` must be one of {SUPPORT_PLANE_MODES} (\"keep\": the crop box alone, DP3's clouds), got {value!r}."
+            f'`{name}` must be one of {SUPPORT_PLANE_MODES} ("keep": the crop box alone, DP3\'s clouds), got {value!r}.'
         )
 
 

@@ -25,13 +25,13 @@ from typing import ClassVar
 
 import gymnasium as gym
 import numpy as np
+
 from lerobot.configs import FeatureType, PolicyFeature
 from lerobot.envs.configs import EnvConfig
 from lerobot.processor import PolicyProcessorPipeline
 from lerobot.utils.constants import ACTION
 
 from lerobot_kanweflow.depth.support_planes import check_support_planes
-from lerobot_kanweflow.envs.depth_observation import DepthCameraFrameStep
 from lerobot_kanweflow.envs.adroit_pointcloud import (
     ADROIT_ACTION_DIMS,
     ADROIT_AGENT_POS_DIM,
@@ -42,6 +42,7 @@ from lerobot_kanweflow.envs.adroit_pointcloud import (
     AdroitPointCloudEnv,
     resolve_adroit_task,
 )
+from lerobot_kanweflow.envs.depth_observation import DepthCameraFrameStep
 from lerobot_kanweflow.envs.metaworld_pointcloud import (
     METAWORLD_ACTION_DIM,
     METAWORLD_AGENT_POS_DIM,
@@ -71,7 +72,9 @@ def _derived(name: str, given: int, default: int, derived: int, source: str) -> 
     """`derived`, the value field `name` follows from `source`; `given` must be it or the field's
     default (a saved config names the field, so it is kept rather than removed)."""
     if given not in (default, derived):
-        raise ValueError(f"env.{name}: {derived} with {source}, got {given}; leave env.{name} unset, it follows them")
+        raise ValueError(
+            f"env.{name}: {derived} with {source}, got {given}; leave env.{name} unset, it follows them"
+        )
     return derived
 
 
@@ -151,7 +154,12 @@ class PointCloudEnvConfig(EnvConfig):
     def observation_items(self) -> list[ObservationItem]:
         """The env's observation layout (`pointcloud_env.py`)."""
         spec = square_camera_spec(
-            self.camera_name, self.image_size, self.crop_min, self.crop_max, self.num_points, self.use_rgb,
+            self.camera_name,
+            self.image_size,
+            self.crop_min,
+            self.crop_max,
+            self.num_points,
+            self.use_rgb,
             self.support_planes,
         )
         return observation_items(
@@ -280,7 +288,9 @@ class MetaworldPointCloudEnvConfig(PointCloudEnvConfig):
     def __post_init__(self):
         _check_positive("episode_length", self.episode_length)
         self.agent_pos_dim = _derived(
-            "agent_pos_dim", self.agent_pos_dim, METAWORLD_AGENT_POS_DIM,
+            "agent_pos_dim",
+            self.agent_pos_dim,
+            METAWORLD_AGENT_POS_DIM,
             metaworld_state_dim(self.include_object_position),
             f"env.include_object_position={str(self.include_object_position).lower()}",
         )

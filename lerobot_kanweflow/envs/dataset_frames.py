@@ -14,6 +14,7 @@ metres per `--dataset.depth_output_unit`.
 from __future__ import annotations
 
 import numpy as np
+
 from lerobot.utils.constants import ACTION, OBS_IMAGES, OBS_STR
 from lerobot.utils.feature_utils import hw_to_dataset_features
 

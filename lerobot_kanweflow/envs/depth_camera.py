@@ -123,7 +123,9 @@ class DepthCamera:
         # Shadows and reflections only change colours, and make CPU (llvmpipe) rendering several times slower.
         self._renderer.scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = False
         self._renderer.scene.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = False
-        self._parsed: tuple[tuple, DepthCalibration] | None = None  # (camera placement, its parsed calibration)
+        self._parsed: tuple[tuple, DepthCalibration] | None = (
+            None  # (camera placement, its parsed calibration)
+        )
 
     @property
     def fovy(self) -> float:
@@ -151,7 +153,9 @@ class DepthCamera:
         self._renderer.disable_depth_rendering()
         return self._as_shown(depth)
 
-    def calibration(self, data: mujoco.MjData, depth_key: str | None = None, rgb_key: str | None = None) -> dict:
+    def calibration(
+        self, data: mujoco.MjData, depth_key: str | None = None, rgb_key: str | None = None
+    ) -> dict:
         """The calibration of the frames this camera gives in `data`'s state, in the policy's JSON format.
 
         depth_key / rgb_key: the observation keys of the depth map and image (None: the format's default

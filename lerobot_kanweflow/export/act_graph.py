@@ -78,4 +78,6 @@ class ActGraph(nn.Module):
     def forward(self, *inputs: Tensor) -> Tensor:
         *observations, start, start_time = inputs
         named = dict(zip(self.observation_keys, observations, strict=True))
-        return self.model.sample_chunk(named, start, self.objective, self.num_steps, self.clip, start_time=start_time)
+        return self.model.sample_chunk(
+            named, start, self.objective, self.num_steps, self.clip, start_time=start_time
+        )

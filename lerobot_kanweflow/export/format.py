@@ -15,7 +15,9 @@ from torch import nn
 # The flow's start time is a graph input, so Real-Time Chunking starts run on the file too.
 FORMAT = "kanweflow-act-onnx/2"
 # Layouts the runtime recognises and refuses, with the reason it tells the user.
-OLDER_FORMATS = {"kanweflow-act-onnx/1": "its flow starts at time_eps only, so Real-Time Chunking starts cannot run on it"}
+OLDER_FORMATS = {
+    "kanweflow-act-onnx/1": "its flow starts at time_eps only, so Real-Time Chunking starts cannot run on it"
+}
 DEFAULT_FILENAME = "model.onnx"
 NOISE_INPUT = "noise"
 START_TIME_INPUT = "start_time"
@@ -31,7 +33,9 @@ def export_metadata(policy) -> dict[str, str]:
     return {
         "format": FORMAT,
         "observation_keys": json.dumps(policy.observation_keys),
-        "observation_shapes": json.dumps({k: list(config.observation_features[k].shape) for k in policy.observation_keys}),
+        "observation_shapes": json.dumps(
+            {k: list(config.observation_features[k].shape) for k in policy.observation_keys}
+        ),
         "n_obs_steps": str(config.n_obs_steps),
         "horizon": str(config.horizon),
         "action_dim": str(config.action_feature.shape[0]),

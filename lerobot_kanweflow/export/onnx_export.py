@@ -92,14 +92,20 @@ def example_inputs(policy, batch_size: int = _TRACE_BATCH) -> tuple[torch.Tensor
     config = policy.config
     generator = torch.Generator().manual_seed(0)
     shapes = {key: list(config.observation_features[key].shape) for key in policy.observation_keys}
-    observations = sample_observations(shapes, config.n_obs_steps, batch_size, generator, len(config.tasks or ()))
+    observations = sample_observations(
+        shapes, config.n_obs_steps, batch_size, generator, len(config.tasks or ())
+    )
     inputs = [observations[key] for key in policy.observation_keys]
-    inputs.append(torch.randn(batch_size, config.horizon, config.action_feature.shape[0], generator=generator))
+    inputs.append(
+        torch.randn(batch_size, config.horizon, config.action_feature.shape[0], generator=generator)
+    )
     inputs.append(torch.full((batch_size,), config.time_eps))
     return tuple(inputs)
 
 
-def export_onnx(policy, output: str | Path, quantize: str | None = None, int8_tolerance: float = INT8_TOLERANCE) -> Path:
+def export_onnx(
+    policy, output: str | Path, quantize: str | None = None, int8_tolerance: float = INT8_TOLERANCE
+) -> Path:
     """Write `policy`'s act path to `output` (see the module docstring); returns the path.
 
     With `quantize="int8"` the file is written only if the int8 graph's actions stay within
@@ -169,7 +175,9 @@ def quantize_onnx(float_path: str | Path, output: str | Path, tolerance: float =
     if not tolerance > 0:
         raise ValueError(f"int8_tolerance must be positive, got {tolerance!r}")
     output = Path(output)
-    metadata = {prop.key: prop.value for prop in onnx.load(float_path, load_external_data=False).metadata_props}
+    metadata = {
+        prop.key: prop.value for prop in onnx.load(float_path, load_external_data=False).metadata_props
+    }
     with tempfile.TemporaryDirectory() as tmp:
         quantized_path = Path(tmp) / output.name
         # Dynamic quantisation always makes the activations unsigned 8-bit.
@@ -183,7 +191,9 @@ def quantize_onnx(float_path: str | Path, output: str | Path, tolerance: float =
                 "the deviation with a larger --int8_tolerance."
             )
         quantized = onnx.load(quantized_path)
-    onnx.helper.set_model_props(quantized, {**metadata, "quantization": "int8", "int8_max_deviation": f"{deviation:.6f}"})
+    onnx.helper.set_model_props(
+        quantized, {**metadata, "quantization": "int8", "int8_max_deviation": f"{deviation:.6f}"}
+    )
     _save(quantized, output)
     return output
 
@@ -201,7 +211,9 @@ def int8_deviation(float_path: str | Path, quantized_path: str | Path, seed: int
     shapes = {key: shapes[key] for key in reference.observation_keys}
     num_tasks = len(json.loads(metadata.get("tasks", "[]")))
     observations = sample_observations(shapes, n_obs, _CHECK_BATCH, generator, num_tasks)
-    noise = torch.randn(_CHECK_BATCH, int(metadata["horizon"]), int(metadata["action_dim"]), generator=generator)
+    noise = torch.randn(
+        _CHECK_BATCH, int(metadata["horizon"]), int(metadata["action_dim"]), generator=generator
+    )
     return (quantized(observations, noise) - reference(observations, noise)).abs().max().item()
 
 

@@ -56,7 +56,9 @@ def providers_for(device: str | torch.device | None) -> list[str]:
     available = set(ort.get_available_providers())
     chosen = [p for p in wanted if p in available] + ["CPUExecutionProvider"]
     if wanted and chosen[0] != wanted[0]:
-        logging.warning("onnxruntime has no %s (install onnxruntime-gpu); running the chunk on the CPU.", wanted[0])
+        logging.warning(
+            "onnxruntime has no %s (install onnxruntime-gpu); running the chunk on the CPU.", wanted[0]
+        )
     return chosen
 
 
@@ -87,7 +89,9 @@ class OnnxRuntimeChunk:
         if profile_prefix is not None:
             options.enable_profiling = True
             options.profile_file_prefix = profile_prefix
-        self.session = ort.InferenceSession(str(self.path), sess_options=options, providers=providers_for(device))
+        self.session = ort.InferenceSession(
+            str(self.path), sess_options=options, providers=providers_for(device)
+        )
         self.metadata = dict(self.session.get_modelmeta().custom_metadata_map)
         found = self.metadata.get("format")
         if found in OLDER_FORMATS:
@@ -96,12 +100,14 @@ class OnnxRuntimeChunk:
                 "re-run `kanweflow-export --policy.path=<checkpoint>`."
             )
         if found != FORMAT:
-            raise ValueError(f"inference.onnx_path: {self.path} is not a kanweflow-export file (format {found!r}).")
+            raise ValueError(
+                f"inference.onnx_path: {self.path} is not a kanweflow-export file (format {found!r})."
+            )
         self.observation_keys = json.loads(self.metadata["observation_keys"])
         self.time_eps = float(self.metadata["time_eps"])
 
     @classmethod
-    def for_policy(cls, policy) -> "OnnxRuntimeChunk":
+    def for_policy(cls, policy) -> OnnxRuntimeChunk:
         """Open the file `policy.config` names (`inference.onnx_path`, else `model.onnx` in the checkpoint directory)
         and check that it was exported from this policy's observations, windows and weights."""
         config = policy.config
@@ -124,7 +130,9 @@ class OnnxRuntimeChunk:
             )
         return runtime
 
-    def __call__(self, observations: dict[str, Tensor], noise: Tensor, start_time: float | None = None) -> Tensor:
+    def __call__(
+        self, observations: dict[str, Tensor], noise: Tensor, start_time: float | None = None
+    ) -> Tensor:
         """observations {key: (B, n_obs, ...)}, noise (B, horizon, A) at `start_time` (None: time_eps, pure
         noise) -> chunk (B, horizon, A)."""
         feeds = {key: _as_graph_input(observations[key]) for key in self.observation_keys}

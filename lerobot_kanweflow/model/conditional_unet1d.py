@@ -48,7 +48,9 @@ class ConditionalResidualBlock1D(nn.Module):
         self.conv_in = Conv1dBlock(in_channels, out_channels, kernel_size, n_groups)
         self.film = FiLM(cond_dim, out_channels, scale_offset=0.0)
         self.conv_out = Conv1dBlock(out_channels, out_channels, kernel_size, n_groups)
-        self.residual = nn.Conv1d(in_channels, out_channels, 1) if in_channels != out_channels else nn.Identity()
+        self.residual = (
+            nn.Conv1d(in_channels, out_channels, 1) if in_channels != out_channels else nn.Identity()
+        )
 
     def forward(self, x: Tensor, cond: Tensor) -> Tensor:
         """x: (B, C_in, T), cond: (B, cond_dim) -> (B, C_out, T)."""
@@ -85,22 +87,33 @@ class ConditionalUnet1D(nn.Module):
             return ConditionalResidualBlock1D(c_in, c_out, cond_dim, kernel_size, n_groups)
 
         widths = [action_dim] + down_dims
-        pairs = list(zip(widths[:-1], widths[1:]))
-        self.down_blocks = nn.ModuleList(nn.ModuleList([block(c_in, c_out), block(c_out, c_out)]) for c_in, c_out in pairs)
+        pairs = list(zip(widths[:-1], widths[1:], strict=True))
+        self.down_blocks = nn.ModuleList(
+            nn.ModuleList([block(c_in, c_out), block(c_out, c_out)]) for c_in, c_out in pairs
+        )
         self.downsamplers = nn.ModuleList(
             nn.Conv1d(c_out, c_out, 3, stride=2, padding=1) for _, c_out in pairs[:-1]
         )
-        self.mid_blocks = nn.ModuleList([block(down_dims[-1], down_dims[-1]), block(down_dims[-1], down_dims[-1])])
+        self.mid_blocks = nn.ModuleList(
+            [block(down_dims[-1], down_dims[-1]), block(down_dims[-1], down_dims[-1])]
+        )
         up_pairs = list(reversed(pairs[1:]))
-        self.up_blocks = nn.ModuleList(nn.ModuleList([block(2 * c_out, c_in), block(c_in, c_in)]) for c_in, c_out in up_pairs)
-        self.upsamplers = nn.ModuleList(nn.ConvTranspose1d(c_in, c_in, 4, stride=2, padding=1) for c_in, _ in up_pairs)
+        self.up_blocks = nn.ModuleList(
+            nn.ModuleList([block(2 * c_out, c_in), block(c_in, c_in)]) for c_in, c_out in up_pairs
+        )
+        self.upsamplers = nn.ModuleList(
+            nn.ConvTranspose1d(c_in, c_in, 4, stride=2, padding=1) for c_in, _ in up_pairs
+        )
         self.final = nn.Sequential(
-            Conv1dBlock(down_dims[0], down_dims[0], kernel_size, n_groups), nn.Conv1d(down_dims[0], action_dim, 1)
+            Conv1dBlock(down_dims[0], down_dims[0], kernel_size, n_groups),
+            nn.Conv1d(down_dims[0], action_dim, 1),
         )
 
     def forward(self, sample: Tensor, timestep: Tensor, global_cond: Tensor) -> Tensor:
         """sample: (B, T, action_dim), timestep: (B,), global_cond: (B, global_cond_dim) -> (B, T, action_dim)."""
-        check_unet_inputs(sample, timestep, global_cond, self.action_dim, self.global_cond_dim, self.num_stages)
+        check_unet_inputs(
+            sample, timestep, global_cond, self.action_dim, self.global_cond_dim, self.num_stages
+        )
         cond = torch.cat([self.time_encoder(timestep).to(global_cond.dtype), global_cond], dim=-1)
         x = sample.transpose(1, 2)  # (B, A, T)
         skips = []

@@ -28,7 +28,9 @@ def update_ema_(target: nn.Module, online: nn.Module, decay: float) -> None:
         raise ValueError("target: buffer names differ from the online module's")
     # One multi-tensor call instead of ~300 small ones (the same lerp, applied per tensor).
     names = list(online_params)
-    torch._foreach_lerp_([target_params[n] for n in names], [online_params[n].detach() for n in names], 1.0 - decay)
+    torch._foreach_lerp_(
+        [target_params[n] for n in names], [online_params[n].detach() for n in names], 1.0 - decay
+    )
     if online_buffers:
         torch._foreach_copy_([target_buffers[n] for n in online_buffers], list(online_buffers.values()))
 

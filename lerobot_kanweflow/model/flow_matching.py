@@ -122,7 +122,7 @@ class ConsistencyFlowMatching:
     ):
         if num_segments < 1:
             raise ValueError(f"num_segments: expected >= 1, got {num_segments}")
-        if not 0.0 < delta_t:
+        if not delta_t > 0.0:
             raise ValueError(f"delta_t: expected > 0, got {delta_t}")
         if not 0.0 <= eps < 1.0:
             raise ValueError(f"eps: expected a value in [0, 1), got {eps}")
@@ -135,12 +135,16 @@ class ConsistencyFlowMatching:
                 f"delta_t: eps + delta_t = {eps + delta_t} leaves no room in the first segment of length {1 / num_segments}"
             )
         if velocity_weight < 0 or acr_weight < 0:
-            raise ValueError(f"velocity_weight, acr_weight: expected >= 0, got {velocity_weight}, {acr_weight}")
+            raise ValueError(
+                f"velocity_weight, acr_weight: expected >= 0, got {velocity_weight}, {acr_weight}"
+            )
         if segment_weights is None:
             segment_weights = [1.0 / num_segments] * num_segments
         segment_weights = [float(w) for w in segment_weights]
         if len(segment_weights) != num_segments or min(segment_weights) < 0:
-            raise ValueError(f"segment_weights: expected {num_segments} non-negative numbers, got {segment_weights}")
+            raise ValueError(
+                f"segment_weights: expected {num_segments} non-negative numbers, got {segment_weights}"
+            )
         self.num_segments = num_segments
         self.delta_t = delta_t
         self.velocity_weight = velocity_weight
@@ -157,7 +161,9 @@ class ConsistencyFlowMatching:
         """lambda_i (K,) on `like`'s device, in its dtype."""
         key = (like.device, like.dtype)
         if key not in self._segment_weight_tensors:
-            self._segment_weight_tensors[key] = torch.tensor(self.segment_weights, dtype=like.dtype, device=like.device)
+            self._segment_weight_tensors[key] = torch.tensor(
+                self.segment_weights, dtype=like.dtype, device=like.device
+            )
         return self._segment_weight_tensors[key]
 
     def sample_times(self, batch_size: int, device: torch.device) -> tuple[Tensor, Tensor]:
@@ -279,21 +285,33 @@ class ConsistencyFlowMatching:
             velocity_valid = valid * far_from_end.to(target.dtype)
         sample_weight = (self.num_segments * self._segment_weight_tensor(target))[segment][:, None, None]
         # "paper": the chunk's squared norms (Eq. 21-22) and the per-step ones (Eq. 25) from the means.
-        chunk_elements, step_elements = (horizon * action_dim, action_dim) if self.loss_reduction == "paper" else (1, 1)
+        chunk_elements, step_elements = (
+            (horizon * action_dim, action_dim) if self.loss_reduction == "paper" else (1, 1)
+        )
         element_count = (valid.sum() * action_dim).clamp(min=1)
         endpoint = chunk_elements * (sample_weight * valid * (f_t - f_r).square()).sum() / element_count
-        velocity = chunk_elements * (sample_weight * velocity_valid * (v_t - v_r).square()).sum() / element_count
+        velocity = (
+            chunk_elements * (sample_weight * velocity_valid * (v_t - v_r).square()).sum() / element_count
+        )
         cfm = endpoint + self.velocity_weight * velocity
 
         in_window = torch.zeros(horizon, dtype=target.dtype, device=target.device)
         in_window[start:stop] = 1
         window_valid = valid * in_window[None, :, None]
         decoded = pair.a_t + (1 - t3) * v_t  # Eq. 24: one Euler step from t to 1
-        acr = (window_valid * (decoded - target).square()).sum() / (window_valid.sum() * action_dim).clamp(min=1)
+        acr = (window_valid * (decoded - target).square()).sum() / (window_valid.sum() * action_dim).clamp(
+            min=1
+        )
         acr = step_elements * acr
 
         loss = cfm + self.acr_weight * acr
-        terms = {"loss": loss, "cfm_loss": cfm, "endpoint_loss": endpoint, "velocity_loss": velocity, "acr_loss": acr}
+        terms = {
+            "loss": loss,
+            "cfm_loss": cfm,
+            "endpoint_loss": endpoint,
+            "velocity_loss": velocity,
+            "acr_loss": acr,
+        }
         # One device-to-host copy for all the logs (five `.item()` calls would wait on the device five times).
         values = torch.stack([term.detach() for term in terms.values()]).tolist()
         return loss, dict(zip(terms, values, strict=True))
@@ -328,7 +346,11 @@ class ConsistencyFlowMatching:
 
     @torch.no_grad()
     def sample(
-        self, velocity_fn: VelocityFn, noise: Tensor, num_steps: int = 1, start_time: float | Tensor | None = None
+        self,
+        velocity_fn: VelocityFn,
+        noise: Tensor,
+        num_steps: int = 1,
+        start_time: float | Tensor | None = None,
     ) -> Tensor:
         """Integrate the flow from a_0 = noise to t = 1 with `num_steps` Euler steps.
 

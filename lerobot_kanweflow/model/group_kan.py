@@ -57,7 +57,9 @@ class ChannelAffinityModulation(nn.Module):
     def __init__(self, dim: int, reduction: int = 4):
         super().__init__()
         if reduction < 1 or dim // reduction < 1:
-            raise ValueError(f"channel_affinity_reduction: expected 1 <= reduction <= dim={dim}, got {reduction}")
+            raise ValueError(
+                f"channel_affinity_reduction: expected 1 <= reduction <= dim={dim}, got {reduction}"
+            )
         self.squeeze = Linear(dim, dim // reduction)
         self.activation = nn.SiLU()
         self.expand = Linear(dim // reduction, dim)
@@ -74,10 +76,14 @@ class ResidualCalibration(nn.Module):
     `transform` maps (B, T, C) -> (B, T, C) token-wise.
     """
 
-    def __init__(self, dim: int, transform: nn.Module, affinity_reduction: int | None, drop_path: float = 0.0):
+    def __init__(
+        self, dim: int, transform: nn.Module, affinity_reduction: int | None, drop_path: float = 0.0
+    ):
         super().__init__()
         self.transform = transform
-        self.cam = ChannelAffinityModulation(dim, affinity_reduction) if affinity_reduction is not None else None
+        self.cam = (
+            ChannelAffinityModulation(dim, affinity_reduction) if affinity_reduction is not None else None
+        )
         self.norm = nn.LayerNorm(dim)
         self.drop_path = DropPath(drop_path)
 
@@ -148,7 +154,9 @@ def build_calibration(
 ) -> nn.Module:
     """The calibration module named by `kind` (see the module docstring); (B, T, C) -> (B, T, C)."""
     if kind == "group_kan":
-        return GroupKAN(dim, groups, grid_size, spline_order, affinity_reduction, drop_path, hidden_ratio, num_layers)
+        return GroupKAN(
+            dim, groups, grid_size, spline_order, affinity_reduction, drop_path, hidden_ratio, num_layers
+        )
     if kind == "kan":
         return GroupKAN(dim, 1, grid_size, spline_order, None, drop_path, hidden_ratio, num_layers)
     if kind == "mlp":

@@ -66,7 +66,9 @@ class ImageEncoder(nn.Module):
     def forward(self, images: Tensor) -> Tensor:
         """images: (B, C, H, W) -> (B, out_dim)."""
         if images.ndim != 4 or images.shape[1] != self.in_channels:
-            raise ValueError(f"images: expected shape (B, {self.in_channels}, H, W), got {tuple(images.shape)}")
+            raise ValueError(
+                f"images: expected shape (B, {self.in_channels}, H, W), got {tuple(images.shape)}"
+            )
         if tuple(images.shape[-2:]) != self.resize:
             images = F.interpolate(images, size=self.resize, mode="bilinear", align_corners=False)
         return self.projection(self.trunk(images))

@@ -70,7 +70,9 @@ def uniform_b_spline_basis(
     """
     expanded = ((x - grid_low) / grid_step).unsqueeze(axis)
     dim = axis % expanded.ndim
-    index = torch.arange(num_bases, dtype=x.dtype, device=x.device).view(-1, *([1] * (expanded.ndim - 1 - dim)))
+    index = torch.arange(num_bases, dtype=x.dtype, device=x.device).view(
+        -1, *([1] * (expanded.ndim - 1 - dim))
+    )
     if spline_order == 0:
         offset = expanded - index
         return ((offset >= 0) & (offset < 1)).to(x.dtype)
@@ -196,9 +198,7 @@ class KAN(nn.Module):
             raise ValueError(f"widths: expected at least (in, out), got {widths}")
         self.layers = nn.Sequential(
             *(
-                KANLinear(
-                    n_in, n_out, grid_size, spline_order, grid_range, base_activation, groups=groups
-                )
+                KANLinear(n_in, n_out, grid_size, spline_order, grid_range, base_activation, groups=groups)
                 for n_in, n_out in zip(widths[:-1], widths[1:], strict=True)
             )
         )

@@ -57,13 +57,17 @@ class ObservationEncoder(nn.Module):
         super().__init__()
         image_shapes = dict(image_shapes or {})
         if state_dim is None and pointcloud_shape is None and not image_shapes:
-            raise ValueError("ObservationEncoder: expected at least one of state_dim, pointcloud_shape, image_shapes")
+            raise ValueError(
+                "ObservationEncoder: expected at least one of state_dim, pointcloud_shape, image_shapes"
+            )
         self.feature_dim = 0
         self.pointcloud_encoder = None
         if pointcloud_shape is not None:
             if len(pointcloud_shape) != 2:
                 raise ValueError(f"pointcloud_shape: expected (num_points, 3 | 6), got {pointcloud_shape}")
-            self.pointcloud_encoder = PointCloudEncoder(pointcloud_shape[1], pointcloud_hidden_dims, pointcloud_out_dim)
+            self.pointcloud_encoder = PointCloudEncoder(
+                pointcloud_shape[1], pointcloud_hidden_dims, pointcloud_out_dim
+            )
             self.feature_dim += pointcloud_out_dim
         self.state_encoder = None
         if state_dim is not None:
@@ -78,7 +82,9 @@ class ObservationEncoder(nn.Module):
             if len(shape) != 3:
                 raise ValueError(f"image_shapes[{key!r}]: expected (C, H, W), got {shape}")
             # ModuleDict keys may not contain '.', so encoders are stored by position.
-            self.image_encoders[str(index)] = ImageEncoder(shape[0], image_out_dim, image_resize, image_backbone)
+            self.image_encoders[str(index)] = ImageEncoder(
+                shape[0], image_out_dim, image_resize, image_backbone
+            )
             self.feature_dim += image_out_dim
 
     def _get(self, obs: dict[str, Tensor], key: str, trailing_dims: int) -> Tensor:
@@ -86,7 +92,9 @@ class ObservationEncoder(nn.Module):
             raise KeyError(f"{key}: missing from the observation batch (have {sorted(obs)})")
         value = obs[key]
         if value.ndim != 2 + trailing_dims:
-            raise ValueError(f"{key}: expected (B, n_obs, ...) with {trailing_dims} feature axes, got {tuple(value.shape)}")
+            raise ValueError(
+                f"{key}: expected (B, n_obs, ...) with {trailing_dims} feature axes, got {tuple(value.shape)}"
+            )
         return value
 
     def forward(self, obs: dict[str, Tensor]) -> Tensor:
@@ -100,7 +108,9 @@ class ObservationEncoder(nn.Module):
         if self.state_encoder is not None:
             state = self._get(obs, STATE_KEY, 1)
             if state.shape[-1] != self.state_dim:
-                raise ValueError(f"{STATE_KEY}: expected last dimension {self.state_dim}, got {tuple(state.shape)}")
+                raise ValueError(
+                    f"{STATE_KEY}: expected last dimension {self.state_dim}, got {tuple(state.shape)}"
+                )
             batch_steps = batch_steps or state.shape[:2]
             features.append(self.state_encoder(state.flatten(0, 1)))
         for index, key in enumerate(self.image_keys):

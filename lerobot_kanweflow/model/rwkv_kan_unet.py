@@ -136,14 +136,17 @@ class RWKVKANUNet(nn.Module):
                     hidden_ratio=kan_hidden_ratio,
                     num_layers=kan_layers,
                 )
-                blocks.append(RWKVKANBlock(in_dim if index == 0 else dim, dim, cond_dim, block_mixer, block_calibration))
+                blocks.append(
+                    RWKVKANBlock(in_dim if index == 0 else dim, dim, cond_dim, block_mixer, block_calibration)
+                )
             return nn.ModuleList(blocks)
 
         self.encoder = nn.ModuleList(
             stage(action_dim if s == 0 else dim, dim) for s, dim in enumerate(down_dims)
         )
         self.downsamplers = nn.ModuleList(
-            _TemporalResample(down_dims[s], down_dims[s + 1], upsample=False) for s in range(self.num_stages - 1)
+            _TemporalResample(down_dims[s], down_dims[s + 1], upsample=False)
+            for s in range(self.num_stages - 1)
         )
         # Decoder stages run from the second-deepest resolution back to the input one.
         decoder_levels = list(reversed(range(self.num_stages - 1)))
@@ -155,7 +158,9 @@ class RWKVKANUNet(nn.Module):
 
     def forward(self, sample: Tensor, timestep: Tensor, global_cond: Tensor) -> Tensor:
         """sample: (B, T, action_dim), timestep: (B,), global_cond: (B, global_cond_dim) -> (B, T, action_dim)."""
-        check_unet_inputs(sample, timestep, global_cond, self.action_dim, self.global_cond_dim, self.num_stages)
+        check_unet_inputs(
+            sample, timestep, global_cond, self.action_dim, self.global_cond_dim, self.num_stages
+        )
         cond = torch.cat([self.time_encoder(timestep).to(global_cond.dtype), global_cond], dim=-1)
         x = sample
         skips = []

@@ -20,7 +20,9 @@ def sinusoidal_embedding(t: Tensor, dim: int) -> Tensor:
     if dim < 4 or dim % 2 != 0:
         raise ValueError(f"dim: expected an even number >= 4 for sinusoidal features, got {dim}")
     half = dim // 2
-    frequencies = torch.exp(torch.arange(half, device=t.device, dtype=torch.float32) * (-math.log(10000.0) / (half - 1)))
+    frequencies = torch.exp(
+        torch.arange(half, device=t.device, dtype=torch.float32) * (-math.log(10000.0) / (half - 1))
+    )
     angles = t.float()[:, None] * frequencies[None, :]
     return torch.cat([angles.sin(), angles.cos()], dim=-1)
 

@@ -21,7 +21,12 @@ def check_horizon(horizon: int, num_stages: int) -> None:
 
 
 def check_unet_inputs(
-    sample: Tensor, timestep: Tensor, global_cond: Tensor, action_dim: int, global_cond_dim: int, num_stages: int
+    sample: Tensor,
+    timestep: Tensor,
+    global_cond: Tensor,
+    action_dim: int,
+    global_cond_dim: int,
+    num_stages: int,
 ) -> None:
     """The forward-signature checks of both UNets (ValueError naming the argument).
 
@@ -33,5 +38,7 @@ def check_unet_inputs(
     if timestep.shape != (batch,):
         raise ValueError(f"timestep: expected shape ({batch},), got {tuple(timestep.shape)}")
     if global_cond.shape != (batch, global_cond_dim):
-        raise ValueError(f"global_cond: expected shape ({batch}, {global_cond_dim}), got {tuple(global_cond.shape)}")
+        raise ValueError(
+            f"global_cond: expected shape ({batch}, {global_cond_dim}), got {tuple(global_cond.shape)}"
+        )
     check_horizon(sample.shape[1], num_stages)

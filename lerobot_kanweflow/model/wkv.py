@@ -57,7 +57,9 @@ def _scan_constants(horizon: int, device: torch.device, dtype: torch.dtype) -> t
             distance = (offset.abs() - 1).clamp_min(0).to(dtype)[..., None]
             is_self = (offset == 0).to(dtype)[..., None]
             visible = torch.stack([offset >= 0, offset <= 0])[..., None]
-            scan_bias = torch.zeros(visible.shape, dtype=dtype, device=device).masked_fill(~visible, float("-inf"))
+            scan_bias = torch.zeros(visible.shape, dtype=dtype, device=device).masked_fill(
+                ~visible, float("-inf")
+            )
         _SCAN_CONSTANTS[key] = (distance, is_self, scan_bias)
     return _SCAN_CONSTANTS[key]
 

@@ -24,9 +24,10 @@ import torch
 import torch.distributed as dist
 from huggingface_hub import save_torch_state_dict
 from huggingface_hub.constants import SAFETENSORS_SINGLE_FILE
-from lerobot.utils.constants import PRETRAINED_MODEL_DIR, TRAINING_STATE_DIR
 from safetensors.torch import load_file
 from torch import Tensor
+
+from lerobot.utils.constants import PRETRAINED_MODEL_DIR, TRAINING_STATE_DIR
 
 ONLINE_PREFIX = "model."
 TARGET_PREFIX = "target_model."
@@ -64,7 +65,9 @@ def _save_one_file(state: dict[str, Tensor], path: Path) -> None:
     tensors written once)."""
     total_bytes = sum(t.numel() * t.element_size() for t in state.values())
     pattern = path.stem + "{suffix}" + path.suffix
-    save_torch_state_dict(state, str(path.parent), filename_pattern=pattern, max_shard_size=max(total_bytes, 1))
+    save_torch_state_dict(
+        state, str(path.parent), filename_pattern=pattern, max_shard_size=max(total_bytes, 1)
+    )
 
 
 def save_policy_weights(state: dict[str, Tensor], save_directory: str | Path) -> None:

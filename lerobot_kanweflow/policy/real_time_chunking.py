@@ -13,7 +13,9 @@ import torch
 from torch import Tensor
 
 
-def leftover_prefix(prev_chunk_left_over: Tensor | None, batch_size: int, action_dim: int, like: Tensor) -> Tensor | None:
+def leftover_prefix(
+    prev_chunk_left_over: Tensor | None, batch_size: int, action_dim: int, like: Tensor
+) -> Tensor | None:
     """`prev_chunk_left_over` (K, A) or (B, K, A) as (B, K', A) on `like`'s device and dtype, without the
     engine's padding rows, or None when there is no leftover action."""
     if prev_chunk_left_over is None:
@@ -36,7 +38,9 @@ def leftover_prefix(prev_chunk_left_over: Tensor | None, batch_size: int, action
     return prefix[:, :length].to(device=like.device, dtype=like.dtype)
 
 
-def flow_start(noise: Tensor, prefix: Tensor | None, window_start: int, start_time: float) -> tuple[Tensor, float | None]:
+def flow_start(
+    noise: Tensor, prefix: Tensor | None, window_start: int, start_time: float
+) -> tuple[Tensor, float | None]:
     """Where the flow starts: `noise` itself (at t = eps, returned as None), or the path point at `start_time`.
 
     The leftover `prefix` (B, K, A) fills the executed window from its first step (`window_start`) on;

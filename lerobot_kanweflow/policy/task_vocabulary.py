@@ -45,7 +45,9 @@ def dataset_task_vocabulary(dataset_meta) -> list[str]:
     return [str(task) for task in ordered.index]
 
 
-def task_indices(tasks: str | Sequence[str], vocabulary: Sequence[str], batch_size: int | None = None) -> list[int]:
+def task_indices(
+    tasks: str | Sequence[str], vocabulary: Sequence[str], batch_size: int | None = None
+) -> list[int]:
     """Positions of `tasks` in `vocabulary`: one per batch element.
 
     tasks: one string, or a list of one (LeRobot's batch step wraps a frame's string so), for every

@@ -32,6 +32,7 @@ import logging
 from functools import cached_property
 
 import numpy as np
+
 from lerobot.robots.robot import Robot
 from lerobot.utils.decorators import check_if_already_connected, check_if_not_connected
 
@@ -183,7 +184,13 @@ class MetaworldSimRobot(Robot):
         self._gripper = float(command[3])
         if info.get("success") and not self._succeeded:
             self._succeeded = True
-            logger.info("%s: %s succeeded after %d steps (episode %d)", self, self._env.task, self._steps, self._episode)
+            logger.info(
+                "%s: %s succeeded after %d steps (episode %d)",
+                self,
+                self._env.task,
+                self._steps,
+                self._episode,
+            )
         return dict(zip(ACTION_NAMES, map(float, command), strict=True))
 
     # --- Camera calibration.

@@ -37,7 +37,9 @@ from lerobot_kanweflow.serving.pickle_machine import (
     expect_args,
 )
 
-NUMERIC_TYPESTRS = frozenset({"b1", "i1", "i2", "i4", "i8", "u1", "u2", "u4", "u8", "f2", "f4", "f8", "c8", "c16"})
+NUMERIC_TYPESTRS = frozenset(
+    {"b1", "i1", "i2", "i4", "i8", "u1", "u2", "u4", "u8", "f2", "f4", "f8", "c8", "c16"}
+)
 SCALAR_TYPES = frozenset(np.dtype(typestr).type for typestr in NUMERIC_TYPESTRS)
 BYTE_ORDERS = frozenset({"<", ">", "|", "="})
 MAX_NDIM = 32
@@ -65,8 +67,15 @@ TORCH_STORAGE_DTYPES = {
 
 
 def _numeric_dtype(value, what: str) -> np.dtype:
-    if not isinstance(value, np.dtype) or value.kind not in "biufc" or value.hasobject or value.fields is not None:
-        raise RefusedMessage(f"{what}: the dtype must be a bool or numeric numpy dtype, got {describe(value)}")
+    if (
+        not isinstance(value, np.dtype)
+        or value.kind not in "biufc"
+        or value.hasobject
+        or value.fields is not None
+    ):
+        raise RefusedMessage(
+            f"{what}: the dtype must be a bool or numeric numpy dtype, got {describe(value)}"
+        )
     return value
 
 
@@ -96,7 +105,9 @@ def numpy_array(
     built = dtype.newbyteorder("=") if native else dtype
     if count == 0:
         return np.empty(shape, dtype=built, order=order)
-    return np.frombuffer(data, dtype=dtype, count=count).reshape(shape, order=order).astype(built, order=order)
+    return (
+        np.frombuffer(data, dtype=dtype, count=count).reshape(shape, order=order).astype(built, order=order)
+    )
 
 
 class PendingArray(Pending):
@@ -110,7 +121,9 @@ class PendingArray(Pending):
             raise RefusedMessage(f"a numpy array's is_fortran must be a bool, got {describe(is_fortran)}")
         what = "numpy array"
         order = "F" if is_fortran else "C"
-        return numpy_array(machine, data, _numeric_dtype(dtype, what), _shape(shape, what), order, native=True)
+        return numpy_array(
+            machine, data, _numeric_dtype(dtype, what), _shape(shape, what), order, native=True
+        )
 
 
 class PendingDtype(Pending):
@@ -126,12 +139,23 @@ class PendingDtype(Pending):
         version, order, subarray, names, fields, elsize, alignment, flags = state
         # What numpy writes for a bool or numeric dtype: no subarray, fields, size or flags of its own.
         if not (
-            type(version) is int and version == 3 and type(order) is str and order in BYTE_ORDERS
-            and subarray is None and names is None and fields is None
-            and type(elsize) is int and elsize == -1 and type(alignment) is int and alignment == -1
-            and type(flags) is int and flags == 0
+            type(version) is int
+            and version == 3
+            and type(order) is str
+            and order in BYTE_ORDERS
+            and subarray is None
+            and names is None
+            and fields is None
+            and type(elsize) is int
+            and elsize == -1
+            and type(alignment) is int
+            and alignment == -1
+            and type(flags) is int
+            and flags == 0
         ):
-            raise RefusedMessage(f"numpy dtype {self.typestr}: a state other than numpy's for a bool or numeric dtype")
+            raise RefusedMessage(
+                f"numpy dtype {self.typestr}: a state other than numpy's for a bool or numeric dtype"
+            )
         dtype = np.dtype(self.typestr)
         return dtype.newbyteorder(order) if order in "<>" else dtype
 
@@ -140,10 +164,16 @@ def _reconstruct(machine, args):
     cls, shape, typecode = expect_args(args, 3, "numpy's _reconstruct")
     if (
         cls is not NDARRAY
-        or type(shape) is not tuple or len(shape) != 1 or type(shape[0]) is not int or shape[0] != 0
-        or type(typecode) is not bytes or typecode != b"b"
+        or type(shape) is not tuple
+        or len(shape) != 1
+        or type(shape[0]) is not int
+        or shape[0] != 0
+        or type(typecode) is not bytes
+        or typecode != b"b"
     ):
-        raise RefusedMessage("numpy's _reconstruct is called as numpy pickles an array: (ndarray, (0,), b'b')")
+        raise RefusedMessage(
+            "numpy's _reconstruct is called as numpy pickles an array: (ndarray, (0,), b'b')"
+        )
     return PendingArray()
 
 
@@ -197,15 +227,27 @@ class TensorStorage(Intermediate):
 
 def _storage_id(machine, pid) -> StorageId:
     if not (
-        type(pid) is tuple and len(pid) == 6 and type(pid[0]) is str and pid[0] == "storage"
-        and isinstance(pid[1], StorageType) and type(pid[2]) is str and type(pid[3]) is str and pid[3] == "cpu"
-        and type(pid[4]) is int and pid[4] >= 0 and pid[5] is None
+        type(pid) is tuple
+        and len(pid) == 6
+        and type(pid[0]) is str
+        and pid[0] == "storage"
+        and isinstance(pid[1], StorageType)
+        and type(pid[2]) is str
+        and type(pid[3]) is str
+        and pid[3] == "cpu"
+        and type(pid[4]) is int
+        and pid[4] >= 0
+        and pid[5] is None
     ):
-        raise RefusedMessage("a tensor storage's persistent id must be ('storage', <storage type>, key, 'cpu', numel, None)")
+        raise RefusedMessage(
+            "a tensor storage's persistent id must be ('storage', <storage type>, key, 'cpu', numel, None)"
+        )
     return StorageId(pid[2], pid[1].dtype, pid[4])
 
 
-STORAGE_FORMAT_CONSTRUCTORS = {("torch", name): StorageType(name, dtype) for name, dtype in TORCH_STORAGE_DTYPES.items()}
+STORAGE_FORMAT_CONSTRUCTORS = {
+    ("torch", name): StorageType(name, dtype) for name, dtype in TORCH_STORAGE_DTYPES.items()
+}
 
 
 def _load_from_bytes(machine, args) -> TensorStorage:
@@ -215,19 +257,27 @@ def _load_from_bytes(machine, args) -> TensorStorage:
     file = io.BytesIO(data)
     reader = machine.nested(STORAGE_FORMAT_CONSTRUCTORS, persistent_load=_storage_id)
     magic, version, system = reader.load(file), reader.load(file), reader.load(file)
-    if not (type(magic) is int and magic == TORCH_LEGACY_MAGIC and type(version) is int and version == TORCH_LEGACY_VERSION):
+    if not (
+        type(magic) is int
+        and magic == TORCH_LEGACY_MAGIC
+        and type(version) is int
+        and version == TORCH_LEGACY_VERSION
+    ):
         raise RefusedMessage("a tensor storage not in torch.save's legacy format")
     if type(system) is not dict or system.get("little_endian") is not True:
         raise RefusedMessage("a tensor storage saved on a big-endian machine")
     storage, keys = reader.load(file), reader.load(file)
     if (
         type(storage) is not StorageId
-        or type(keys) is not list or len(keys) != 1 or type(keys[0]) is not str or keys[0] != storage.key
+        or type(keys) is not list
+        or len(keys) != 1
+        or type(keys[0]) is not str
+        or keys[0] != storage.key
     ):
         raise RefusedMessage("a tensor storage's data must be one storage")
     itemsize = torch.empty((), dtype=storage.dtype).element_size()
     numel = int.from_bytes(file.read(8), "little", signed=True)
-    raw = memoryview(data)[file.tell():]  # the elements, not copied before they are checked and charged
+    raw = memoryview(data)[file.tell() :]  # the elements, not copied before they are checked and charged
     if numel != storage.numel or len(raw) != numel * itemsize:
         raise RefusedMessage(
             f"a tensor storage of {storage.numel} {storage.dtype} elements: {numel} elements and {len(raw)} bytes of data"
@@ -243,11 +293,15 @@ def _rebuild_tensor(machine, args) -> torch.Tensor:
         raise RefusedMessage(f"torch's _rebuild_tensor_v2 takes 6 or 7 arguments, got {len(args)}")
     storage, offset, size, stride, requires_grad, backward_hooks = args[:6]
     if type(storage) is not TensorStorage:
-        raise RefusedMessage(f"a tensor's storage must come from torch.storage._load_from_bytes, got {describe(storage)}")
+        raise RefusedMessage(
+            f"a tensor's storage must come from torch.storage._load_from_bytes, got {describe(storage)}"
+        )
     what = "torch tensor"
     size, stride = _shape(size, what), _shape(stride, what)
     if type(offset) is not int or offset < 0 or len(stride) != len(size) or type(requires_grad) is not bool:
-        raise RefusedMessage("a tensor's offset, size, stride and requires_grad must be an int, two tuples alike and a bool")
+        raise RefusedMessage(
+            "a tensor's offset, size, stride and requires_grad must be an int, two tuples alike and a bool"
+        )
     if type(backward_hooks) is not OrderedDict or backward_hooks:
         raise RefusedMessage("a tensor with backward hooks")
     if len(args) == 7 and args[6] is not None and not (type(args[6]) is dict and not args[6]):
@@ -258,11 +312,15 @@ def _rebuild_tensor(machine, args) -> torch.Tensor:
     else:
         extent = offset
     if extent > numel:
-        raise RefusedMessage(f"a tensor of size {size}, stride {stride} and offset {offset} beyond its {numel} elements")
+        raise RefusedMessage(
+            f"a tensor of size {size}, stride {stride} and offset {offset} beyond its {numel} elements"
+        )
     # Nor may it show more elements than the storage holds: a stride of 0 repeats one element over any
     # size, and whatever copies the tensor (torch.stack, numpy, the processors) allocates the full size.
     if math.prod(size) > numel:
-        raise RefusedMessage(f"a tensor of size {size} (stride {stride}) shows more elements than its storage's {numel}")
+        raise RefusedMessage(
+            f"a tensor of size {size} (stride {stride}) shows more elements than its storage's {numel}"
+        )
     machine.budget.charge(ARRAY_OVERHEAD_BYTES, "a torch tensor")
     tensor = storage.flat.as_strided(size, stride, offset)
     if requires_grad:
@@ -286,5 +344,7 @@ CONSTRUCTORS = {
         }.items()
     },
     ("torch._utils", "_rebuild_tensor_v2"): Constructor("torch's _rebuild_tensor_v2", call=_rebuild_tensor),
-    ("torch.storage", "_load_from_bytes"): Constructor("torch.storage._load_from_bytes", call=_load_from_bytes),
+    ("torch.storage", "_load_from_bytes"): Constructor(
+        "torch.storage._load_from_bytes", call=_load_from_bytes
+    ),
 }

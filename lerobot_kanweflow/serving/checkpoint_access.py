@@ -12,6 +12,7 @@ import json
 from pathlib import Path
 
 import torch
+
 from lerobot.utils.constants import POLICY_POSTPROCESSOR_DEFAULT_NAME, POLICY_PREPROCESSOR_DEFAULT_NAME
 
 REFUSED_CHECKPOINT = (
@@ -19,7 +20,9 @@ REFUSED_CHECKPOINT = (
     "--checkpoint_root (a path relative to that root, or absolute inside it) whose processors use registered steps"
 )
 CHECKPOINT_FILES = ("config.json", "model.safetensors")
-PROCESSOR_FILES = tuple(f"{name}.json" for name in (POLICY_PREPROCESSOR_DEFAULT_NAME, POLICY_POSTPROCESSOR_DEFAULT_NAME))
+PROCESSOR_FILES = tuple(
+    f"{name}.json" for name in (POLICY_PREPROCESSOR_DEFAULT_NAME, POLICY_POSTPROCESSOR_DEFAULT_NAME)
+)
 
 
 class CheckpointRefused(ValueError):
@@ -60,7 +63,11 @@ def servable_checkpoint(root: Path, path) -> Path:
         if unregistered:
             raise CheckpointRefused(f"{file} names processor steps by import path {unregistered}")
         for state_file in state_files:
-            if type(state_file) is not str or Path(state_file).name != state_file or state_file in ("", ".", ".."):
+            if (
+                type(state_file) is not str
+                or Path(state_file).name != state_file
+                or state_file in ("", ".", "..")
+            ):
                 raise CheckpointRefused(f"{file} names a state file outside its directory: {state_file!r}")
             _inside(directory / state_file, root, str(directory / state_file))
     return directory
@@ -73,11 +80,13 @@ def validated_device(device: str) -> str:
         return "cpu"
     if device == "mps" and torch.backends.mps.is_available():
         return "mps"
-    if device == "cuda" or (device.startswith("cuda:") and device[5:].isdigit() and device[5:] == str(int(device[5:]))):
-        if torch.cuda.is_available():
-            index = torch.cuda.current_device() if device == "cuda" else int(device[5:])
-            if index < torch.cuda.device_count():
-                return f"cuda:{index}"
+    named_cuda = device == "cuda" or (
+        device.startswith("cuda:") and device[5:].isdigit() and device[5:] == str(int(device[5:]))
+    )
+    if named_cuda and torch.cuda.is_available():
+        index = torch.cuda.current_device() if device == "cuda" else int(device[5:])
+        if index < torch.cuda.device_count():
+            return f"cuda:{index}"
     available = ["cpu", *(f"cuda:{i}" for i in range(torch.cuda.device_count()))]
     if torch.backends.mps.is_available():
         available.append("mps")

@@ -27,12 +27,18 @@ def receive_message(chunks, max_bytes: int) -> bytes:
     received = 0
     for chunk in chunks:
         state = chunk.transfer_state
-        if state not in (TransferState.TRANSFER_BEGIN, TransferState.TRANSFER_MIDDLE, TransferState.TRANSFER_END):
+        if state not in (
+            TransferState.TRANSFER_BEGIN,
+            TransferState.TRANSFER_MIDDLE,
+            TransferState.TRANSFER_END,
+        ):
             raise StreamRefused(f"unknown transfer state {state}")
         data = chunk.data
         received += len(data)
         if received > max_bytes:
-            raise StreamTooLarge(f"the stream carried more than {max_bytes} bytes (--limits.max_message_bytes)")
+            raise StreamTooLarge(
+                f"the stream carried more than {max_bytes} bytes (--limits.max_message_bytes)"
+            )
         if state == TransferState.TRANSFER_BEGIN:
             parts = []
         parts.append(data)

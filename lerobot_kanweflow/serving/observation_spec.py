@@ -23,6 +23,7 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
+
 from lerobot.configs.types import FeatureType, PolicyFeature
 
 from lerobot_kanweflow.constants import OBS_POINTCLOUD, is_image_key
@@ -104,8 +105,13 @@ def _names(client_features, frame_key: str, size: int) -> tuple[str, ...]:
             f"the checkpoint reads {frame_key} ({size},): lerobot_features[{frame_key!r}]['names'] must list the "
             f"{size} robot keys of its entries"
         )
-    if not all(type(name) is str and 0 < len(name) <= MAX_NAME_CHARS for name in names) or len(set(names)) != size:
-        raise ObservationRefused(f"lerobot_features[{frame_key!r}]['names'] must be {size} distinct non-empty str")
+    if (
+        not all(type(name) is str and 0 < len(name) <= MAX_NAME_CHARS for name in names)
+        or len(set(names)) != size
+    ):
+        raise ObservationRefused(
+            f"lerobot_features[{frame_key!r}]['names'] must be {size} distinct non-empty str"
+        )
     return tuple(names)
 
 
@@ -130,7 +136,9 @@ class ObservationSpec:
         sources: dict[str, str] = {}
         for source, target in rename_map.items():
             if target in sources:
-                raise ObservationRefused(f"rename_map maps both {sources[target]!r} and {source!r} to {target!r}")
+                raise ObservationRefused(
+                    f"rename_map maps both {sources[target]!r} and {source!r} to {target!r}"
+                )
             sources[target] = source
         self.features: list[VectorFeature | ArrayFeature] = []
         for key, feature in input_features.items():
@@ -148,13 +156,19 @@ class ObservationSpec:
                     )
                 channels, height, width = shape
                 self.features.append(
-                    ArrayFeature(frame_key, frame_key[len(CAMERA_PREFIX):], (height, width, channels), CAMERA_DTYPES)
+                    ArrayFeature(
+                        frame_key, frame_key[len(CAMERA_PREFIX) :], (height, width, channels), CAMERA_DTYPES
+                    )
                 )
             elif len(shape) == 1:
                 self.features.append(VectorFeature(frame_key, _names(client_features, frame_key, shape[0])))
             else:
-                raise ObservationRefused(f"the checkpoint reads {key} {shape}, which a robot's observation does not give")
-        self.frame_bytes = sum(math.prod(feature.shape) * PROCESSED_ITEMSIZE for feature in processed.values())
+                raise ObservationRefused(
+                    f"the checkpoint reads {key} {shape}, which a robot's observation does not give"
+                )
+        self.frame_bytes = sum(
+            math.prod(feature.shape) * PROCESSED_ITEMSIZE for feature in processed.values()
+        )
         self.raw_bytes = sum(feature.raw_bytes for feature in self.features)
 
     def frame(self, raw: dict) -> dict[str, np.ndarray]:

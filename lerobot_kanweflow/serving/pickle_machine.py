@@ -90,7 +90,9 @@ class Budget:
     """Bytes the objects of one message may take, dict/set insertions it may make and the thread CPU time
     (`time.thread_time()`) by which decoding must end (shared by nested loads)."""
 
-    def __init__(self, max_bytes: int, max_entries: int, cpu_deadline: float = float("inf"), max_cpu_s: float = 0.0):
+    def __init__(
+        self, max_bytes: int, max_entries: int, cpu_deadline: float = float("inf"), max_cpu_s: float = 0.0
+    ):
         self.max_bytes = max_bytes
         self.max_entries = max_entries
         self.cpu_deadline = cpu_deadline
@@ -109,13 +111,17 @@ class Budget:
     def check_time(self) -> None:
         """Refuse the message past its CPU deadline; else let any thread waiting for the GIL take it."""
         if time.thread_time() > self.cpu_deadline:
-            raise RefusedMessage(f"decoding the message took more than {self.max_cpu_s} s of CPU time (--decode.max_cpu_s)")
+            raise RefusedMessage(
+                f"decoding the message took more than {self.max_cpu_s} s of CPU time (--decode.max_cpu_s)"
+            )
         time.sleep(0)
 
     def count_entry(self) -> None:
         self.entries += 1
         if self.entries > self.max_entries:
-            raise RefusedMessage(f"more than {self.max_entries} dict or set entries in one message (--decode.max_entries)")
+            raise RefusedMessage(
+                f"more than {self.max_entries} dict or set entries in one message (--decode.max_entries)"
+            )
 
 
 class Intermediate:
@@ -161,7 +167,9 @@ def check_key(key) -> None:
     kind = type(key)
     if kind is str or kind is float or kind is bool or key is None or (kind is int and -INT64 <= key < INT64):
         return
-    raise RefusedMessage(f"a dict key or set element must be a str, 64-bit int, float, bool or None, got {describe(key)}")
+    raise RefusedMessage(
+        f"a dict key or set element must be a str, 64-bit int, float, bool or None, got {describe(key)}"
+    )
 
 
 def expect_args(args: tuple, count: int, name: str) -> tuple:
@@ -195,9 +203,13 @@ class PickleMachine:
         self.persistent_load = persistent_load
         self.shareable_types = ATOM_TYPES | frozenset(shareable_types)
 
-    def nested(self, constructors: Mapping[tuple[str, str], Constructor], persistent_load: Callable | None = None):
+    def nested(
+        self, constructors: Mapping[tuple[str, str], Constructor], persistent_load: Callable | None = None
+    ):
         """A machine for a pickle embedded in this message's data, within this message's budget."""
-        return PickleMachine(constructors, self.limits, self.budget, (), persistent_load, self.shareable_types)
+        return PickleMachine(
+            constructors, self.limits, self.budget, (), persistent_load, self.shareable_types
+        )
 
     def load(self, file):
         """The object of the next pickle in `file` (read up to and including its STOP opcode)."""
@@ -246,7 +258,9 @@ class PickleMachine:
             else:
                 yield opcode, opcode.arg.reader(file)
 
-    def _read_sized(self, file, name: str, prefix: int, signed: bool, kind: type, per_byte: int, per_object: int):
+    def _read_sized(
+        self, file, name: str, prefix: int, signed: bool, kind: type, per_byte: int, per_object: int
+    ):
         length = int.from_bytes(file.read(prefix), "little", signed=signed)
         if length < 0:
             raise RefusedMessage(f"{name} with a negative length")
@@ -469,7 +483,9 @@ class PickleMachine:
         if not isinstance(constructor, Constructor):
             raise RefusedMessage(f"calling {describe(constructor)}: only allow-listed globals are called")
         if type(args) is not tuple:
-            raise RefusedMessage(f"{constructor.name} called with {describe(args)} instead of an argument tuple")
+            raise RefusedMessage(
+                f"{constructor.name} called with {describe(args)} instead of an argument tuple"
+            )
         return constructor, args
 
     def _op_REDUCE(self, _):
@@ -484,7 +500,9 @@ class PickleMachine:
         kwargs = self.stack.pop()
         constructor, args = self._constructor_and_args(self.stack.pop())
         if type(kwargs) is not dict:
-            raise RefusedMessage(f"{constructor.name} instantiated with {describe(kwargs)} instead of keyword arguments")
+            raise RefusedMessage(
+                f"{constructor.name} instantiated with {describe(kwargs)} instead of keyword arguments"
+            )
         self.stack.append(constructor.new(self, args, kwargs))
 
     def _op_BUILD(self, _):
@@ -540,7 +558,9 @@ class PickleMachine:
                 open_ids.discard(key)
                 height = 1 + max((heights.get(id(child), 0) for child in self._children(value)), default=0)
                 if height > self.limits.max_depth:
-                    raise RefusedMessage(f"containers nested more than {self.limits.max_depth} deep (--decode.max_depth)")
+                    raise RefusedMessage(
+                        f"containers nested more than {self.limits.max_depth} deep (--decode.max_depth)"
+                    )
                 heights[key] = height
                 continue
             open_ids.add(key)
@@ -570,5 +590,7 @@ class PickleMachine:
 
 # Opcode name -> the method performing it (e.g. "SETITEMS" -> PickleMachine._op_SETITEMS).
 OPCODE_HANDLERS = {
-    name[len("_op_"):]: getattr(PickleMachine, name) for name in dir(PickleMachine) if name.startswith("_op_")
+    name[len("_op_") :]: getattr(PickleMachine, name)
+    for name in dir(PickleMachine)
+    if name.startswith("_op_")
 }

@@ -95,15 +95,24 @@ class KANWeFlowPolicyServerConfig(PolicyServerConfig):
     """LeRobot's `PolicyServerConfig` (same flags), bound to the loopback interface by default, plus where
     checkpoints may come from, optional token and TLS, and the limits on what clients may hold."""
 
-    host: str = field(default="127.0.0.1", metadata={"help": "Address to bind to (127.0.0.1: this machine only)"})
+    host: str = field(
+        default="127.0.0.1", metadata={"help": "Address to bind to (127.0.0.1: this machine only)"}
+    )
     checkpoint_root: str = field(
         default=".",
-        metadata={"help": "Serve only checkpoints under this directory (a client's relative path is taken from it)"},
+        metadata={
+            "help": "Serve only checkpoints under this directory (a client's relative path is taken from it)"
+        },
     )
     auth_token_file: str | None = field(
-        default=None, metadata={"help": "File holding a token every RPC must carry (metadata 'authorization: Bearer <token>')"}
+        default=None,
+        metadata={
+            "help": "File holding a token every RPC must carry (metadata 'authorization: Bearer <token>')"
+        },
     )
-    tls_cert: str | None = field(default=None, metadata={"help": "PEM certificate chain: serve TLS (with --tls_key)"})
+    tls_cert: str | None = field(
+        default=None, metadata={"help": "PEM certificate chain: serve TLS (with --tls_key)"}
+    )
     tls_key: str | None = field(default=None, metadata={"help": "PEM private key of --tls_cert"})
     limits: ServerLimits = field(default_factory=ServerLimits)
     decode: DecodeLimits = field(default_factory=DecodeLimits)
@@ -168,7 +177,11 @@ class ClientSession(PolicyServer):
     """LeRobot's `PolicyServer` state for one client, with KAN-We-Flow's observation handling."""
 
     def __init__(
-        self, config: KANWeFlowPolicyServerConfig, policies: PolicyCache, checkpoint_root: Path, deadlines: StreamDeadlines
+        self,
+        config: KANWeFlowPolicyServerConfig,
+        policies: PolicyCache,
+        checkpoint_root: Path,
+        deadlines: StreamDeadlines,
     ):
         super().__init__(config)
         self._policies = policies
@@ -190,8 +203,13 @@ class ClientSession(PolicyServer):
             device = validated_device(specs.device)
         except ValueError as error:
             context.abort(grpc.StatusCode.INVALID_ARGUMENT, str(error))
-        if specs.actions_per_chunk < 1 or not all(type(v) is str for v in (*specs.rename_map, *specs.rename_map.values())):
-            context.abort(grpc.StatusCode.INVALID_ARGUMENT, "actions_per_chunk must be >= 1 and rename_map a dict of str")
+        if specs.actions_per_chunk < 1 or not all(
+            type(v) is str for v in (*specs.rename_map, *specs.rename_map.values())
+        ):
+            context.abort(
+                grpc.StatusCode.INVALID_ARGUMENT,
+                "actions_per_chunk must be >= 1 and rename_map a dict of str",
+            )
         loaded = self._load(specs, device, context.peer())
         if loaded is None:
             context.abort(grpc.StatusCode.INVALID_ARGUMENT, REFUSED_CHECKPOINT)
@@ -272,14 +290,20 @@ class ClientSession(PolicyServer):
             with self._deadlines.limit(context, limits.stream_timeout_s):
                 return receive_message(request_iterator, limits.max_message_bytes)
         except grpc.RpcError:
-            logger.warning("%s: observation stream cancelled (client gone or past --limits.stream_timeout_s=%s)",
-                           context.peer(), limits.stream_timeout_s)
+            logger.warning(
+                "%s: observation stream cancelled (client gone or past --limits.stream_timeout_s=%s)",
+                context.peer(),
+                limits.stream_timeout_s,
+            )
             return None
         except StreamRefused as error:
             refused = error
         logger.warning("%s: refused an observation stream: %s", context.peer(), refused)
         too_large = isinstance(refused, StreamTooLarge)
-        context.abort(grpc.StatusCode.RESOURCE_EXHAUSTED if too_large else grpc.StatusCode.INVALID_ARGUMENT, str(refused))
+        context.abort(
+            grpc.StatusCode.RESOURCE_EXHAUSTED if too_large else grpc.StatusCode.INVALID_ARGUMENT,
+            str(refused),
+        )
 
     def _obs_sanity_checks(self, obs: TimedObservation, previous_obs: TimedObservation) -> bool:
         with self._predicted_timesteps_lock:
@@ -372,7 +396,9 @@ class KANWeFlowPolicyServer(services_pb2_grpc.AsyncInferenceServicer):
             return call(session)
 
 
-def start_server(config: KANWeFlowPolicyServerConfig, port: int | None = None) -> tuple[grpc.Server, KANWeFlowPolicyServer, int]:
+def start_server(
+    config: KANWeFlowPolicyServerConfig, port: int | None = None
+) -> tuple[grpc.Server, KANWeFlowPolicyServer, int]:
     """Start the gRPC server on `config.host` and `port` (default `config.port`; 0 picks a free one).
 
     Returns the running gRPC server, its servicer and the port it is bound to.
@@ -383,8 +409,9 @@ def start_server(config: KANWeFlowPolicyServerConfig, port: int | None = None) -
             "kanweflow-policy-server is bound to %s, not a loopback address: anyone who reaches that port can "
             "drive the robot%s. Use 127.0.0.1 with an SSH tunnel, or a firewalled network.",
             config.host,
-            "" if config.auth_token_file else " (the server has no authentication; it decodes only the protocol's "
-            "own types)",
+            ""
+            if config.auth_token_file
+            else " (the server has no authentication; it decodes only the protocol's own types)",
         )
         if config.auth_token_file and not tls:
             logger.warning("the token travels in clear text without --tls_cert/--tls_key")

@@ -12,6 +12,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 
 import torch
+
 from lerobot.async_inference.helpers import RemotePolicyConfig, TimedAction, TimedObservation
 from lerobot.configs.types import FeatureType, PolicyFeature
 
@@ -44,7 +45,9 @@ STR = FieldType("a str", lambda value: type(value) is str)
 DICT = FieldType("a dict", lambda value: type(value) is dict or type(value) is OrderedDict)
 TENSOR = FieldType("a torch tensor", lambda value: type(value) is torch.Tensor)
 FEATURE_TYPE = FieldType("a FeatureType", lambda value: type(value) is FeatureType)
-SHAPE = FieldType("a tuple of ints", lambda value: type(value) is tuple and all(type(size) is int for size in value))
+SHAPE = FieldType(
+    "a tuple of ints", lambda value: type(value) is tuple and all(type(size) is int for size in value)
+)
 
 MESSAGE_FIELDS: dict[type, dict[str, FieldType]] = {
     TimedObservation: {"timestamp": NUMBER, "timestep": INT, "observation": DICT, "must_go": BOOL},
@@ -92,7 +95,9 @@ class PendingMessage(Pending):
 def _message_constructor(cls: type) -> Constructor:
     def new(machine, args, kwargs):
         if args or kwargs:
-            raise RefusedMessage(f"{cls.__name__} is unpickled without arguments, got {len(args) + len(kwargs)}")
+            raise RefusedMessage(
+                f"{cls.__name__} is unpickled without arguments, got {len(args) + len(kwargs)}"
+            )
         return PendingMessage(cls)
 
     return Constructor(f"{cls.__module__}.{cls.__name__}", new=new)

@@ -115,7 +115,10 @@ def loads(data: bytes, limits: DecodeLimits | None = None):
     if not isinstance(data, (bytes, bytearray, memoryview)):
         raise RefusedMessage(f"a message is bytes, got {describe(data)}")
     budget = Budget(
-        limits.allocation_budget(len(data)), limits.max_entries, time.thread_time() + limits.max_cpu_s, limits.max_cpu_s
+        limits.allocation_budget(len(data)),
+        limits.max_entries,
+        time.thread_time() + limits.max_cpu_s,
+        limits.max_cpu_s,
     )
     machine = PickleMachine(
         CONSTRUCTORS, limits, budget, protocol_types.FIELDED_TYPES, shareable_types=SHAREABLE_TYPES

@@ -56,7 +56,12 @@ class SessionRegistry:
     """Sessions made by `make_session()` on `open(peer)`, used through `admit(peer)`; `stop()` is called on a
     session when it is replaced or ended."""
 
-    def __init__(self, limits: ServerLimits, make_session: Callable[[], object], clock: Callable[[], float] = time.monotonic):
+    def __init__(
+        self,
+        limits: ServerLimits,
+        make_session: Callable[[], object],
+        clock: Callable[[], float] = time.monotonic,
+    ):
         self.limits = limits
         self._make_session = make_session
         self._clock = clock
@@ -77,7 +82,9 @@ class SessionRegistry:
             if len(same_host) >= self.limits.max_sessions_per_host:
                 ended.append(self._end_idle(same_host, now, f"host {host} has {len(same_host)} sessions"))
             if len(self._slots) >= self.limits.max_sessions:
-                ended.append(self._end_idle(list(self._slots), now, f"the server has {len(self._slots)} sessions"))
+                ended.append(
+                    self._end_idle(list(self._slots), now, f"the server has {len(self._slots)} sessions")
+                )
             session = self._make_session()
             self._slots[peer] = _Slot(session, now)
         for slot in ended:
@@ -86,8 +93,10 @@ class SessionRegistry:
 
     def _end_idle(self, peers: list[str], now: float, why: str) -> "_Slot":
         idle = [
-            p for p in peers
-            if self._slots[p].in_flight == 0 and now - self._slots[p].last_active >= self.limits.session_idle_s
+            p
+            for p in peers
+            if self._slots[p].in_flight == 0
+            and now - self._slots[p].last_active >= self.limits.session_idle_s
         ]
         if not idle:
             raise SessionsExhausted(

@@ -29,7 +29,9 @@ class StreamDeadlines:
     def limit(self, context, seconds: float) -> Iterator[None]:
         with self._condition:
             if self._thread is None:
-                self._thread = threading.Thread(target=self._watch, name="kanweflow-stream-deadlines", daemon=True)
+                self._thread = threading.Thread(
+                    target=self._watch, name="kanweflow-stream-deadlines", daemon=True
+                )
                 self._thread.start()
             entry = next(self._ids)
             self._open[entry] = context

@@ -40,7 +40,9 @@ def server_credentials(cert_path: str, key_path: str) -> grpc.ServerCredentials:
 
 
 def _refuse(request_or_iterator, context):
-    context.abort(grpc.StatusCode.UNAUTHENTICATED, "missing or wrong token (metadata 'authorization: Bearer <token>')")
+    context.abort(
+        grpc.StatusCode.UNAUTHENTICATED, "missing or wrong token (metadata 'authorization: Bearer <token>')"
+    )
 
 
 class TokenInterceptor(grpc.ServerInterceptor):
@@ -54,7 +56,9 @@ class TokenInterceptor(grpc.ServerInterceptor):
         if handler is None:
             return None
         supplied = [
-            value for key, value in handler_call_details.invocation_metadata or () if key == TOKEN_METADATA_KEY
+            value
+            for key, value in handler_call_details.invocation_metadata or ()
+            if key == TOKEN_METADATA_KEY
         ]
         value = supplied[0] if len(supplied) == 1 else ""
         if hmac.compare_digest(value.encode() if isinstance(value, str) else value, self._expected):

@@ -13,6 +13,7 @@ import time
 from collections import OrderedDict
 
 import numpy as np
+
 from lerobot.async_inference.helpers import TimedObservation
 
 PROTO_2 = b"\x80\x02"
@@ -37,7 +38,12 @@ def numpy_reconstruct():
 
 def observation_pickle(observation: dict, step: int = 0, **fields) -> bytes:
     """A `TimedObservation` pickle as LeRobot's client writes it (`pickle.dumps`, default protocol)."""
-    values = dict(timestamp=time.time(), timestep=step, observation=observation, must_go=True) | fields
+    values = {
+        "timestamp": time.time(),
+        "timestep": step,
+        "observation": observation,
+        "must_go": True,
+    } | fields
     return pickle.dumps(TimedObservation(**values))
 
 
@@ -71,7 +77,9 @@ def negative_offset():
 def hidden_object_field():
     """A structured dtype with an object field whose has-object flag is cleared in its pickled state,
     then an array of it over raw bytes: numpy takes b'AAAAAAAA' for an object pointer."""
-    dtype = Reduce(np.dtype, ("V8", False, True), state=(3, "|", None, ("a",), {"a": (np.dtype("O"), 0)}, 8, 1, 0))
+    dtype = Reduce(
+        np.dtype, ("V8", False, True), state=(3, "|", None, ("a",), {"a": (np.dtype("O"), 0)}, 8, 1, 0)
+    )
     return Reduce(numpy_reconstruct(), (np.ndarray, (0,), b"b"), state=(1, (1,), dtype, False, b"A" * 8))
 
 
@@ -109,7 +117,9 @@ def mutations_of_globals():
             "lerobot.async_inference.helpers", "TimedObservation", {"get_observation": OrderedDict}
         ),
         # The server's own action pickles lose their fields (`__getstate__` gives an empty state).
-        "TimedAction": build_on_global("lerobot.async_inference.helpers", "TimedAction", {"__getstate__": OrderedDict}),
+        "TimedAction": build_on_global(
+            "lerobot.async_inference.helpers", "TimedAction", {"__getstate__": OrderedDict}
+        ),
         # `metadata` loses its default: every later tensor in a message fails to unpickle.
         "_rebuild_tensor_v2": build_on_global("torch._utils", "_rebuild_tensor_v2", {"__defaults__": ()}),
     }
@@ -136,8 +146,14 @@ def shared_bytes_arrays(data_bytes: int, copies: int) -> bytes:
     data = b"\x01" * data_bytes
     dtype = np.dtype(">u2")
     return pickle.dumps(
-        [Reduce(numpy_reconstruct(), (np.ndarray, (0,), b"b"), state=(1, (data_bytes // 2,), dtype, False, data))
-         for _ in range(copies)],
+        [
+            Reduce(
+                numpy_reconstruct(),
+                (np.ndarray, (0,), b"b"),
+                state=(1, (data_bytes // 2,), dtype, False, data),
+            )
+            for _ in range(copies)
+        ],
         protocol=4,
     )
 
@@ -145,9 +161,13 @@ def shared_bytes_arrays(data_bytes: int, copies: int) -> bytes:
 # 5. A dict whose int keys all hash alike: building it takes time quadratic in its size.
 def colliding_int_keys(count: int) -> bytes:
     modulus = 2**61 - 1  # hash(k * modulus) == 0 for every int k
-    items = b"".join(b"\x8a" + bytes([len(key)]) + key + b"N" for key in (
-        (k * modulus).to_bytes(((k * modulus).bit_length() + 8) // 8, "little", signed=True) for k in range(1, count + 1)
-    ))
+    items = b"".join(
+        b"\x8a" + bytes([len(key)]) + key + b"N"
+        for key in (
+            (k * modulus).to_bytes(((k * modulus).bit_length() + 8) // 8, "little", signed=True)
+            for k in range(1, count + 1)
+        )
+    )
     return PROTO_2 + b"}(" + items + b"u" + STOP
 
 
@@ -162,13 +182,13 @@ def mutations(data: bytes, count: int, seed: int):
             for _ in range(rng.randint(1, 4)):
                 mutated[rng.randrange(len(mutated))] = rng.randrange(256)
         elif kind == "truncate":
-            del mutated[rng.randrange(1, len(mutated)):]
+            del mutated[rng.randrange(1, len(mutated)) :]
         elif kind == "insert":
             at = rng.randrange(len(mutated))
             mutated[at:at] = bytes(rng.randrange(256) for _ in range(rng.randint(1, 8)))
         else:
             start = rng.randrange(len(mutated))
-            piece = mutated[start:start + rng.randint(1, 32)]
+            piece = mutated[start : start + rng.randint(1, 32)]
             at = rng.randrange(len(mutated))
             mutated[at:at] = piece * rng.randint(1, 4)
         yield kind, bytes(mutated)
@@ -180,15 +200,19 @@ def zero_stride_tensor(rows: int = 1 << 25, cols: int = 3):
     that become rows x cols x 4 bytes wherever the tensor is copied."""
     import torch
 
-    return Reduce(torch._utils._rebuild_tensor_v2,
-                  (torch.zeros(1)._typed_storage(), 0, (rows, cols), (0, 0), False, OrderedDict()))
+    return Reduce(
+        torch._utils._rebuild_tensor_v2,
+        (torch.zeros(1)._typed_storage(), 0, (rows, cols), (0, 0), False, OrderedDict()),
+    )
 
 
 def strided_tensor(storage_elements: int, size: tuple, stride: tuple, offset: int = 0):
     import torch
 
-    return Reduce(torch._utils._rebuild_tensor_v2,
-                  (torch.arange(float(storage_elements))._typed_storage(), offset, size, stride, False, OrderedDict()))
+    return Reduce(
+        torch._utils._rebuild_tensor_v2,
+        (torch.arange(float(storage_elements))._typed_storage(), offset, size, stride, False, OrderedDict()),
+    )
 
 
 def shared_nested_list(depth: int = 13, fan_out: int = 10) -> list:
@@ -207,7 +231,7 @@ def cpu_heavy_stream(nbytes: int) -> bytes:
 
 def string_of(nbytes: int) -> bytes:
     """A pickled str of nbytes of UTF-8, one 4-byte character among ASCII: the str takes 4 bytes per character."""
-    text = "\U0001F600" + "a" * (nbytes - 4)
+    text = "\U0001f600" + "a" * (nbytes - 4)
     return PROTO_2 + b"\x8d" + len(text.encode()).to_bytes(8, "little") + text.encode() + STOP
 
 
@@ -215,7 +239,9 @@ def string_of(nbytes: int) -> bytes:
 FUZZ_DTYPES = ["i1", "f2", "?", "c8", ">f4", "f8", "i8", "u2"]
 
 
-def mutated_observations(valid: dict, state_names: list[str], cloud_shape: tuple[int, int], count: int, seed: int):
+def mutated_observations(
+    valid: dict, state_names: list[str], cloud_shape: tuple[int, int], count: int, seed: int
+):
     """`count` mutations of the observation `valid` (state scalars at `state_names`, a `pointcloud` of
     `cloud_shape`), each one value changed as an attacker would change it: sharing through the memo,
     tensor strides, array sizes and dtypes, missing, renamed or extra keys, values of other types.
@@ -231,11 +257,13 @@ def mutated_observations(valid: dict, state_names: list[str], cloud_shape: tuple
 
     def sharing():
         key = some_key()
-        shared = rng.choice([
-            lambda: shared_nested_list(rng.randint(2, 13), rng.randint(2, 10)),
-            lambda: [valid["pointcloud"]] * rng.randint(2, 50),
-            lambda: {"a": (shared := list(range(8))), "b": shared},
-        ])()
+        shared = rng.choice(
+            [
+                lambda: shared_nested_list(rng.randint(2, 13), rng.randint(2, 10)),
+                lambda: [valid["pointcloud"]] * rng.randint(2, 50),
+                lambda: {"a": (shared := list(range(8))), "b": shared},
+            ]
+        )()
         if rng.random() < 0.3:  # the very array of the cloud, under a second key
             return True, {**valid, "pointcloud": (cloud := valid["pointcloud"].copy()), "extra": cloud}
         return True, {**valid, key: shared}
@@ -254,10 +282,20 @@ def mutated_observations(valid: dict, state_names: list[str], cloud_shape: tuple
         return not (key == "extra" and fits), {**valid, key: strided_tensor(elements, size, step)}
 
     def size():
-        shape = rng.choice([
-            (0, dims), (1, dims), (points - 1, dims), (points + 1, dims), (4 * points, dims), (1 << 16, dims),
-            (points,), (points, dims, 1), (points, 6 if dims == 3 else 3), (points * dims,),
-        ])
+        shape = rng.choice(
+            [
+                (0, dims),
+                (1, dims),
+                (points - 1, dims),
+                (points + 1, dims),
+                (4 * points, dims),
+                (1 << 16, dims),
+                (points,),
+                (points, dims, 1),
+                (points, 6 if dims == 3 else 3),
+                (points * dims,),
+            ]
+        )
         return True, {**valid, "pointcloud": np.zeros(shape, dtype=np.float32)}
 
     def dtype():
@@ -265,7 +303,10 @@ def mutated_observations(valid: dict, state_names: list[str], cloud_shape: tuple
         if rng.random() < 0.5:
             # numpy pickles an array's bytes in its own byte order and the decoder builds it in the native one.
             native = np.dtype(typestr).newbyteorder("=")
-            return native not in (np.float32, np.float64), {**valid, "pointcloud": valid["pointcloud"].astype(typestr)}
+            return native not in (np.float32, np.float64), {
+                **valid,
+                "pointcloud": valid["pointcloud"].astype(typestr),
+            }
         value = np.array(1, dtype=typestr)[()] if rng.random() < 0.5 else np.ones(3, dtype=typestr)
         refused = not isinstance(value, np.generic) or value.dtype.kind not in "iuf"
         return refused, {**valid, rng.choice(state_names): value}
@@ -284,7 +325,9 @@ def mutated_observations(valid: dict, state_names: list[str], cloud_shape: tuple
             mutated |= {f"extra_{i}": float(i) for i in range(rng.randint(1, 1000))}
             return False, mutated
         if kind == 3:
-            mutated[rng.choice(state_names)] = rng.choice(["0.5", None, True, [0.5], (0.5,), {"v": 0.5}, b"\x00"])
+            mutated[rng.choice(state_names)] = rng.choice(
+                ["0.5", None, True, [0.5], (0.5,), {"v": 0.5}, b"\x00"]
+            )
             return True, mutated
         mutated[rng.choice(state_names)] = rng.choice([2**70, -(2**63), 1e308, float("nan")])
         return False, mutated

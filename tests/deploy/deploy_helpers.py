@@ -17,7 +17,13 @@ from pathlib import Path
 
 import pytest
 from lerobot_cli import BIN, ENV, run, train_flags
-from synthetic_dataset import ACTION_DIM, STATE_DIM, TINY_POINTS, make_tiny_pointcloud_dataset, write_synthetic_dataset
+from synthetic_dataset import (
+    ACTION_DIM,
+    STATE_DIM,
+    TINY_POINTS,
+    make_tiny_pointcloud_dataset,
+    write_synthetic_dataset,
+)
 
 from lerobot_kanweflow.robots.metaworld_sim_robot import ACTION_NAMES, STATE_NAMES
 
@@ -39,13 +45,13 @@ def sim_robot_config(tmp_dir: Path, **overrides):
     """A `MetaworldSimRobotConfig` with the tests' small frames, its LeRobot calibration dir in `tmp_dir`."""
     from lerobot_kanweflow.robots import MetaworldSimRobotConfig
 
-    kwargs = dict(
-        task=SIM_TASK,
-        camera=SIM_CAMERA,
-        image_size=SIM_IMAGE_SIZE,
-        num_points=SIM_POINTS,
-        calibration_dir=Path(tmp_dir) / "lerobot_calibration",
-    )
+    kwargs = {
+        "task": SIM_TASK,
+        "camera": SIM_CAMERA,
+        "image_size": SIM_IMAGE_SIZE,
+        "num_points": SIM_POINTS,
+        "calibration_dir": Path(tmp_dir) / "lerobot_calibration",
+    }
     kwargs.update(overrides)
     return MetaworldSimRobotConfig(**kwargs)
 
@@ -68,8 +74,16 @@ def make_tiny_image_dataset(root: Path, repo_id="local/tiny_sim_images"):
 
     assert len(STATE_NAMES) == STATE_DIM and len(ACTION_NAMES) == ACTION_DIM
     write_synthetic_dataset(
-        root, repo_id, num_episodes=2, episode_length=16, num_points=None, image_key=f"observation.images.{SIM_CAMERA}",
-        image_size=SIM_IMAGE_SIZE, state_names=STATE_NAMES, action_names=ACTION_NAMES, task="reach",
+        root,
+        repo_id,
+        num_episodes=2,
+        episode_length=16,
+        num_points=None,
+        image_key=f"observation.images.{SIM_CAMERA}",
+        image_size=SIM_IMAGE_SIZE,
+        state_names=STATE_NAMES,
+        action_names=ACTION_NAMES,
+        task="reach",
     )
     return LeRobotDataset(repo_id, root=root)
 
@@ -93,7 +107,9 @@ def _cloud_dataset():
 @functools.cache
 def image_checkpoint() -> Path:
     """A tiny KAN-We-Flow checkpoint trained on `observation.state` + `observation.images.corner2`."""
-    return _train(_image_dataset(), "image_policy", [f"--policy.image_resize_shape=[{SIM_IMAGE_SIZE},{SIM_IMAGE_SIZE}]"])
+    return _train(
+        _image_dataset(), "image_policy", [f"--policy.image_resize_shape=[{SIM_IMAGE_SIZE},{SIM_IMAGE_SIZE}]"]
+    )
 
 
 @functools.cache
@@ -103,7 +119,10 @@ def task_conditioned_image_checkpoint() -> Path:
     return _train(
         _image_dataset(),
         "task_image_policy",
-        [f"--policy.image_resize_shape=[{SIM_IMAGE_SIZE},{SIM_IMAGE_SIZE}]", "--policy.task_conditioning=true"],
+        [
+            f"--policy.image_resize_shape=[{SIM_IMAGE_SIZE},{SIM_IMAGE_SIZE}]",
+            "--policy.task_conditioning=true",
+        ],
     )
 
 
@@ -148,12 +167,25 @@ def recorded_rgbd_dataset():
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     root = _WORKDIR / "rgbd_data"
-    run([
-        sys.executable, "-m", "lerobot_kanweflow.scripts.kanweflow_record", "--env.type=metaworld_pointcloud", f"--env.task={SIM_TASK}",
-        f"--env.camera_name={SIM_CAMERA}", f"--env.image_size={SIM_IMAGE_SIZE}", f"--env.num_points={SIM_POINTS}",
-        "--env.include_depth=true", "--env.include_pixels=true", "--env.episode_length=80",
-        "--dataset.repo_id=local/sim_rgbd", f"--dataset.root={root}", "--dataset.num_episodes=2", "--dataset.video=false",
-    ])
+    run(
+        [
+            sys.executable,
+            "-m",
+            "lerobot_kanweflow.scripts.kanweflow_record",
+            "--env.type=metaworld_pointcloud",
+            f"--env.task={SIM_TASK}",
+            f"--env.camera_name={SIM_CAMERA}",
+            f"--env.image_size={SIM_IMAGE_SIZE}",
+            f"--env.num_points={SIM_POINTS}",
+            "--env.include_depth=true",
+            "--env.include_pixels=true",
+            "--env.episode_length=80",
+            "--dataset.repo_id=local/sim_rgbd",
+            f"--dataset.root={root}",
+            "--dataset.num_episodes=2",
+            "--dataset.video=false",
+        ]
+    )
     return LeRobotDataset("local/sim_rgbd", root=root)
 
 
@@ -166,25 +198,37 @@ def _input_features(**features) -> str:
 @functools.cache
 def depth_checkpoint() -> Path:
     """A tiny checkpoint trained on state + the recorded `corner2_depth` frames with the robot's calibration."""
-    return _train(recorded_rgbd_dataset(), "depth_policy", [
-        f"--policy.depth.calibration_path={robot_calibration_file()}",
-        f"--policy.depth.num_points={SIM_POINTS}",
-        _input_features(**{
-            "observation.state": ("STATE", (STATE_DIM,)),
-            DEPTH_KEY: ("VISUAL", (1, SIM_IMAGE_SIZE, SIM_IMAGE_SIZE)),
-        }),
-    ])
+    return _train(
+        recorded_rgbd_dataset(),
+        "depth_policy",
+        [
+            f"--policy.depth.calibration_path={robot_calibration_file()}",
+            f"--policy.depth.num_points={SIM_POINTS}",
+            _input_features(
+                **{
+                    "observation.state": ("STATE", (STATE_DIM,)),
+                    DEPTH_KEY: ("VISUAL", (1, SIM_IMAGE_SIZE, SIM_IMAGE_SIZE)),
+                }
+            ),
+        ],
+    )
 
 
 @functools.cache
 def env_cloud_checkpoint() -> Path:
     """A tiny checkpoint trained on state + the env's recorded clouds (the point-cloud env's default data)."""
-    return _train(recorded_rgbd_dataset(), "env_cloud_policy", [
-        _input_features(**{
-            "observation.state": ("STATE", (STATE_DIM,)),
-            "observation.pointcloud": ("STATE", (SIM_POINTS, 3)),
-        }),
-    ])
+    return _train(
+        recorded_rgbd_dataset(),
+        "env_cloud_policy",
+        [
+            _input_features(
+                **{
+                    "observation.state": ("STATE", (STATE_DIM,)),
+                    "observation.pointcloud": ("STATE", (SIM_POINTS, 3)),
+                }
+            ),
+        ],
+    )
 
 
 def rollout(checkpoint, tmp_path, *flags) -> tuple[str, dict[str, int]]:

@@ -28,13 +28,15 @@ def _counted(owner, name: str, key: str) -> None:
 
 
 def install() -> None:
-    from lerobot_kanweflow.modeling_kanweflow import KANWeFlowModel, KANWeFlowPolicy
     from lerobot_kanweflow.depth.processor import DepthToPointCloudStep
+    from lerobot_kanweflow.modeling_kanweflow import KANWeFlowModel, KANWeFlowPolicy
 
     _counted(KANWeFlowPolicy, "predict_action_chunk", "chunks")
     _counted(KANWeFlowModel, "velocity", "network")
     _counted(DepthToPointCloudStep, "observation", "clouds")
-    atexit.register(lambda: print("KANWEFLOW_PROBE " + " ".join(f"{k}={v}" for k, v in COUNTS.items()), flush=True))
+    atexit.register(
+        lambda: print("KANWEFLOW_PROBE " + " ".join(f"{k}={v}" for k, v in COUNTS.items()), flush=True)
+    )
 
 
 if __name__ == "__main__":

@@ -67,4 +67,6 @@ def test_compiled_chunks_equal_eager_chunks():
     prev = torch.rand(2, 3, ACTION_DIM) * 2 - 1
     for kwargs in ({}, {"inference_delay": 1, "prev_chunk_left_over": prev}):
         expected = eager.predict_action_chunk(window(2), noise=noise, **kwargs)
-        torch.testing.assert_close(compiled.predict_action_chunk(window(2), noise=noise, **kwargs), expected, rtol=1e-4, atol=1e-5)
+        torch.testing.assert_close(
+            compiled.predict_action_chunk(window(2), noise=noise, **kwargs), expected, rtol=1e-4, atol=1e-5
+        )

@@ -38,8 +38,14 @@ def lerobot_async(tmp_path_factory):
         from lerobot_kanweflow.serving import policy_server
     finally:
         os.chdir(cwd)
-    return {"helpers": helpers, "robot_client": robot_client, "pb2": services_pb2, "grpc": services_pb2_grpc,
-            "transport": utils, "server": policy_server}
+    return {
+        "helpers": helpers,
+        "robot_client": robot_client,
+        "pb2": services_pb2,
+        "grpc": services_pb2_grpc,
+        "transport": utils,
+        "server": policy_server,
+    }
 
 
 @pytest.fixture(scope="module")
@@ -55,7 +61,11 @@ def server(lerobot_async, checkpoint_root):
     # Every test here opens its own client on 127.0.0.1 within seconds: room for all their sessions.
     limits = ServerLimits(max_sessions=32, max_sessions_per_host=32)
     config = module.KANWeFlowPolicyServerConfig(
-        fps=10, inference_latency=0.0, obs_queue_timeout=1.0, checkpoint_root=str(checkpoint_root), limits=limits
+        fps=10,
+        inference_latency=0.0,
+        obs_queue_timeout=1.0,
+        checkpoint_root=str(checkpoint_root),
+        limits=limits,
     )
     grpc_server, servicer, port = module.start_server(config, port=0)
     yield {"servicer": servicer, "address": f"127.0.0.1:{port}"}
@@ -67,7 +77,9 @@ def robot(tmp_path_factory):
     from lerobot.robots import make_robot_from_config
 
     robot = make_robot_from_config(
-        sim_robot_config(tmp_path_factory.mktemp("server_robot"), use_rgb=False, use_depth=False, pointcloud=True)
+        sim_robot_config(
+            tmp_path_factory.mktemp("server_robot"), use_rgb=False, use_depth=False, pointcloud=True
+        )
     )
     robot.connect()
     yield robot
@@ -88,7 +100,9 @@ class Client:
         specs = helpers.RemotePolicyConfig(
             policy_type, str(checkpoint), helpers.map_robot_keys_to_lerobot_features(robot), 3, "cpu"
         )
-        self.stub.SendPolicyInstructions(self.m["pb2"].PolicySetup(data=pickle.dumps(specs)), timeout=DEADLINE_S)
+        self.stub.SendPolicyInstructions(
+            self.m["pb2"].PolicySetup(data=pickle.dumps(specs)), timeout=DEADLINE_S
+        )
 
     def send_bytes(self, data: bytes):
         chunks = self.m["transport"].send_bytes_in_chunks(data, self.m["pb2"].Observation)
@@ -155,10 +169,15 @@ def test_round_trip_with_the_observation_history_kept_per_client(lerobot_async, 
 
 
 def hand_made_observation(value: float) -> dict:
-    return {**dict.fromkeys(STATE_NAMES, value), "pointcloud": np.full((SIM_POINTS, 3), value, dtype=np.float32)}
+    return {
+        **dict.fromkeys(STATE_NAMES, value),
+        "pointcloud": np.full((SIM_POINTS, 3), value, dtype=np.float32),
+    }
 
 
-def test_a_client_that_disconnects_mid_episode_does_not_break_the_next(lerobot_async, server, robot, checkpoint):
+def test_a_client_that_disconnects_mid_episode_does_not_break_the_next(
+    lerobot_async, server, robot, checkpoint
+):
     first = Client(lerobot_async, server["address"])
     first.setup(robot, checkpoint)
     for step in range(4):
@@ -203,8 +222,12 @@ def test_a_pickle_that_would_run_code_is_refused_and_the_server_keeps_serving(
     marker = tmp_path / "code_ran"
     try:
         client.setup(robot, checkpoint)
-        for send in (client.send_bytes, lambda data: client.stub.SendPolicyInstructions(
-                lerobot_async["pb2"].PolicySetup(data=data), timeout=DEADLINE_S)):
+        for send in (
+            client.send_bytes,
+            lambda data: client.stub.SendPolicyInstructions(
+                lerobot_async["pb2"].PolicySetup(data=data), timeout=DEADLINE_S
+            ),
+        ):
             with pytest.raises(grpc.RpcError) as refused:
                 send(pickle.dumps(RunsCode(marker)))
             assert refused.value.code() == grpc.StatusCode.INVALID_ARGUMENT
@@ -256,12 +279,17 @@ def test_the_server_serves_kanweflow_only(lerobot_async, server, robot, checkpoi
     try:
         with pytest.raises(grpc.RpcError) as refused:
             client.setup(robot, checkpoint, policy_type="act")
-        assert refused.value.code() == grpc.StatusCode.INVALID_ARGUMENT and "kanweflow" in refused.value.details()
+        assert (
+            refused.value.code() == grpc.StatusCode.INVALID_ARGUMENT
+            and "kanweflow" in refused.value.details()
+        )
     finally:
         client.close()
 
 
-def test_a_task_conditioned_checkpoint_acts_on_the_clients_task_and_refuses_another(lerobot_async, robot, tmp_path):
+def test_a_task_conditioned_checkpoint_acts_on_the_clients_task_and_refuses_another(
+    lerobot_async, robot, tmp_path
+):
     from deploy_helpers import task_conditioned_cloud_checkpoint
 
     module = lerobot_async["server"]
@@ -328,6 +356,7 @@ def test_a_depth_checkpoint_is_served_from_the_robots_depth_frames(lerobot_async
     import shutil
 
     from deploy_helpers import SIM_IMAGE_SIZE, depth_checkpoint
+
     from lerobot.robots import make_robot_from_config
 
     module = lerobot_async["server"]
@@ -383,7 +412,9 @@ def test_a_server_bound_to_localhost_counts_this_machine_as_one_host(lerobot_asy
     from lerobot_kanweflow.serving.limits import ServerLimits
 
     limits = ServerLimits(max_sessions=8, max_sessions_per_host=1)
-    config = module.KANWeFlowPolicyServerConfig(host="localhost", checkpoint_root=str(checkpoint_root), limits=limits)
+    config = module.KANWeFlowPolicyServerConfig(
+        host="localhost", checkpoint_root=str(checkpoint_root), limits=limits
+    )
     grpc_server, _, port = module.start_server(config, port=0)
     channels = [grpc.insecure_channel(f"{address}:{port}") for address in ("127.0.0.1", "[::1]")]
     try:
@@ -428,13 +459,23 @@ def test_the_command_takes_lerobots_policy_server_flags(lerobot_async, monkeypat
     usage = capsys.readouterr().out
     for flag in (field.name for field in dataclasses.fields(PolicyServerConfig)):
         assert f"--{flag}" in usage
-    for flag in ("checkpoint_root", "auth_token_file", "tls_cert", "tls_key", "limits.max_message_bytes",
-                 "limits.stream_timeout_s", "limits.max_sessions_per_host", "decode.max_depth"):
+    for flag in (
+        "checkpoint_root",
+        "auth_token_file",
+        "tls_cert",
+        "tls_key",
+        "limits.max_message_bytes",
+        "limits.stream_timeout_s",
+        "limits.max_sessions_per_host",
+        "decode.max_depth",
+    ):
         assert f"--{flag}" in usage
 
 
 @pytest.mark.parametrize("failure", [MemoryError, RecursionError, ValueError])
-def test_every_decode_failure_is_answered_invalid_argument(lerobot_async, server, robot, checkpoint, monkeypatch, failure):
+def test_every_decode_failure_is_answered_invalid_argument(
+    lerobot_async, server, robot, checkpoint, monkeypatch, failure
+):
     """Whatever decoding raises (a MemoryError under a memory cap, a RecursionError), the client is told
     INVALID_ARGUMENT, not UNKNOWN, and the server serves the next message."""
     from lerobot_kanweflow.serving import restricted_pickle
@@ -466,10 +507,29 @@ def self_signed_certificate(directory):
         pytest.skip("needs the openssl command to make a certificate")
     cert, key = directory / "cert.pem", directory / "key.pem"
     subprocess.run(
-        ["openssl", "req", "-x509", "-newkey", "ec", "-pkeyopt", "ec_paramgen_curve:prime256v1", "-nodes",
-         "-keyout", str(key), "-out", str(cert), "-days", "1", "-subj", "/CN=localhost",
-         "-addext", "subjectAltName=DNS:localhost,IP:127.0.0.1"],
-        check=True, capture_output=True, timeout=60,
+        [
+            "openssl",
+            "req",
+            "-x509",
+            "-newkey",
+            "ec",
+            "-pkeyopt",
+            "ec_paramgen_curve:prime256v1",
+            "-nodes",
+            "-keyout",
+            str(key),
+            "-out",
+            str(cert),
+            "-days",
+            "1",
+            "-subj",
+            "/CN=localhost",
+            "-addext",
+            "subjectAltName=DNS:localhost,IP:127.0.0.1",
+        ],
+        check=True,
+        capture_output=True,
+        timeout=60,
     )
     return cert, key
 
@@ -506,15 +566,19 @@ def test_a_token_and_tls_when_configured(lerobot_async, checkpoint_root, tmp_pat
         address = f"127.0.0.1:{plain_port}"
         assert ready(grpc.insecure_channel(address)) == grpc.StatusCode.UNAUTHENTICATED
         assert ready(grpc.insecure_channel(address), metadata=[("authorization", "Bearer wrong")]) == (
-            grpc.StatusCode.UNAUTHENTICATED)
+            grpc.StatusCode.UNAUTHENTICATED
+        )
         assert ready(grpc.insecure_channel(address), metadata=[("authorization", "Bearer s3cret-token")]) == (
-            grpc.StatusCode.OK)
+            grpc.StatusCode.OK
+        )
 
         address = f"127.0.0.1:{tls_port}"
         ssl = grpc.ssl_channel_credentials(root_certificates=cert.read_bytes())
         assert ready(grpc.insecure_channel(address)) == grpc.StatusCode.UNAVAILABLE  # no TLS: no connection
         assert ready(grpc.secure_channel(address, ssl)) == grpc.StatusCode.UNAUTHENTICATED
-        with_token = grpc.composite_channel_credentials(ssl, grpc.access_token_call_credentials("s3cret-token"))
+        with_token = grpc.composite_channel_credentials(
+            ssl, grpc.access_token_call_credentials("s3cret-token")
+        )
         assert ready(grpc.secure_channel(address, with_token)) == grpc.StatusCode.OK
     finally:
         plain.stop(grace=None)

@@ -10,6 +10,7 @@ import attack_payloads as payloads
 import numpy as np
 import pytest
 import torch
+
 from lerobot.async_inference.helpers import RemotePolicyConfig, TimedAction, TimedObservation
 from lerobot.configs.types import FeatureType, PolicyFeature
 from lerobot.utils.feature_utils import hw_to_dataset_features
@@ -57,14 +58,22 @@ def assert_same(a, b):
 @pytest.mark.parametrize("protocol", PROTOCOLS)
 def test_the_protocol_messages_load_as_with_pickle(protocol):
     features = hw_to_dataset_features(
-        {"shoulder_pan.pos": float, "front": (2, 3, 3), "front_depth": (2, 2, 1)}, "observation", use_video=False
+        {"shoulder_pan.pos": float, "front": (2, 3, 3), "front_depth": (2, 2, 1)},
+        "observation",
+        use_video=False,
     )
     features["typed"] = PolicyFeature(type=FeatureType.VISUAL, shape=(3, 2, 3))
     messages = [
         observation_message(),
         RemotePolicyConfig("kanweflow", "user/checkpoint", features, 3, "cpu", {"a": "b"}),
         [TimedAction(timestamp=1.0, timestep=i, action=torch.randn(4)) for i in range(3)],
-        {"set": {1, 2}, "frozen": frozenset({"x"}), "complex": 1 + 2j, "bytes": b"\x00\xff", "array": bytearray(b"ab")},
+        {
+            "set": {1, 2},
+            "frozen": frozenset({"x"}),
+            "complex": 1 + 2j,
+            "bytes": b"\x00\xff",
+            "array": bytearray(b"ab"),
+        },
     ]
     for message in messages:
         data = pickle.dumps(message, protocol=protocol)
@@ -122,6 +131,7 @@ def test_classes_outside_the_protocol_are_refused():
 
 # Hostile messages: the decoder refuses each before it builds anything harmful.
 
+
 def limits(**overrides):
     from lerobot_kanweflow.serving.limits import DecodeLimits
 
@@ -147,8 +157,14 @@ def watch_numpy_constructors(monkeypatch) -> list[str]:
 
         return record
 
-    for module, name in [(np, "ndarray"), (np, "frombuffer"), (np, "empty"), (multiarray, "_reconstruct"),
-                         (multiarray, "scalar"), (numeric, "_frombuffer")]:
+    for module, name in [
+        (np, "ndarray"),
+        (np, "frombuffer"),
+        (np, "empty"),
+        (multiarray, "_reconstruct"),
+        (multiarray, "scalar"),
+        (numeric, "_frombuffer"),
+    ]:
         monkeypatch.setattr(module, name, recorder(name))
     return calls
 
@@ -166,10 +182,16 @@ def test_crashing_arrays_are_refused_before_numpy_builds_anything(name, monkeypa
 
 @pytest.mark.parametrize("target", ["TimedObservation", "TimedAction", "_rebuild_tensor_v2"])
 def test_build_on_a_global_is_refused_and_changes_nothing(target):
-    before = {name: vars(cls).copy() for name, cls in (("TimedObservation", TimedObservation), ("TimedAction", TimedAction))}
+    before = {
+        name: vars(cls).copy()
+        for name, cls in (("TimedObservation", TimedObservation), ("TimedAction", TimedAction))
+    }
     defaults = torch._utils._rebuild_tensor_v2.__defaults__
     assert "BUILD" in refused(payloads.mutations_of_globals()[target])
-    assert {name: vars(cls) for name, cls in (("TimedObservation", TimedObservation), ("TimedAction", TimedAction))} == before
+    assert {
+        name: vars(cls)
+        for name, cls in (("TimedObservation", TimedObservation), ("TimedAction", TimedAction))
+    } == before
     assert torch._utils._rebuild_tensor_v2.__defaults__ == defaults
     # BUILD twice on one message, or on a finished one, is refused too.
     twice = pickle.dumps(TimedAction(timestamp=0.0, timestep=0, action=torch.zeros(1)), protocol=2)
@@ -196,7 +218,9 @@ def test_dict_and_set_entries_are_bounded():
     many_small = pickle.dumps([dict.fromkeys(range(100)) for _ in range(50)])
     assert "--decode.max_entries" in refused(many_small, max_entries=2000)
     assert len(restricted_pickle.loads(many_small)) == 50
-    assert "dict key" in refused(payloads.colliding_int_keys(20_000))  # refused at the first key, none inserted
+    assert "dict key" in refused(
+        payloads.colliding_int_keys(20_000)
+    )  # refused at the first key, none inserted
 
 
 def test_allocation_is_bounded_by_the_message_size():
@@ -254,8 +278,15 @@ def test_anything_but_an_atom_reached_twice_is_refused():
     assert time.process_time() - started < 1
     array, tensor = np.arange(3.0), torch.arange(3.0)
     inner = [1.0, 2.0]
-    for value in ([inner, inner], {"a": inner, "b": [inner]}, (inner, inner), [array, array], {"a": tensor, "b": tensor},
-                  [{"x": 1}] * 2, {"a": {"k": 1}, "b": None, "c": None}):
+    for value in (
+        [inner, inner],
+        {"a": inner, "b": [inner]},
+        (inner, inner),
+        [array, array],
+        {"a": tensor, "b": tensor},
+        [{"x": 1}] * 2,
+        {"a": {"k": 1}, "b": None, "c": None},
+    ):
         if not isinstance(value, dict) or len(value) != 3:
             for protocol in PROTOCOLS:
                 assert "twice" in refused(pickle.dumps(value, protocol=protocol)), value
@@ -314,8 +345,13 @@ def test_decoding_stops_at_its_cpu_deadline():
 
 def test_message_fields_are_type_checked():
     observation = TimedObservation(timestamp=1.0, timestep=0, observation={}, must_go=True)
-    for field_name, value in [("timestep", "7"), ("timestep", 2**70), ("observation", [1]), ("must_go", 1),
-                              ("timestamp", "now")]:
+    for field_name, value in [
+        ("timestep", "7"),
+        ("timestep", 2**70),
+        ("observation", [1]),
+        ("must_go", 1),
+        ("timestamp", "now"),
+    ]:
         hostile = TimedObservation(**{**vars(observation), field_name: value})
         assert field_name in refused(pickle.dumps(hostile))
     for path in [123, None, b"path", ["a"]]:
@@ -348,7 +384,25 @@ def test_other_pickle_features_are_refused():
     assert "not a valid message" in refused(b"not a pickle at all")
 
 
-DTYPES = ["?", "i1", "i2", "i4", "i8", "u1", "u2", "u4", "u8", "f2", "f4", "f8", "c8", "c16", ">f4", ">i8", "<u2"]
+DTYPES = [
+    "?",
+    "i1",
+    "i2",
+    "i4",
+    "i8",
+    "u1",
+    "u2",
+    "u4",
+    "u8",
+    "f2",
+    "f4",
+    "f8",
+    "c8",
+    "c16",
+    ">f4",
+    ">i8",
+    "<u2",
+]
 
 
 @pytest.mark.parametrize("protocol", PROTOCOLS)
@@ -389,8 +443,11 @@ def test_array_data_must_fill_its_shape_exactly(monkeypatch):
     from numpy._core.numeric import _frombuffer
 
     short = [
-        payloads.Reduce(payloads.numpy_reconstruct(), (np.ndarray, (0,), b"b"),
-                        state=(1, (100,), np.dtype("f4"), False, b"A" * 8)),
+        payloads.Reduce(
+            payloads.numpy_reconstruct(),
+            (np.ndarray, (0,), b"b"),
+            state=(1, (100,), np.dtype("f4"), False, b"A" * 8),
+        ),
         payloads.Reduce(_frombuffer, (bytearray(8), np.dtype("f4"), (100,), "C")),
         payloads.Reduce(_frombuffer, (bytearray(800), np.dtype("f4"), (100,), "C")),
     ]
@@ -401,7 +458,9 @@ def test_array_data_must_fill_its_shape_exactly(monkeypatch):
     assert reached == []
     storage = torch.arange(4.0)._typed_storage()  # what a tensor's pickle holds
     for size, stride, offset in [((100,), (1,), 0), ((2,), (3,), 2), ((1,), (1,), 4), ((2, 2), (2, 1), 1)]:
-        beyond = payloads.Reduce(torch._utils._rebuild_tensor_v2, (storage, offset, size, stride, False, OrderedDict()))
+        beyond = payloads.Reduce(
+            torch._utils._rebuild_tensor_v2, (storage, offset, size, stride, False, OrderedDict())
+        )
         assert "beyond its 4 elements" in refused(pickle.dumps(beyond))
     inside = payloads.Reduce(torch._utils._rebuild_tensor_v2, (storage, 1, (3,), (1,), False, OrderedDict()))
     assert restricted_pickle.loads(pickle.dumps(inside)).tolist() == [1.0, 2.0, 3.0]

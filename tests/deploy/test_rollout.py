@@ -25,7 +25,10 @@ def test_lerobot_rollout_sync(tmp_path):
 
 def test_lerobot_rollout_rtc(tmp_path):
     log, counts = rollout(
-        image_checkpoint(), tmp_path, "--inference.type=rtc", "--inference.queue_threshold=1",
+        image_checkpoint(),
+        tmp_path,
+        "--inference.type=rtc",
+        "--inference.queue_threshold=1",
         "--return_to_initial_position=false",
     )
     assert counts["chunks"] > 0 and counts["network"] == counts["chunks"], counts
@@ -64,7 +67,9 @@ def count_calls(ctx):
 
         return wrapper
 
-    policy.acting_model.velocity_net.register_forward_hook(lambda *_: counts.__setitem__("network", counts["network"] + 1))
+    policy.acting_model.velocity_net.register_forward_hook(
+        lambda *_: counts.__setitem__("network", counts["network"] + 1)
+    )
     policy.predict_action_chunk = counted("chunks", policy.predict_action_chunk)
     robot.send_action = counted("actions", robot.send_action)
     return counts
@@ -130,7 +135,9 @@ def test_a_task_conditioned_policy_acts_on_the_rollout_task_and_refuses_another(
     run_ticks(ctx, ticks=8)
     assert counts["network"] >= 1 and counts["actions"] >= 3, counts
     ctx = rollout_context(checkpoint, tmp_path / "unknown", SyncInferenceConfig(), task="push")
-    with pytest.raises(ValueError, match=r"'push' is not one this policy was trained on; it knows \['reach'\]"):
+    with pytest.raises(
+        ValueError, match=r"'push' is not one this policy was trained on; it knows \['reach'\]"
+    ):
         run_ticks(ctx, ticks=1)
 
 

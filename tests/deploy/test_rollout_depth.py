@@ -28,7 +28,10 @@ def test_depth_checkpoint_sync(tmp_path):
 
 def test_depth_checkpoint_rtc(tmp_path):
     log, counts = rollout(
-        depth_checkpoint(), tmp_path, "--inference.type=rtc", "--inference.queue_threshold=1",
+        depth_checkpoint(),
+        tmp_path,
+        "--inference.type=rtc",
+        "--inference.queue_threshold=1",
         "--return_to_initial_position=false",
     )
     check_acts_from_depth(counts)
@@ -36,6 +39,8 @@ def test_depth_checkpoint_rtc(tmp_path):
 
 
 def test_cloud_checkpoint_acts_from_depth_with_the_robots_calibration(tmp_path):
-    converted = set_calibration(env_cloud_checkpoint(), robot_calibration_file(), tmp_path / "cloud_from_depth")
+    converted = set_calibration(
+        env_cloud_checkpoint(), robot_calibration_file(), tmp_path / "cloud_from_depth"
+    )
     _, counts = rollout(converted, tmp_path, "--return_to_initial_position=false")
     check_acts_from_depth(counts)

@@ -3,8 +3,8 @@
 import math
 
 import pytest
-import torch
 import tiny_policy
+import torch
 from torch import nn
 
 from lerobot.policies.rtc import ActionQueue
@@ -39,7 +39,9 @@ def leftover(rows: int, seed: int = 1) -> torch.Tensor:
 
 def record_network_inputs(policy) -> list[tuple[torch.Tensor, torch.Tensor]]:
     inputs = []
-    policy.acting_model.velocity_net.register_forward_pre_hook(lambda _, args: inputs.append((args[0].clone(), args[1].clone())))
+    policy.acting_model.velocity_net.register_forward_pre_hook(
+        lambda _, args: inputs.append((args[0].clone(), args[1].clone()))
+    )
     return inputs
 
 
@@ -90,7 +92,9 @@ def test_rtc_flow_starts_from_the_partially_noised_previous_chunk():
 
 def test_rtc_prefix_must_match_the_action_dim():
     with pytest.raises(ValueError, match="prev_chunk_left_over"):
-        make_policy().predict_action_chunk(frame(0), inference_delay=1, prev_chunk_left_over=torch.ones(3, ACTION_DIM + 1))
+        make_policy().predict_action_chunk(
+            frame(0), inference_delay=1, prev_chunk_left_over=torch.ones(3, ACTION_DIM + 1)
+        )
 
 
 def test_frames_build_the_observation_history_like_select_action():
@@ -103,12 +107,24 @@ def test_frames_build_the_observation_history_like_select_action():
     def window(*frames):
         return {k: torch.stack([f[k] for f in frames], dim=1) for k in first}
 
-    assert torch.equal(policy.predict_action_chunk(first, noise=noise), policy.predict_action_chunk(window(first, first), noise=noise))
-    assert torch.equal(policy.predict_action_chunk(second, noise=noise), policy.predict_action_chunk(window(first, second), noise=noise))
+    assert torch.equal(
+        policy.predict_action_chunk(first, noise=noise),
+        policy.predict_action_chunk(window(first, first), noise=noise),
+    )
+    assert torch.equal(
+        policy.predict_action_chunk(second, noise=noise),
+        policy.predict_action_chunk(window(first, second), noise=noise),
+    )
     # The same frame again: planning twice in one tick leaves the history (first, second).
-    assert torch.equal(policy.predict_action_chunk(second, noise=noise), policy.predict_action_chunk(window(first, second), noise=noise))
+    assert torch.equal(
+        policy.predict_action_chunk(second, noise=noise),
+        policy.predict_action_chunk(window(first, second), noise=noise),
+    )
     policy.reset()
-    assert torch.equal(policy.predict_action_chunk(second, noise=noise), policy.predict_action_chunk(window(second, second), noise=noise))
+    assert torch.equal(
+        policy.predict_action_chunk(second, noise=noise),
+        policy.predict_action_chunk(window(second, second), noise=noise),
+    )
 
 
 class ChunkOffsetFlowMap(nn.Module):
@@ -136,7 +152,10 @@ class ChunkOffsetFlowMap(nn.Module):
         t3 = t[:, None, None]
         along_u = torch.einsum("t,bta->ba", self.u, a_t - t3 * self.mean)
         sigma = torch.sqrt((1 - t) ** 2 + t**2 * self.lam)
-        f = self.mean + self.u[None, :, None] * (math.sqrt(self.lam) / sigma)[:, None, None] * along_u[:, None, :]
+        f = (
+            self.mean
+            + self.u[None, :, None] * (math.sqrt(self.lam) / sigma)[:, None, None] * along_u[:, None, :]
+        )
         return (f - a_t) / (1 - t3)
 
     def expected_jump_ratio(self, t0: float) -> float:
@@ -210,7 +229,9 @@ def test_chunk_boundaries_are_smoother_with_rtc_on_the_sim_robot(tmp_path):
         return jumps.square().mean().sqrt().item()
 
     ratio = rms(smooth) / rms(plain)
-    expected = field.expected_jump_ratio(policy.config.inference.rtc_start_time)  # 0.61 for s = 0.4, T = 4, t0 = 0.5
+    expected = field.expected_jump_ratio(
+        policy.config.inference.rtc_start_time
+    )  # 0.61 for s = 0.4, T = 4, t0 = 0.5
     # 160 jumps per run: each RMS has a relative standard error of about 6%, the ratio about 8%.
     assert ratio < 0.8, (ratio, expected)
     assert abs(ratio - expected) < 0.15, (ratio, expected)

@@ -27,11 +27,12 @@ pytest.importorskip("metaworld")
 import attack_payloads as payloads  # noqa: E402
 import grpc  # noqa: E402
 from deploy_helpers import SIM_POINTS, checkpoint_root  # noqa: E402,F401  (checkpoint_root: a fixture)
+from lerobot_cli import ENV  # noqa: E402
+
 from lerobot.async_inference.helpers import RemotePolicyConfig  # noqa: E402
 from lerobot.transport import services_pb2, services_pb2_grpc  # noqa: E402
 from lerobot.transport.utils import MAX_MESSAGE_SIZE, TransferState, send_bytes_in_chunks  # noqa: E402
 from lerobot.utils.feature_utils import hw_to_dataset_features  # noqa: E402
-from lerobot_cli import ENV  # noqa: E402
 
 from lerobot_kanweflow.robots.metaworld_sim_robot import ACTION_NAMES, STATE_NAMES  # noqa: E402
 
@@ -141,9 +142,18 @@ class ServerProcess:
         self.log_path = self.workdir / f"server_{self.starts}.log"
         with open(self.log_path, "w") as log:
             self.proc = subprocess.Popen(
-                [sys.executable, "-m", "lerobot_kanweflow.scripts.kanweflow_policy_server", f"--port={port}",
-                 f"--checkpoint_root={self.root}", *SERVER_FLAGS],
-                cwd=self.workdir, stdout=log, stderr=subprocess.STDOUT, env={**ENV, "OMP_NUM_THREADS": "1"},
+                [
+                    sys.executable,
+                    "-m",
+                    "lerobot_kanweflow.scripts.kanweflow_policy_server",
+                    f"--port={port}",
+                    f"--checkpoint_root={self.root}",
+                    *SERVER_FLAGS,
+                ],
+                cwd=self.workdir,
+                stdout=log,
+                stderr=subprocess.STDOUT,
+                env={**ENV, "OMP_NUM_THREADS": "1"},
             )
         deadline = time.monotonic() + STARTUP_S
         while True:
@@ -239,7 +249,9 @@ def test_a_dict_keyed_by_a_memo_shared_tuple_is_refused_at_once(server):
     refused = refusal(server.attacker.instructions, hostile, timeout=5)
     assert refused.code() == grpc.StatusCode.INVALID_ARGUMENT, refused
     hostile = payloads.observation_pickle(normal_observation(), step=payloads.shared_nested_tuple())
-    refused = refusal(server.attacker.send_bytes, hostile, timeout=5)  # a timestep the server would put in a set
+    refused = refusal(
+        server.attacker.send_bytes, hostile, timeout=5
+    )  # a timestep the server would put in a set
     assert refused.code() == grpc.StatusCode.INVALID_ARGUMENT, refused
     server.assert_serving()
 
@@ -354,7 +366,12 @@ def test_spellings_of_one_checkpoint_share_one_load(server, checkpoint_root):
     """Paths that resolve to one directory load it once (a cache keyed by the path as sent holds a copy per
     spelling)."""
     spellings = [
-        str(checkpoint_root / "cloud"), "cloud", "./cloud", "cloud/", "cloud/../cloud", f"{checkpoint_root}/./cloud",
+        str(checkpoint_root / "cloud"),
+        "cloud",
+        "./cloud",
+        "cloud/",
+        "cloud/../cloud",
+        f"{checkpoint_root}/./cloud",
     ]
     for spelling in spellings:
         server.attacker.setup(spelling)
@@ -381,8 +398,15 @@ def test_checkpoints_outside_the_root_are_refused_with_one_answer(server, checkp
     (checkpoint_root / "not_a_checkpoint").mkdir()
     (checkpoint_root / "a_file").write_text("{}")
     refused_paths = [
-        str(outside), str(link), "link_to_outside", f"../{tmp_path.name}/outside_checkpoint",
-        str(checkpoint_root / "missing"), "not_a_checkpoint", "a_file", "someone/policy", "/etc",
+        str(outside),
+        str(link),
+        "link_to_outside",
+        f"../{tmp_path.name}/outside_checkpoint",
+        str(checkpoint_root / "missing"),
+        "not_a_checkpoint",
+        "a_file",
+        "someone/policy",
+        "/etc",
     ]
     try:
         answers = {}
@@ -443,10 +467,17 @@ def test_feature_names_are_as_many_as_the_checkpoints_and_distinct(server):
     assert refused.code() == grpc.StatusCode.INVALID_ARGUMENT, refused
     assert "observation.state" in refused.details(), refused.details()
     for duplicated in (STATE_NAMES[:-1] + STATE_NAMES[:1], STATE_NAMES + STATE_NAMES[:1]):
-        features = {"observation.state": {"dtype": "float32", "shape": (len(duplicated),), "names": duplicated}}
+        features = {
+            "observation.state": {"dtype": "float32", "shape": (len(duplicated),), "names": duplicated}
+        }
         specs = RemotePolicyConfig("kanweflow", str(server.root / "cloud"), features, 3, "cpu")
-        assert refusal(server.attacker.instructions, pickle.dumps(specs)).code() == grpc.StatusCode.INVALID_ARGUMENT
-    hostile = payloads.observation_pickle({**normal_observation(), STATE_NAMES[0]: np.ones(1 << 17, np.float32)})
+        assert (
+            refusal(server.attacker.instructions, pickle.dumps(specs)).code()
+            == grpc.StatusCode.INVALID_ARGUMENT
+        )
+    hostile = payloads.observation_pickle(
+        {**normal_observation(), STATE_NAMES[0]: np.ones(1 << 17, np.float32)}
+    )
     before = server.reset_peak_memory()
     refused = refusal(server.attacker.send_bytes, hostile)
     assert refused.code() == grpc.StatusCode.INVALID_ARGUMENT, refused
@@ -455,14 +486,18 @@ def test_feature_names_are_as_many_as_the_checkpoints_and_distinct(server):
     server.assert_serving()
 
 
-@pytest.mark.parametrize("shape", [(1 << 18, 3), (SIM_POINTS + 1, 3), (SIM_POINTS - 1, 3), (SIM_POINTS, 6), (SIM_POINTS,)])
+@pytest.mark.parametrize(
+    "shape", [(1 << 18, 3), (SIM_POINTS + 1, 3), (SIM_POINTS - 1, 3), (SIM_POINTS, 6), (SIM_POINTS,)]
+)
 def test_a_cloud_of_another_size_than_the_checkpoints_is_refused(server, shape):
     """A 256 K-point cloud (3 MiB) was kept as a frame and took seconds of GetActions under the policy lock
     every client of the checkpoint shares; any cloud but the checkpoint's (N, 3) is refused naming the key."""
     hostile = payloads.observation_pickle({**normal_observation(), "pointcloud": np.zeros(shape, np.float32)})
     refused = refusal(server.attacker.send_bytes, hostile)
     assert refused.code() == grpc.StatusCode.INVALID_ARGUMENT, refused
-    assert "'pointcloud'" in refused.details() and f"({SIM_POINTS}, 3)" in refused.details(), refused.details()
+    assert "'pointcloud'" in refused.details() and f"({SIM_POINTS}, 3)" in refused.details(), (
+        refused.details()
+    )
     server.assert_serving()
 
 
@@ -472,9 +507,17 @@ def test_keys_the_checkpoint_does_not_read_are_not_converted(server):
     (LeRobot's frame builder takes every declared camera, which then becomes a 12 MiB float32 frame and a
     permuted copy of it). The peak memory grows by the message, its join and its decoded copy only."""
     camera = (1024, 1024, 3)
-    features = {**FEATURES, "observation.images.front": {"dtype": "image", "shape": camera,
-                                                         "names": ["height", "width", "channels"]}}
-    server.attacker.instructions(pickle.dumps(RemotePolicyConfig("kanweflow", str(server.root / "cloud"), features, 3, "cpu")))
+    features = {
+        **FEATURES,
+        "observation.images.front": {
+            "dtype": "image",
+            "shape": camera,
+            "names": ["height", "width", "channels"],
+        },
+    }
+    server.attacker.instructions(
+        pickle.dumps(RemotePolicyConfig("kanweflow", str(server.root / "cloud"), features, 3, "cpu"))
+    )
     frame_bytes = int(np.prod(camera))
     before = server.reset_peak_memory()
     for _ in range(4):
@@ -482,7 +525,9 @@ def test_keys_the_checkpoint_does_not_read_are_not_converted(server):
         observation = {**normal_observation(), "front": np.zeros(camera, np.uint8)}
         server.attacker.send_bytes(payloads.observation_pickle(observation, step=server.attacker.step))
     grown = server.peak_memory() - before
-    print(f"\npeak memory growth {grown / (1 << 20):.1f} MiB for {frame_bytes / (1 << 20):.0f} MiB camera frames")
+    print(
+        f"\npeak memory growth {grown / (1 << 20):.1f} MiB for {frame_bytes / (1 << 20):.0f} MiB camera frames"
+    )
     assert grown < 10 * frame_bytes, grown
     server.assert_serving()
 
@@ -496,9 +541,15 @@ def test_one_hosts_memory_stays_within_the_bound_the_server_states(server):
     from lerobot_kanweflow.serving.limits import DecodeLimits, ServerLimits
     from lerobot_kanweflow.serving.policy_server import host_memory_bound
 
-    stated = [int(n) for n in re.findall(r"a host with every session on this checkpoint at most (\d+)", server.log())]
-    limits = ServerLimits(max_message_bytes=MAX_MESSAGE_BYTES, max_rpcs_per_host=MAX_RPCS_PER_HOST,
-                          max_sessions_per_host=MAX_SESSIONS)
+    stated = [
+        int(n)
+        for n in re.findall(r"a host with every session on this checkpoint at most (\d+)", server.log())
+    ]
+    limits = ServerLimits(
+        max_message_bytes=MAX_MESSAGE_BYTES,
+        max_rpcs_per_host=MAX_RPCS_PER_HOST,
+        max_sessions_per_host=MAX_SESSIONS,
+    )
     frame_bytes = 4 * (len(STATE_NAMES) + SIM_POINTS * 3)
     assert stated and set(stated) == {host_memory_bound(limits, DecodeLimits(), 8 * frame_bytes)}, stated
     # Big-endian, so that the decoder builds a new array from the bytes it read (its largest allocation).
@@ -510,8 +561,10 @@ def test_one_hosts_memory_stays_within_the_bound_the_server_states(server):
         for client in clients:
             client.setup(str(server.root / "cloud"))
         messages = [payloads.observation_pickle(observation, step=1) for _ in clients]
-        threads = [threading.Thread(target=lambda c=c, m=m: codes.append(refusal_or_ok(c.send_bytes, m)))
-                   for c, m in zip(clients, messages, strict=True)]
+        threads = [
+            threading.Thread(target=lambda c=c, m=m: codes.append(refusal_or_ok(c.send_bytes, m)))
+            for c, m in zip(clients, messages, strict=True)
+        ]
         for thread in threads:
             thread.start()
         server.assert_serving()
@@ -579,7 +632,9 @@ def test_structure_aware_mutations_are_each_answered_as_expected(server):
     ):
         server.attacker.step += 1
         try:
-            server.attacker.send_bytes(payloads.observation_pickle(observation, step=server.attacker.step), timeout=5)
+            server.attacker.send_bytes(
+                payloads.observation_pickle(observation, step=server.attacker.step), timeout=5
+            )
             code = grpc.StatusCode.OK
         except grpc.RpcError as error:
             code = error.code()
@@ -595,7 +650,9 @@ def test_structure_aware_mutations_are_each_answered_as_expected(server):
         names = list(STATE_NAMES)
         mutation = rng.randrange(5)
         if mutation == 0:
-            names = names[: rng.randrange(len(names))] + names[rng.randrange(len(names)) + 1:] * rng.randint(0, 50)
+            names = names[: rng.randrange(len(names))] + names[rng.randrange(len(names)) + 1 :] * rng.randint(
+                0, 50
+            )
         elif mutation == 1:
             names[rng.randrange(len(names))] = rng.choice([3, None, "", b"x", ("a",), "x" * 1000])
         elif mutation == 2:
@@ -628,6 +685,7 @@ def test_a_normal_clients_latency_under_a_hostile_neighbour(server):
     """A normal client's round trips, alone and while HOSTILE_STREAMS clients send streams that decode for
     as long as they may (each refused at --decode.max_cpu_s), back to back. Prints the figures
     (docs/deploy.md); the bound on the 90th percentile is the feature's, well above them."""
+
     def round_trips(count: int) -> list[float]:
         seconds = []
         for _ in range(count):
@@ -638,8 +696,10 @@ def test_a_normal_clients_latency_under_a_hostile_neighbour(server):
 
     def summary(seconds: list[float]) -> str:
         ordered = sorted(seconds)
-        return (f"median {1000 * ordered[len(ordered) // 2]:.0f} ms, p90 {1000 * ordered[int(0.9 * len(ordered))]:.0f} "
-                f"ms, max {1000 * ordered[-1]:.0f} ms")
+        return (
+            f"median {1000 * ordered[len(ordered) // 2]:.0f} ms, p90 {1000 * ordered[int(0.9 * len(ordered))]:.0f} "
+            f"ms, max {1000 * ordered[-1]:.0f} ms"
+        )
 
     alone = round_trips(40)
     hostile = payloads.cpu_heavy_stream(MAX_MESSAGE_BYTES - (64 << 10))
@@ -667,8 +727,10 @@ def test_a_normal_clients_latency_under_a_hostile_neighbour(server):
         stop.set()
         for thread in threads:
             thread.join(timeout=60)
-    print(f"\nnormal round trip alone: {summary(alone)}\nwith {HOSTILE_STREAMS} hostile streams: {summary(loaded)}; "
-          f"{len(answers)} hostile messages refused meanwhile")
+    print(
+        f"\nnormal round trip alone: {summary(alone)}\nwith {HOSTILE_STREAMS} hostile streams: {summary(loaded)}; "
+        f"{len(answers)} hostile messages refused meanwhile"
+    )
     assert set(answers) == {grpc.StatusCode.INVALID_ARGUMENT}, set(answers)
     assert sorted(loaded)[int(0.9 * len(loaded))] < HOSTILE_LATENCY_BOUND_S, summary(loaded)
     server.assert_serving()

@@ -39,7 +39,9 @@ def test_the_policy_cache_loads_each_key_once_keeps_capacity_and_never_blocks_ot
     cache = PolicyCache(capacity=2, load=load)
     slow = [threading.Thread(target=lambda: cache.get(tmp_path / "slow", "cpu")) for _ in range(3)]
     fast = {}
-    meanwhile = threading.Thread(target=lambda: fast.setdefault("loaded", cache.get(tmp_path / "fast", "cpu")))
+    meanwhile = threading.Thread(
+        target=lambda: fast.setdefault("loaded", cache.get(tmp_path / "fast", "cpu"))
+    )
     try:
         for thread in slow:
             thread.start()
@@ -139,8 +141,13 @@ def test_rpcs_in_flight_are_bounded_per_host():
 def test_hosts_are_counted_by_normalised_address():
     """One machine is one host however its address is spelled: a server bound to `localhost` listens on
     127.0.0.1 and ::1, and a dual-stack socket reports IPv4 peers as IPv4-mapped IPv6."""
-    loopback = ["ipv4:127.0.0.1:5000", "ipv6:[::1]:5001", "ipv6:%5B::1%5D:5002", "ipv6:[::ffff:127.0.0.1]:5003",
-                "ipv4:127.0.0.2:5004"]
+    loopback = [
+        "ipv4:127.0.0.1:5000",
+        "ipv6:[::1]:5001",
+        "ipv6:%5B::1%5D:5002",
+        "ipv6:[::ffff:127.0.0.1]:5003",
+        "ipv4:127.0.0.2:5004",
+    ]
     assert {peer_host(peer) for peer in loopback} == {"loopback"}
     assert peer_host("ipv6:[::ffff:10.0.0.1]:1") == peer_host("ipv4:10.0.0.1:2") == "10.0.0.1"
     assert peer_host("ipv6:[2001:DB8:0::1]:1") == peer_host("ipv6:[2001:db8::1]:2") == "2001:db8::1"
@@ -224,7 +231,9 @@ def test_only_checkpoints_under_the_root_are_servable(checkpoint_tree):
     (ok / "model.safetensors").unlink()
     (ok / "model.safetensors").write_bytes(b"")
     processor = ok / "policy_preprocessor.json"
-    processor.write_text(json.dumps({"steps": [{"registry_name": "x", "state_file": "../../outside/x.safetensors"}]}))
+    processor.write_text(
+        json.dumps({"steps": [{"registry_name": "x", "state_file": "../../outside/x.safetensors"}]})
+    )
     with pytest.raises(CheckpointRefused, match="state file"):
         servable_checkpoint(root, "ok")
 
@@ -280,10 +289,12 @@ def image_spec(**overrides):
         "observation.images.wrist_depth": PolicyFeature(FeatureType.VISUAL, (1, 4, 5)),
     }
     client = {"observation.state": {"dtype": "float32", "shape": (3,), "names": ["a", "b", "c"]}}
-    arguments = dict(
-        input_features=inputs, processed=inputs, rename_map={"observation.images.front": "observation.image"},
-        client_features=client,
-    ) | overrides
+    arguments = {
+        "input_features": inputs,
+        "processed": inputs,
+        "rename_map": {"observation.images.front": "observation.image"},
+        "client_features": client,
+    } | overrides
     return ObservationSpec(**arguments)
 
 
@@ -296,12 +307,20 @@ def test_observations_are_checked_against_the_checkpoints_features():
 
     spec = image_spec()
     good = {
-        "a": 1.0, "b": np.float32(2.0), "c": 3, "front": np.zeros((4, 5, 3), np.uint8),
-        "wrist_depth": np.zeros((4, 5, 1), np.uint16), "ignored": np.zeros((4000, 4000), np.uint8),
+        "a": 1.0,
+        "b": np.float32(2.0),
+        "c": 3,
+        "front": np.zeros((4, 5, 3), np.uint8),
+        "wrist_depth": np.zeros((4, 5, 1), np.uint16),
+        "ignored": np.zeros((4000, 4000), np.uint8),
     }
     frame = spec.frame(good)
     # LeRobot's dataset keys, as its frame builder gives them: the preprocessor renames them.
-    assert sorted(frame) == ["observation.images.front", "observation.images.wrist_depth", "observation.state"]
+    assert sorted(frame) == [
+        "observation.images.front",
+        "observation.images.wrist_depth",
+        "observation.state",
+    ]
     np.testing.assert_array_equal(frame["observation.state"], np.array([1, 2, 3], np.float32))
     assert frame["observation.images.front"] is good["front"]  # checked, not copied
     assert spec.frame_bytes == 4 * (3 + 3 * 4 * 5 + 4 * 5)
@@ -330,8 +349,17 @@ def test_policy_instructions_are_checked_against_the_checkpoint():
     from lerobot_kanweflow.serving.observation_spec import ObservationRefused
 
     state = {"dtype": "float32", "shape": (2000,)}
-    refused_names = [["a"] * 2000, ["a"] * 3, ["a", "b"], ["a", "b", "c", "d"], ["a", "b", 3], ["a", "b", ""],
-                     "abc", None, ["a", "b", "x" * 300]]
+    refused_names = [
+        ["a"] * 2000,
+        ["a"] * 3,
+        ["a", "b"],
+        ["a", "b", "c", "d"],
+        ["a", "b", 3],
+        ["a", "b", ""],
+        "abc",
+        None,
+        ["a", "b", "x" * 300],
+    ]
     for names in refused_names:
         with pytest.raises(ObservationRefused, match="observation.state"):
             image_spec(client_features={"observation.state": {**state, "names": names}})
@@ -341,4 +369,9 @@ def test_policy_instructions_are_checked_against_the_checkpoint():
     with pytest.raises(ObservationRefused, match="observation.image, which no robot camera gives"):
         image_spec(rename_map={})
     with pytest.raises(ObservationRefused, match="maps both"):
-        image_spec(rename_map={"observation.images.front": "observation.image", "observation.images.side": "observation.image"})
+        image_spec(
+            rename_map={
+                "observation.images.front": "observation.image",
+                "observation.images.side": "observation.image",
+            }
+        )

@@ -24,9 +24,9 @@ from deploy_helpers import (
 )
 from safetensors.torch import load_file
 
+from lerobot_kanweflow.checkpoint_calibration import set_calibration
 from lerobot_kanweflow.depth.calibration import CalibrationError, parse_calibration
 from lerobot_kanweflow.depth.processor import DepthToPointCloudStep
-from lerobot_kanweflow.checkpoint_calibration import set_calibration
 
 pytest.importorskip("metaworld")
 
@@ -34,7 +34,9 @@ CLOUD_NORMALIZER = "kanweflow_pointcloud_normalizer"
 
 
 def digest(directory) -> dict[str, str]:
-    return {p.name: hashlib.sha256(p.read_bytes()).hexdigest() for p in sorted(directory.iterdir()) if p.is_file()}
+    return {
+        p.name: hashlib.sha256(p.read_bytes()).hexdigest() for p in sorted(directory.iterdir()) if p.is_file()
+    }
 
 
 def steps(checkpoint) -> list[dict]:
@@ -55,7 +57,9 @@ def converted(tmp_path_factory):
     """The env-cloud checkpoint with the robot's calibration, and the digest of the input before the command."""
     source = env_cloud_checkpoint()
     before = digest(source)
-    output = set_calibration(source, robot_calibration_file(), tmp_path_factory.mktemp("set_calibration") / "converted")
+    output = set_calibration(
+        source, robot_calibration_file(), tmp_path_factory.mktemp("set_calibration") / "converted"
+    )
     return source, before, output
 
 
@@ -71,12 +75,21 @@ def test_a_cloud_checkpoint_reads_depth_and_keeps_its_network_and_cloud_normalis
     assert "train_config.json" not in digest(output)
 
     names = [s["registry_name"] for s in steps(output)]
-    assert names == [s["registry_name"] for s in steps(source)][:5] + ["kanweflow_depth_to_pointcloud"] + names[6:]
+    assert (
+        names
+        == [s["registry_name"] for s in steps(source)][:5] + ["kanweflow_depth_to_pointcloud"] + names[6:]
+    )
     assert names[4] == "device_processor"  # where training puts the depth step: on the policy's device
     depth_step = steps(output)[5]["config"]
     assert depth_step["calibration"] == config["depth"]["calibration"]
-    assert (depth_step["num_points"], depth_step["sampling"], depth_step["use_rgb"]) == (SIM_POINTS, "fps", False)
-    shapes = next(s for s in steps(output) if s["registry_name"] == "kanweflow_observation_shape_check")["config"]
+    assert (depth_step["num_points"], depth_step["sampling"], depth_step["use_rgb"]) == (
+        SIM_POINTS,
+        "fps",
+        False,
+    )
+    shapes = next(s for s in steps(output) if s["registry_name"] == "kanweflow_observation_shape_check")[
+        "config"
+    ]
     assert shapes["shapes"] == {"observation.state": [9], DEPTH_KEY: [1, SIM_IMAGE_SIZE, SIM_IMAGE_SIZE]}
     for registry_name in (CLOUD_NORMALIZER, "normalizer_processor"):
         trained, kept = state_file(source, registry_name), state_file(output, registry_name)
@@ -122,7 +135,9 @@ def test_its_preprocessor_turns_the_robots_depth_frame_into_the_envs_cloud(conve
         features = hw_to_dataset_features(robot.observation_features, "observation")
         for _ in range(3):
             obs = robot.get_observation()
-            batch = prepare_observation_for_inference(build_dataset_frame(features, obs, "observation"), torch.device("cpu"))
+            batch = prepare_observation_for_inference(
+                build_dataset_frame(features, obs, "observation"), torch.device("cpu")
+            )
             normalised = preprocessor(batch)["observation.pointcloud"][0]
             assert normalised.shape == (SIM_POINTS, 3)
             cloud = (normalised.double() + 1) / 2 * span + low
@@ -134,7 +149,10 @@ def test_its_preprocessor_turns_the_robots_depth_frame_into_the_envs_cloud(conve
             pixels = back_project(depth_m, calibration.cameras[0])[0].double()
             in_box = pixels[inside_box(pixels, calibration.crop_min, calibration.crop_max)]
             covering_radius_mm = float(torch.cdist(in_box, env_cloud).min(1).values.max()) * 1000
-            assert chamfer_mm(cloud, env_cloud) <= covering_radius_mm, (chamfer_mm(cloud, env_cloud), covering_radius_mm)
+            assert chamfer_mm(cloud, env_cloud) <= covering_radius_mm, (
+                chamfer_mm(cloud, env_cloud),
+                covering_radius_mm,
+            )
             nearest_pixel = torch.cdist(cloud, pixels).min(1).values
             assert float(nearest_pixel.max()) < 1e-3, float(nearest_pixel.max())
             for _ in range(15):  # move the arm: another scene
@@ -174,7 +192,10 @@ def test_recalibrating_a_depth_checkpoint_replaces_both_copies_and_nothing_else(
     for old, new in zip(old_steps, new_steps, strict=True):
         if new["registry_name"] == "kanweflow_depth_to_pointcloud":
             assert new["config"]["calibration"] == expected
-            new, old = {**new, "config": {**new["config"], "calibration": None}}, {**old, "config": {**old["config"], "calibration": None}}
+            new, old = (
+                {**new, "config": {**new["config"], "calibration": None}},
+                {**old, "config": {**old["config"], "calibration": None}},
+            )
         assert new == old
     old_files, new_files = digest(source), digest(output)
     for name in ("model.safetensors", *(s["state_file"] for s in old_steps if "state_file" in s)):
@@ -208,10 +229,16 @@ def test_the_command_refuses_an_existing_output_and_changes_to_the_trained_polic
     assert list(existing.iterdir()) == []
 
     def run_command(*flags):
-        monkeypatch.setattr(sys, "argv", [
-            "kanweflow-set-calibration", f"--policy.path={env_cloud_checkpoint()}",
-            f"--calibration={robot_calibration_file()}", *flags,
-        ])
+        monkeypatch.setattr(
+            sys,
+            "argv",
+            [
+                "kanweflow-set-calibration",
+                f"--policy.path={env_cloud_checkpoint()}",
+                f"--calibration={robot_calibration_file()}",
+                *flags,
+            ],
+        )
         return command.set_calibration_main()
 
     with pytest.raises(ValueError, match=r"not \['horizon'\]"):
@@ -224,8 +251,9 @@ def test_the_command_refuses_an_existing_output_and_changes_to_the_trained_polic
 
 def test_coloured_cloud_checkpoints_need_an_rgb_camera_per_depth_camera(tmp_path):
     """A (N, 6) cloud checkpoint built in-process: its colours must come from pixel-aligned RGB images."""
-    from lerobot.configs.types import FeatureType, PolicyFeature
     from tiny_policy import TINY_POLICY_KWARGS
+
+    from lerobot.configs.types import FeatureType, PolicyFeature
 
     from lerobot_kanweflow import KANWeFlowConfig, KANWeFlowPolicy
     from lerobot_kanweflow.processor_kanweflow import make_kanweflow_pre_post_processors
@@ -253,7 +281,11 @@ def test_coloured_cloud_checkpoints_need_an_rgb_camera_per_depth_camera(tmp_path
     rgb_key = robot_calibration()["cameras"]["corner2"]["rgb_key"]
     assert new_config["input_features"][rgb_key]["shape"] == [3, SIM_IMAGE_SIZE, SIM_IMAGE_SIZE]
     assert new_config["depth"]["use_rgb"] is True and new_config["depth"]["num_points"] == 16
-    step = DepthToPointCloudStep(**{
-        k: v for k, v in next(s for s in steps(output) if s["registry_name"] == "kanweflow_depth_to_pointcloud")["config"].items()
-    })
+    step = DepthToPointCloudStep(
+        **dict(
+            next(s for s in steps(output) if s["registry_name"] == "kanweflow_depth_to_pointcloud")[
+                "config"
+            ].items()
+        )
+    )
     assert step.use_rgb and step.point_dim == 6

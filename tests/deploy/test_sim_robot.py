@@ -57,10 +57,16 @@ def test_observation_layout_is_a_lerobot_depth_camera_robot(robot):
 
     # What LeRobot makes of it: the policy keys a user expects, depth flagged and kept uint16 mm.
     features = hw_to_dataset_features(robot.observation_features, "observation")
-    assert set(features) == {"observation.state", f"observation.images.{SIM_CAMERA}", f"observation.images.{DEPTH_KEY}"}
+    assert set(features) == {
+        "observation.state",
+        f"observation.images.{SIM_CAMERA}",
+        f"observation.images.{DEPTH_KEY}",
+    }
     assert features["observation.state"]["names"] == STATE_NAMES
     assert features[f"observation.images.{DEPTH_KEY}"]["info"]["is_depth_map"]
-    batch = prepare_observation_for_inference(build_dataset_frame(features, obs, "observation"), torch.device("cpu"))
+    batch = prepare_observation_for_inference(
+        build_dataset_frame(features, obs, "observation"), torch.device("cpu")
+    )
     depth = batch[f"observation.images.{DEPTH_KEY}"]
     assert depth.dtype == torch.uint16 and depth.shape == (1, 1, SIM_IMAGE_SIZE, SIM_IMAGE_SIZE)
     assert batch[f"observation.images.{SIM_CAMERA}"].shape == (1, 3, SIM_IMAGE_SIZE, SIM_IMAGE_SIZE)
@@ -177,13 +183,17 @@ def test_hand_position_targets_return_the_robot_to_its_start_pose(robot):
 
 
 def test_the_scene_resets_instead_of_passing_metaworlds_step_limit(tmp_path):
-    robot = make_robot_from_config(sim_robot_config(tmp_path, use_rgb=False, use_depth=False, episode_length=500))
+    robot = make_robot_from_config(
+        sim_robot_config(tmp_path, use_rgb=False, use_depth=False, episode_length=500)
+    )
     robot.connect()
     try:
         start = robot.get_observation()["hand_z.pos"]
         for _ in range(501):  # Meta-World raises on step 501 of an episode
             robot.send_action({"x.vel": 0.0, "y.vel": 0.0, "z.vel": 1.0, "gripper.pos": 0.0})
-        assert robot.get_observation()["hand_z.pos"] == pytest.approx(start, abs=0.02)  # one step after the reset
+        assert robot.get_observation()["hand_z.pos"] == pytest.approx(
+            start, abs=0.02
+        )  # one step after the reset
     finally:
         robot.disconnect()
 
@@ -201,7 +211,11 @@ def test_without_the_sim_extra_the_robot_says_what_to_install(tmp_path, monkeypa
     from lerobot_kanweflow.robots import metaworld_sim_robot
 
     real_find_spec = importlib.util.find_spec
-    monkeypatch.setattr(importlib.util, "find_spec", lambda name, *a: None if name == "metaworld" else real_find_spec(name, *a))
+    monkeypatch.setattr(
+        importlib.util,
+        "find_spec",
+        lambda name, *a: None if name == "metaworld" else real_find_spec(name, *a),
+    )
     with pytest.raises(ImportError, match=r"lerobot_policy_kanweflow\[sim\]"):
         metaworld_sim_robot.MetaworldSimRobot(sim_robot_config(tmp_path))
 
@@ -228,8 +242,12 @@ print("REGISTERED", [r.getMessage() for r in records if r.levelno >= logging.WAR
 
 def test_registration_needs_no_simulator():
     """The robot type registers, silently, where mujoco and metaworld are not installed."""
-    proc = subprocess.run([sys.executable, "-c", BLOCK_SIMULATORS], capture_output=True, text=True, timeout=300)
+    proc = subprocess.run(
+        [sys.executable, "-c", BLOCK_SIMULATORS], capture_output=True, text=True, timeout=300
+    )
     assert proc.returncode == 0, proc.stderr[-3000:]
     if proc.stdout.startswith("PACKAGE_NEEDS"):
-        pytest.skip(f"`import lerobot_kanweflow` itself still needs the simulators here: {proc.stdout.strip()}")
+        pytest.skip(
+            f"`import lerobot_kanweflow` itself still needs the simulators here: {proc.stdout.strip()}"
+        )
     assert "REGISTERED []" in proc.stdout, proc.stdout

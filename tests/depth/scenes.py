@@ -61,14 +61,20 @@ def calibration(cameras=None, crop_min=(-1.0, -1.0, -0.05), crop_max=(1.0, 1.0, 
 
 def pinhole_point(v: int, u: int, depth_m: float, cam: dict) -> np.ndarray:
     """The base-frame point of pixel (row v, col u) at depth z: x = (u - cx) z / fx, y = (v - cy) z / fy."""
-    point_camera = np.array([(u - cam["cx"]) * depth_m / cam["fx"], (v - cam["cy"]) * depth_m / cam["fy"], depth_m, 1.0])
+    point_camera = np.array(
+        [(u - cam["cx"]) * depth_m / cam["fx"], (v - cam["cy"]) * depth_m / cam["fy"], depth_m, 1.0]
+    )
     return (np.asarray(cam["camera_to_base"]) @ point_camera)[:3]
 
 
 def tabletop_depth_mm(height=8, width=10, seed=0) -> np.ndarray:
     """(H, W) integer millimetres between 0.70 and 0.95 m, all distinct (no sampling ties)."""
     rng = np.random.default_rng(seed)
-    return rng.choice(np.arange(700, 950), size=height * width, replace=False).reshape(height, width).astype(np.float64)
+    return (
+        rng.choice(np.arange(700, 950), size=height * width, replace=False)
+        .reshape(height, width)
+        .astype(np.float64)
+    )
 
 
 def depth_features(height=8, width=10, with_rgb=True, state_dim=9) -> dict[str, PolicyFeature]:
@@ -106,6 +112,16 @@ def boxes_on_a_table(frames: int, size: int, seed: int = 0) -> tuple[torch.Tenso
     depth[torch.rand(depth.shape, generator=generator) < 0.02] = 0
     focal = size * 1.2
     half = 0.72 * size / 2 / focal  # of the view's half-extent at 1 m
-    cam = camera(height=size, width=size, fx=focal, fy=focal, cx=(size - 1) / 2, cy=(size - 1) / 2,
-                 camera_to_base=LOOKING_DOWN, rgb_key=None)
-    return depth.to(torch.uint16), calibration({"top": cam}, crop_min=(-half, -half, -0.01), crop_max=(half, half, 0.5))
+    cam = camera(
+        height=size,
+        width=size,
+        fx=focal,
+        fy=focal,
+        cx=(size - 1) / 2,
+        cy=(size - 1) / 2,
+        camera_to_base=LOOKING_DOWN,
+        rgb_key=None,
+    )
+    return depth.to(torch.uint16), calibration(
+        {"top": cam}, crop_min=(-half, -half, -0.01), crop_max=(half, half, 0.5)
+    )

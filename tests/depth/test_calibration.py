@@ -9,8 +9,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from tiny_policy import TINY_POLICY_KWARGS
 from scenes import DEPTH_KEY, RGB_KEY, calibration, camera, depth_features, transform
+from tiny_policy import TINY_POLICY_KWARGS
 
 from lerobot.configs.types import FeatureType, PolicyFeature
 from lerobot.utils.feature_utils import dataset_to_policy_features, hw_to_dataset_features
@@ -24,7 +24,9 @@ ACTION = {"action": PolicyFeature(FeatureType.ACTION, (4,))}
 
 def build_policy(calib=None, inputs=None, **depth):
     """The tiny policy with a depth calibration; `depth`: fields of `DepthConfig`."""
-    cfg = KANWeFlowConfig(**TINY_POLICY_KWARGS, depth=DepthConfig(**{"num_points": 32, **depth, "calibration": calib}))
+    cfg = KANWeFlowConfig(
+        **TINY_POLICY_KWARGS, depth=DepthConfig(**{"num_points": 32, **depth, "calibration": calib})
+    )
     cfg.input_features = inputs if inputs is not None else depth_features()
     cfg.output_features = dict(ACTION)
     return KANWeFlowPolicy(cfg)
@@ -65,11 +67,27 @@ BAD_LAST_ROW[3, 0] = 0.1
         ("cameras.top.height", 8.5, r"`cameras.top.height` must be a positive integer"),
         ("cameras.top.cx", 40.0, r"`cameras.top.cx` must be inside the image"),
         ("cameras.top.cy", float("nan"), r"`cameras.top.cy` must be a finite number"),
-        ("cameras.top.camera_to_base", SHEARED.tolist(), r"`cameras.top.camera_to_base` must be a rigid transform.*orthonormal"),
-        ("cameras.top.camera_to_base", SCALED.tolist(), r"`cameras.top.camera_to_base` must be a rigid transform"),
+        (
+            "cameras.top.camera_to_base",
+            SHEARED.tolist(),
+            r"`cameras.top.camera_to_base` must be a rigid transform.*orthonormal",
+        ),
+        (
+            "cameras.top.camera_to_base",
+            SCALED.tolist(),
+            r"`cameras.top.camera_to_base` must be a rigid transform",
+        ),
         ("cameras.top.camera_to_base", MIRRORED.tolist(), r"`cameras.top.camera_to_base`.*det\(R\) = -1"),
-        ("cameras.top.camera_to_base", BAD_LAST_ROW.tolist(), r"`cameras.top.camera_to_base`.*last row is \[0, 0, 0, 1\]"),
-        ("cameras.top.camera_to_base", np.eye(3).tolist(), r"`cameras.top.camera_to_base` must be a 4x4 matrix"),
+        (
+            "cameras.top.camera_to_base",
+            BAD_LAST_ROW.tolist(),
+            r"`cameras.top.camera_to_base`.*last row is \[0, 0, 0, 1\]",
+        ),
+        (
+            "cameras.top.camera_to_base",
+            np.eye(3).tolist(),
+            r"`cameras.top.camera_to_base` must be a 4x4 matrix",
+        ),
         ("cameras.top.depth_unit", "cm", r"`cameras.top.depth_unit` must be one of \['mm', 'm'\]"),
         ("cameras.top.max_depth_m", 0, r"`cameras.top.max_depth_m` must be a positive number"),
         ("cameras.top.max_depth", 2.0, r"unknown fields \['max_depth'\] in `cameras.top`"),
@@ -119,10 +137,15 @@ def test_a_bad_calibration_file_names_the_file_and_the_field(tmp_path):
 def test_saving_writes_the_canonical_form_and_refuses_a_bad_calibration_before_writing(tmp_path):
     path = save_calibration_file(calibration(), tmp_path / "meta" / "calibration.json")
     written = json.loads(path.read_text())
-    assert written == parse_calibration(calibration()).to_dict() and written["cameras"]["top"]["max_depth_m"] is None
+    assert (
+        written == parse_calibration(calibration()).to_dict()
+        and written["cameras"]["top"]["max_depth_m"] is None
+    )
     assert DepthConfig(calibration_path=str(path)).calibration == written
     bad = tmp_path / "bad.json"
-    with pytest.raises(CalibrationError, match=rf"{bad}: `cameras.top.camera_to_base` must be a rigid transform"):
+    with pytest.raises(
+        CalibrationError, match=rf"{bad}: `cameras.top.camera_to_base` must be a rigid transform"
+    ):
         save_calibration_file(edited("cameras.top.camera_to_base", SCALED.tolist()), bad)
     assert not bad.exists()
 
@@ -133,11 +156,18 @@ def test_an_image_size_that_does_not_match_the_depth_feature_is_refused_before_t
 
 
 def test_a_depth_feature_without_a_camera_and_a_camera_without_a_feature_are_refused():
-    inputs = {**depth_features(), "observation.images.wrist_depth": PolicyFeature(FeatureType.VISUAL, (1, 8, 10))}
+    inputs = {
+        **depth_features(),
+        "observation.images.wrist_depth": PolicyFeature(FeatureType.VISUAL, (1, 8, 10)),
+    }
     with pytest.raises(CalibrationError, match=r"\['observation.images.wrist_depth'\] have no camera"):
         build_policy(calibration(), inputs)
-    two_cameras = calibration({"top": camera(), "side": camera(depth_key="observation.images.side_depth", rgb_key=None)})
-    with pytest.raises(CalibrationError, match=r"`cameras.side` reads the depth feature `observation.images.side_depth`"):
+    two_cameras = calibration(
+        {"top": camera(), "side": camera(depth_key="observation.images.side_depth", rgb_key=None)}
+    )
+    with pytest.raises(
+        CalibrationError, match=r"`cameras.side` reads the depth feature `observation.images.side_depth`"
+    ):
         build_policy(two_cameras)
 
 
@@ -159,14 +189,18 @@ def test_depth_maps_without_a_calibration_are_refused_and_never_reach_the_image_
     cfg = KANWeFlowConfig(**TINY_POLICY_KWARGS)
     cfg.input_features = {"observation.images.front_z": PolicyFeature(FeatureType.VISUAL, (1, 8, 10))}
     cfg.output_features = dict(ACTION)
-    cfg.set_dataset_feature_metadata({"observation.images.front_z": {"dtype": "image", "info": {"is_depth_map": True}}})
+    cfg.set_dataset_feature_metadata(
+        {"observation.images.front_z": {"dtype": "image", "info": {"is_depth_map": True}}}
+    )
     with pytest.raises(ValueError, match=r"\['observation.images.front_z'\] are depth maps"):
         KANWeFlowPolicy(cfg)
 
 
 def test_lerobot_rgbd_features_give_a_cloud_policy_whose_rgb_camera_is_optional_as_image():
     """The features `lerobot-train` derives from a RealSense-style robot (rgb + `_depth`)."""
-    dataset_features = hw_to_dataset_features({"top": (8, 10, 3), "top_depth": (8, 10, 1), "j1": float}, "observation")
+    dataset_features = hw_to_dataset_features(
+        {"top": (8, 10, 3), "top_depth": (8, 10, 1), "j1": float}, "observation"
+    )
     inputs = dataset_to_policy_features(dataset_features)
     assert tuple(inputs[DEPTH_KEY].shape) == (1, 8, 10)
     policy = build_policy(calibration(), inputs)
@@ -192,20 +226,34 @@ def test_a_dataset_whose_missing_depth_loads_above_the_validity_threshold_is_ref
 
 @pytest.mark.parametrize(("unit", "largest", "looks_like"), [("m", 4000.0, "mm"), ("mm", 3.5, "m")])
 def test_a_depth_unit_that_contradicts_the_dataset_values_is_refused(unit, largest, looks_like):
-    cfg = KANWeFlowConfig(**TINY_POLICY_KWARGS, depth=DepthConfig(calibration=edited("cameras.top.depth_unit", unit)))
+    cfg = KANWeFlowConfig(
+        **TINY_POLICY_KWARGS, depth=DepthConfig(calibration=edited("cameras.top.depth_unit", unit))
+    )
     cfg.input_features, cfg.output_features = depth_features(), dict(ACTION)
     stats = {DEPTH_KEY: {"min": np.zeros((1, 1, 1)), "max": np.full((1, 1, 1), largest)}}
     with pytest.raises(ValueError, match=rf"depth_unit` is '{unit}'.*depth in '{looks_like}'"):
         make_kanweflow_pre_post_processors(cfg, stats)
     consistent = {DEPTH_KEY: {"max": np.full((1, 1, 1), largest)}}
-    make_kanweflow_pre_post_processors(KANWeFlowConfig(**TINY_POLICY_KWARGS, depth=DepthConfig(calibration=edited(
-        "cameras.top.depth_unit", looks_like))), consistent)
+    make_kanweflow_pre_post_processors(
+        KANWeFlowConfig(
+            **TINY_POLICY_KWARGS, depth=DepthConfig(calibration=edited("cameras.top.depth_unit", looks_like))
+        ),
+        consistent,
+    )
 
 
 def test_the_canonical_form_round_trips():
-    calib = calibration({"top": camera(max_depth_m=1.5), "side": camera(
-        depth_key="observation.images.side_depth", rgb_key=None, depth_unit="m",
-        camera_to_base=transform(np.eye(3), [0, 0, 1]))})
+    calib = calibration(
+        {
+            "top": camera(max_depth_m=1.5),
+            "side": camera(
+                depth_key="observation.images.side_depth",
+                rgb_key=None,
+                depth_unit="m",
+                camera_to_base=transform(np.eye(3), [0, 0, 1]),
+            ),
+        }
+    )
     parsed = parse_calibration(calib)
     assert parse_calibration(copy.deepcopy(parsed.to_dict())) == parsed
     assert parsed.depth_keys == [DEPTH_KEY, "observation.images.side_depth"]
@@ -220,7 +268,13 @@ def test_the_example_in_the_docs_is_a_valid_calibration():
 
 @pytest.mark.parametrize(
     ("field", "value"),
-    [("sampling", "grid"), ("num_points", 0), ("voxel_size_m", 0.0), ("min_valid_m", -0.1), ("max_empty_frames", -1)],
+    [
+        ("sampling", "grid"),
+        ("num_points", 0),
+        ("voxel_size_m", 0.0),
+        ("min_valid_m", -0.1),
+        ("max_empty_frames", -1),
+    ],
 )
 def test_depth_config_fields_are_validated_by_name(field, value):
     with pytest.raises(ValueError, match=f"`depth.{field}`"):

@@ -7,8 +7,8 @@ import logging
 import numpy as np
 import pytest
 import torch
-from tiny_policy import TINY_POLICY_KWARGS
 from scenes import DEPTH_KEY, RGB_KEY, as_uint16, calibration, depth_features, tabletop_depth_mm
+from tiny_policy import TINY_POLICY_KWARGS
 
 from lerobot.configs.types import FeatureType, PolicyFeature
 from lerobot.policies.factory import make_pre_post_processors
@@ -17,8 +17,8 @@ from lerobot.processor import ProcessorStepRegistry
 
 from lerobot_kanweflow import KANWeFlowConfig, KANWeFlowPolicy, make_kanweflow_pre_post_processors
 from lerobot_kanweflow.depth.calibration import parse_calibration
-from lerobot_kanweflow.depth.pointcloud import depth_to_pointcloud
 from lerobot_kanweflow.depth.config import DepthConfig
+from lerobot_kanweflow.depth.pointcloud import depth_to_pointcloud
 from lerobot_kanweflow.depth.processor import DepthToPointCloudStep
 
 POINTS, STATE, ACTION_DIM = 32, 9, 4
@@ -26,7 +26,9 @@ POINTS, STATE, ACTION_DIM = 32, 9, 4
 
 def make_config(calib=None, **depth) -> KANWeFlowConfig:
     """The tiny policy config with a depth calibration; `depth`: fields of `DepthConfig`."""
-    depth = DepthConfig(**{"num_points": POINTS, **depth, "calibration": calib if calib is not None else calibration()})
+    depth = DepthConfig(
+        **{"num_points": POINTS, **depth, "calibration": calib if calib is not None else calibration()}
+    )
     cfg = KANWeFlowConfig(**TINY_POLICY_KWARGS, depth=depth)
     cfg.input_features = depth_features(state_dim=STATE)
     cfg.output_features = {"action": PolicyFeature(FeatureType.ACTION, (ACTION_DIM,))}
@@ -35,12 +37,30 @@ def make_config(calib=None, **depth) -> KANWeFlowConfig:
 
 def stats():
     return {
-        "observation.state": {"min": -np.ones(STATE), "max": np.ones(STATE), "mean": np.zeros(STATE), "std": np.ones(STATE)},
-        "action": {"min": -np.ones(ACTION_DIM), "max": np.ones(ACTION_DIM), "mean": np.zeros(ACTION_DIM), "std": np.ones(ACTION_DIM)},
-        DEPTH_KEY: {"min": np.full((1, 1, 1), 700.0), "max": np.full((1, 1, 1), 950.0),
-                    "mean": np.full((1, 1, 1), 820.0), "std": np.full((1, 1, 1), 70.0)},
-        RGB_KEY: {"min": np.zeros((3, 1, 1)), "max": np.ones((3, 1, 1)),
-                  "mean": np.full((3, 1, 1), 0.5), "std": np.full((3, 1, 1), 0.25)},
+        "observation.state": {
+            "min": -np.ones(STATE),
+            "max": np.ones(STATE),
+            "mean": np.zeros(STATE),
+            "std": np.ones(STATE),
+        },
+        "action": {
+            "min": -np.ones(ACTION_DIM),
+            "max": np.ones(ACTION_DIM),
+            "mean": np.zeros(ACTION_DIM),
+            "std": np.ones(ACTION_DIM),
+        },
+        DEPTH_KEY: {
+            "min": np.full((1, 1, 1), 700.0),
+            "max": np.full((1, 1, 1), 950.0),
+            "mean": np.full((1, 1, 1), 820.0),
+            "std": np.full((1, 1, 1), 70.0),
+        },
+        RGB_KEY: {
+            "min": np.zeros((3, 1, 1)),
+            "max": np.ones((3, 1, 1)),
+            "mean": np.full((3, 1, 1), 0.5),
+            "std": np.full((3, 1, 1), 0.25),
+        },
     }
 
 
@@ -67,7 +87,11 @@ def test_the_step_is_registered_and_sits_between_the_device_step_and_the_normali
     assert ProcessorStepRegistry.get("kanweflow_depth_to_pointcloud") is DepthToPointCloudStep
     pre, _ = make_kanweflow_pre_post_processors(make_config(), stats())
     names = [type(step).__name__ for step in pre.steps]
-    assert names.index("DeviceProcessorStep") < names.index("DepthToPointCloudStep") < names.index("NormalizerProcessorStep")
+    assert (
+        names.index("DeviceProcessorStep")
+        < names.index("DepthToPointCloudStep")
+        < names.index("NormalizerProcessorStep")
+    )
     # Without a calibration the pipeline is the cloud pipeline, unchanged.
     cloud_cfg = KANWeFlowConfig(**TINY_POLICY_KWARGS)
     cloud_cfg.input_features = {"observation.pointcloud": PolicyFeature(FeatureType.STATE, (POINTS, 3))}
@@ -81,7 +105,9 @@ def test_the_cloud_is_normalised_with_the_crop_box_and_the_depth_map_is_gone():
     frame = frames()
     out = pre(frame)
     assert DEPTH_KEY not in out
-    torch.testing.assert_close(out["observation.pointcloud"], normalised_reference(frame[DEPTH_KEY], calibration()))
+    torch.testing.assert_close(
+        out["observation.pointcloud"], normalised_reference(frame[DEPTH_KEY], calibration())
+    )
     assert out["observation.pointcloud"].abs().max() < 1
 
 
@@ -99,10 +125,18 @@ def test_colours_are_read_before_normalisation_and_the_rgb_camera_can_also_be_an
     pre, _ = make_kanweflow_pre_post_processors(cfg, stats())
     frame = frames()
     out = pre(dict(frame))
-    cloud, _ = depth_to_pointcloud({DEPTH_KEY: frame[DEPTH_KEY]}, parse_calibration(calibration()), POINTS,
-                                   rgbs={RGB_KEY: frame[RGB_KEY]})
-    torch.testing.assert_close(out["observation.pointcloud"][..., 3:], 2 * cloud[..., 3:] - 1)  # rgb in [0, 1] -> [-1, 1]
-    torch.testing.assert_close(out[RGB_KEY], (frame[RGB_KEY] - 0.5) / 0.25)  # LeRobot's mean-std, for the image encoder
+    cloud, _ = depth_to_pointcloud(
+        {DEPTH_KEY: frame[DEPTH_KEY]},
+        parse_calibration(calibration()),
+        POINTS,
+        rgbs={RGB_KEY: frame[RGB_KEY]},
+    )
+    torch.testing.assert_close(
+        out["observation.pointcloud"][..., 3:], 2 * cloud[..., 3:] - 1
+    )  # rgb in [0, 1] -> [-1, 1]
+    torch.testing.assert_close(
+        out[RGB_KEY], (frame[RGB_KEY] - 0.5) / 0.25
+    )  # LeRobot's mean-std, for the image encoder
     # Colour only: LeRobot's normaliser leaves the camera alone, the network does not read it.
     cfg = make_config(use_rgb=True)
     pre, _ = make_kanweflow_pre_post_processors(cfg, stats())
@@ -113,7 +147,9 @@ def test_colours_are_read_before_normalisation_and_the_rgb_camera_can_also_be_an
 def test_a_checkpoint_is_self_contained_and_reproduces_clouds_and_actions(tmp_path):
     path = tmp_path / "calibration.json"
     path.write_text(json.dumps(calibration()))
-    cfg = KANWeFlowConfig(**TINY_POLICY_KWARGS, depth=DepthConfig(num_points=POINTS, calibration_path=str(path)))
+    cfg = KANWeFlowConfig(
+        **TINY_POLICY_KWARGS, depth=DepthConfig(num_points=POINTS, calibration_path=str(path))
+    )
     cfg.input_features = depth_features(state_dim=STATE)
     cfg.output_features = {"action": PolicyFeature(FeatureType.ACTION, (ACTION_DIM,))}
     torch.manual_seed(0)
@@ -158,14 +194,18 @@ def test_a_policy_trains_from_depth_windows_and_acts_on_a_live_uint16_frame():
     loss.backward()
     optimizer.step()
     assert torch.isfinite(loss)
-    assert any(not torch.equal(b, p) for b, p in zip(before, encoder.parameters()))
+    assert any(not torch.equal(b, p) for b, p in zip(before, encoder.parameters(), strict=True))
 
     # Deployment: LeRobot turns a robot's (H, W, 1) uint16 mm frame into a (1, 1, H, W) uint16 tensor.
     policy.eval()
     depth_mm = tabletop_depth_mm(seed=5)
     rgb = (np.random.default_rng(0).uniform(0, 1, (8, 10, 3)) * 255).astype(np.uint8)
     live = prepare_observation_for_inference(
-        {DEPTH_KEY: depth_mm.astype(np.uint16)[..., None], RGB_KEY: rgb, "observation.state": np.zeros(STATE, np.float32)},
+        {
+            DEPTH_KEY: depth_mm.astype(np.uint16)[..., None],
+            RGB_KEY: rgb,
+            "observation.state": np.zeros(STATE, np.float32),
+        },
         torch.device("cpu"),
     )
     assert live[DEPTH_KEY].shape == (1, 1, 8, 10) and live[DEPTH_KEY].dtype == torch.uint16
@@ -210,15 +250,22 @@ def test_an_empty_frame_in_a_training_window_is_refused_with_its_position():
     step = DepthToPointCloudStep(calibration=calibration(), num_points=POINTS)
     window = frames(lead=(2, 2))
     window[DEPTH_KEY][1, 0] = 0
-    with pytest.raises(ValueError, match=r"no valid pixel inside the crop box in frames \[\(1, 0\)\].*depth_unit"):
+    with pytest.raises(
+        ValueError, match=r"no valid pixel inside the crop box in frames \[\(1, 0\)\].*depth_unit"
+    ):
         step.observation(window)
 
 
 def test_a_wrong_depth_unit_gives_an_empty_cloud_error_rather_than_a_garbage_cloud():
     # Millimetres read as metres put every point ~800 m away, outside the crop box.
     step = DepthToPointCloudStep(calibration=calibration(), num_points=POINTS)
-    wrong = DepthToPointCloudStep(calibration={**calibration(), "cameras": {"top": {
-        **calibration()["cameras"]["top"], "depth_unit": "m"}}}, num_points=POINTS)
+    wrong = DepthToPointCloudStep(
+        calibration={
+            **calibration(),
+            "cameras": {"top": {**calibration()["cameras"]["top"], "depth_unit": "m"}},
+        },
+        num_points=POINTS,
+    )
     window = frames(lead=(1, 2))
     assert step.observation(dict(window))["observation.pointcloud"].shape == (1, 2, POINTS, 3)
     with pytest.raises(ValueError, match="no valid pixel"):
@@ -232,4 +279,6 @@ def test_the_step_refuses_settings_it_cannot_honour():
     with pytest.raises(ValueError, match="`sampling` must be one of"):
         DepthToPointCloudStep(calibration=calibration(), sampling="grid")
     with pytest.raises(ValueError, match=r"DepthToPointCloudStep.calibration: `cameras.top.fx`"):
-        DepthToPointCloudStep(calibration={**calibration(), "cameras": {"top": {**calibration()["cameras"]["top"], "fx": 0}}})
+        DepthToPointCloudStep(
+            calibration={**calibration(), "cameras": {"top": {**calibration()["cameras"]["top"], "fx": 0}}}
+        )

@@ -3,7 +3,16 @@
 import numpy as np
 import pytest
 import torch
-from scenes import DEPTH_KEY, RGB_KEY, calibration, camera, pinhole_point, rotation_x, tabletop_depth_mm, transform
+from scenes import (
+    DEPTH_KEY,
+    RGB_KEY,
+    calibration,
+    camera,
+    pinhole_point,
+    rotation_x,
+    tabletop_depth_mm,
+    transform,
+)
 
 from lerobot_kanweflow.depth.calibration import parse_calibration
 from lerobot_kanweflow.depth.pointcloud import depth_to_pointcloud
@@ -11,7 +20,9 @@ from lerobot_kanweflow.depth.pointcloud import depth_to_pointcloud
 
 def nearest(points, reference, tolerance=1e-5) -> np.ndarray:
     """For each point (P, 3) the index of the reference point (R, 3) it equals within `tolerance` metres."""
-    distance = np.linalg.norm(np.asarray(points, np.float64)[:, None, :3] - np.asarray(reference)[None, :, :3], axis=-1)
+    distance = np.linalg.norm(
+        np.asarray(points, np.float64)[:, None, :3] - np.asarray(reference)[None, :, :3], axis=-1
+    )
     assert distance.min(axis=1).max() < tolerance, "a cloud point is not one of the expected points"
     return distance.argmin(axis=1)
 
@@ -29,15 +40,24 @@ def cloud_of(depth, calib, num_points=64, sampling="fps", rgb=None, **kwargs):
 
 def test_a_pixel_back_projects_to_the_hand_computed_base_point():
     # Camera 0.3 m up, optical axis tilted 120 degrees about x, so +z_cam points down and forward.
-    cam = camera(height=4, width=6, fx=50.0, fy=40.0, cx=2.5, cy=1.5,
-                 camera_to_base=transform(rotation_x(120), [0.1, 0.2, 0.3]))
+    cam = camera(
+        height=4,
+        width=6,
+        fx=50.0,
+        fy=40.0,
+        cx=2.5,
+        cy=1.5,
+        camera_to_base=transform(rotation_x(120), [0.1, 0.2, 0.3]),
+    )
     depth = torch.zeros(1, 1, 4, 6)
     depth[0, 0, 3, 1] = 2000.0  # row v = 3, column u = 1, 2 m
     # By hand: camera frame x = (1 - 2.5) * 2 / 50 = -0.06, y = (3 - 1.5) * 2 / 40 = 0.075, z = 2;
     # Rx(120): x' = x, y' = cos120 y - sin120 z, z' = sin120 y + cos120 z; plus t.
     c, s = -0.5, np.sqrt(3) / 2
     expected = np.array([-0.06 + 0.1, c * 0.075 - s * 2 + 0.2, s * 0.075 + c * 2 + 0.3])
-    cloud, counts = cloud_of(depth, calibration({"top": cam}, crop_min=(-5, -5, -5), crop_max=(5, 5, 5)), num_points=4)
+    cloud, counts = cloud_of(
+        depth, calibration({"top": cam}, crop_min=(-5, -5, -5), crop_max=(5, 5, 5)), num_points=4
+    )
     assert counts.tolist() == [1]
     # One valid point: the cloud is that point, repeated.
     np.testing.assert_allclose(cloud[0].numpy(), np.tile(expected, (4, 1)), atol=1e-6)
@@ -55,13 +75,22 @@ def test_float_mm_float_m_and_uint16_mm_give_the_same_cloud():
     for other in (as_float_m, as_uint16, as_uint16_m_calib):
         torch.testing.assert_close(other, as_float_mm, atol=1e-6, rtol=0)
     # And it is the scene: the first point is the first pixel (FPS starts there), by hand.
-    np.testing.assert_allclose(as_float_mm[0, 0].numpy(), pinhole_point(0, 0, depth_mm[0, 0] / 1000, camera()), atol=1e-6)
+    np.testing.assert_allclose(
+        as_float_mm[0, 0].numpy(), pinhole_point(0, 0, depth_mm[0, 0] / 1000, camera()), atol=1e-6
+    )
 
 
 def test_invalid_pixels_never_reach_the_cloud():
     depth_mm = tabletop_depth_mm()
     depth = torch.tensor(depth_mm, dtype=torch.float32)
-    invalid = {(0, 0): 0.0, (1, 3): float("nan"), (2, 5): float("inf"), (3, 7): 2500.0, (4, 1): 10.0, (5, 2): -40.0}
+    invalid = {
+        (0, 0): 0.0,
+        (1, 3): float("nan"),
+        (2, 5): float("inf"),
+        (3, 7): 2500.0,
+        (4, 1): 10.0,
+        (5, 2): -40.0,
+    }
     for (v, u), value in invalid.items():
         depth[v, u] = value
     cam = camera(max_depth_m=2.0)
@@ -69,7 +98,12 @@ def test_invalid_pixels_never_reach_the_cloud():
     big_box = calibration({"top": cam}, crop_min=(-5, -5, -5), crop_max=(5, 5, 5))
     cloud, counts = cloud_of(depth[None, None], big_box, num_points=200)
     assert counts.tolist() == [depth.numel() - len(invalid)]
-    expected = [pinhole_point(v, u, depth_mm[v, u] / 1000, cam) for v in range(8) for u in range(10) if (v, u) not in invalid]
+    expected = [
+        pinhole_point(v, u, depth_mm[v, u] / 1000, cam)
+        for v in range(8)
+        for u in range(10)
+        if (v, u) not in invalid
+    ]
     assert_same_point_set(cloud[0].numpy(), expected)
     assert torch.isfinite(cloud).all()
 
@@ -81,8 +115,11 @@ def test_crop_keeps_exactly_the_points_strictly_inside_the_box():
     xs, ys = np.sort(points[:, 0]), np.sort(points[:, 1])
     box_min = np.array([(xs[30] + xs[31]) / 2, -1.0, -1.0])
     box_max = np.array([1.0, (ys[60] + ys[61]) / 2, 1.0])
-    cloud, counts = cloud_of(torch.tensor(depth_mm, dtype=torch.float32)[None, None],
-                             calibration({"top": cam}, crop_min=box_min, crop_max=box_max), num_points=200)
+    cloud, counts = cloud_of(
+        torch.tensor(depth_mm, dtype=torch.float32)[None, None],
+        calibration({"top": cam}, crop_min=box_min, crop_max=box_max),
+        num_points=200,
+    )
     mask = np.array([all(box_min[a] < p[a] < box_max[a] for a in range(3)) for p in points])
     assert 0 < mask.sum() < len(points)
     assert counts.tolist() == [int(mask.sum())]
@@ -102,11 +139,20 @@ def test_a_point_on_the_crop_box_face_is_outside():
 
 def two_camera_scene():
     """Two cameras at different poses, each seeing three pixels (the rest invalid)."""
-    left = camera(depth_key="observation.images.left_depth", rgb_key="observation.images.left",
-                  camera_to_base=transform(rotation_x(150), [-0.3, 0.4, 0.6]))
-    right = camera(depth_key="observation.images.right_depth", rgb_key="observation.images.right",
-                   camera_to_base=transform(rotation_x(-150) @ np.diag([-1.0, -1.0, 1.0]), [0.3, -0.4, 0.5]))
-    pixels = {"left": [(1, 2, 0.7), (5, 8, 0.8), (7, 0, 0.9)], "right": [(0, 0, 0.6), (4, 4, 0.75), (6, 9, 0.85)]}
+    left = camera(
+        depth_key="observation.images.left_depth",
+        rgb_key="observation.images.left",
+        camera_to_base=transform(rotation_x(150), [-0.3, 0.4, 0.6]),
+    )
+    right = camera(
+        depth_key="observation.images.right_depth",
+        rgb_key="observation.images.right",
+        camera_to_base=transform(rotation_x(-150) @ np.diag([-1.0, -1.0, 1.0]), [0.3, -0.4, 0.5]),
+    )
+    pixels = {
+        "left": [(1, 2, 0.7), (5, 8, 0.8), (7, 0, 0.9)],
+        "right": [(0, 0, 0.6), (4, 4, 0.75), (6, 9, 0.85)],
+    }
     depths, rgbs, points, colours = {}, {}, [], []
     rng = np.random.default_rng(3)
     for name, cam in (("left", left), ("right", right)):
@@ -136,11 +182,15 @@ def test_rgb_colours_land_on_the_points_of_their_pixels():
     for sampling in ("fps", "random", "voxel"):
         cloud, _ = depth_to_pointcloud(depths, calib, num_points=6, sampling=sampling, rgbs=rgbs)
         assert cloud.shape == (1, 6, 6)
-        np.testing.assert_allclose(cloud[0, :, 3:].numpy(), colours[nearest(cloud[0].numpy(), points)], atol=1e-6)
+        np.testing.assert_allclose(
+            cloud[0, :, 3:].numpy(), colours[nearest(cloud[0].numpy(), points)], atol=1e-6
+        )
     # uint8 images give the same colours /255.
     rgbs_uint8 = {k: (v * 255).round().to(torch.uint8) for k, v in rgbs.items()}
     cloud_uint8, _ = depth_to_pointcloud(depths, calib, num_points=6, rgbs=rgbs_uint8)
-    cloud_float, _ = depth_to_pointcloud(depths, calib, num_points=6, rgbs={k: v.float() / 255 for k, v in rgbs_uint8.items()})
+    cloud_float, _ = depth_to_pointcloud(
+        depths, calib, num_points=6, rgbs={k: v.float() / 255 for k, v in rgbs_uint8.items()}
+    )
     torch.testing.assert_close(cloud_uint8, cloud_float)
 
 

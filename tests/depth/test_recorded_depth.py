@@ -32,10 +32,10 @@ from lerobot.datasets import LeRobotDataset
 
 from lerobot_kanweflow.cloud_layout import recorded_cloud_shape
 from lerobot_kanweflow.depth.calibration import load_calibration_file, parse_calibration
+from lerobot_kanweflow.depth.config import DepthConfig
 from lerobot_kanweflow.depth.processor import DepthToPointCloudStep
 from lerobot_kanweflow.depth.sampling import sample_points
 from lerobot_kanweflow.record import DEPTH_CALIBRATION_FILE, SimDepthEncoderConfig
-from lerobot_kanweflow.depth.config import DepthConfig
 
 pytest.importorskip("metaworld")
 
@@ -51,11 +51,20 @@ FLOAT_SLACK_MM = 1e-3  # float32 coordinates of about a metre, a few operations
 def recorded(tmp_path_factory):
     """2 expert episodes of reach-v3 with the depth map and the env's own (unsampled) cloud of each frame."""
     root = tmp_path_factory.mktemp("depth") / "reach"
-    run([
-        BIN / "kanweflow-record", *ENV_FLAGS, "--env.episode_length=80", f"--env.num_points={ALL_POINTS}",
-        "--env.include_depth=true", "--env.include_pointcloud=true",
-        f"--dataset.repo_id={REPO_ID}", f"--dataset.root={root}", "--dataset.num_episodes=2",
-    ], timeout=300)
+    run(
+        [
+            BIN / "kanweflow-record",
+            *ENV_FLAGS,
+            "--env.episode_length=80",
+            f"--env.num_points={ALL_POINTS}",
+            "--env.include_depth=true",
+            "--env.include_pointcloud=true",
+            f"--dataset.repo_id={REPO_ID}",
+            f"--dataset.root={root}",
+            "--dataset.num_episodes=2",
+        ],
+        timeout=300,
+    )
     return root
 
 
@@ -162,7 +171,9 @@ def test_the_step_cloud_of_the_live_depth_frame_in_lerobot_eval_is_the_env_cloud
 
     from lerobot_kanweflow.envs.configs import MetaworldPointCloudEnvConfig
 
-    cfg = MetaworldPointCloudEnvConfig(task="reach-v3", image_size=SIZE, num_points=ALL_POINTS, include_depth=True)
+    cfg = MetaworldPointCloudEnvConfig(
+        task="reach-v3", image_size=SIZE, num_points=ALL_POINTS, include_depth=True
+    )
     env_preprocessor, _ = cfg.get_env_processors()
     vec = make_env(cfg, n_envs=2)["reach-v3"][0]
     pairs = []
@@ -170,7 +181,9 @@ def test_the_step_cloud_of_the_live_depth_frame_in_lerobot_eval_is_the_env_cloud
         raw, _ = vec.reset(seed=[0, 1])
         calibration_dict = vec.call("depth_calibration")[0]
         calibration = parse_calibration(calibration_dict)
-        delta_mm = 0.5 * corner_ray_length(calibration.cameras[0]) + FLOAT_SLACK_MM  # the env rounds to the mm
+        delta_mm = (
+            0.5 * corner_ray_length(calibration.cameras[0]) + FLOAT_SLACK_MM
+        )  # the env rounds to the mm
         step = DepthToPointCloudStep(calibration=calibration_dict, num_points=ALL_POINTS)
         generator = np.random.default_rng(0)
         for _ in range(3):
@@ -190,14 +203,22 @@ def test_lerobot_train_from_recorded_depth_then_lerobot_eval_in_the_depth_env(re
     calibration_path = recorded / DEPTH_CALIBRATION_FILE
     # The dataset holds the env's clouds too: read only the state and the depth map (the cloud is then
     # built from the depth by the preprocessor).
-    inputs = {"observation.state": {"type": "STATE", "shape": [9]}, DEPTH: {"type": "VISUAL", "shape": [1, SIZE, SIZE]}}
+    inputs = {
+        "observation.state": {"type": "STATE", "shape": [9]},
+        DEPTH: {"type": "VISUAL", "shape": [1, SIZE, SIZE]},
+    }
     train_dir = tmp_path / "train"
     dataset = SimpleNamespace(repo_id=REPO_ID, root=recorded)
-    run([
-        BIN / "lerobot-train", *train_flags(dataset, train_dir, steps=3, batch_size=4, save_freq=3),
-        f"--policy.depth.calibration_path={calibration_path}", "--policy.depth.num_points=32",
-        f"--policy.input_features={json.dumps(inputs)}",
-    ], timeout=300)
+    run(
+        [
+            BIN / "lerobot-train",
+            *train_flags(dataset, train_dir, steps=3, batch_size=4, save_freq=3),
+            f"--policy.depth.calibration_path={calibration_path}",
+            "--policy.depth.num_points=32",
+            f"--policy.input_features={json.dumps(inputs)}",
+        ],
+        timeout=300,
+    )
     checkpoint = train_dir / "checkpoints" / "last" / "pretrained_model"
     config = json.loads((checkpoint / "config.json").read_text())
     assert set(config["input_features"]) == set(inputs)
@@ -206,11 +227,21 @@ def test_lerobot_train_from_recorded_depth_then_lerobot_eval_in_the_depth_env(re
     assert depth_step["config"]["calibration"] == load_calibration_file(calibration_path)
 
     eval_dir = tmp_path / "eval"
-    run([
-        BIN / "lerobot-eval", f"--policy.path={checkpoint}", *ENV_FLAGS, "--env.episode_length=6",
-        "--env.include_depth=true", "--env.include_pointcloud=false",
-        "--eval.n_episodes=1", "--eval.batch_size=1", "--policy.device=cpu", f"--output_dir={eval_dir}",
-    ], timeout=300)
+    run(
+        [
+            BIN / "lerobot-eval",
+            f"--policy.path={checkpoint}",
+            *ENV_FLAGS,
+            "--env.episode_length=6",
+            "--env.include_depth=true",
+            "--env.include_pointcloud=false",
+            "--eval.n_episodes=1",
+            "--eval.batch_size=1",
+            "--policy.device=cpu",
+            f"--output_dir={eval_dir}",
+        ],
+        timeout=300,
+    )
     overall = json.loads((eval_dir / "eval_info.json").read_text())["overall"]
     assert overall["n_episodes"] == 1 and overall["pc_success"] in (0.0, 100.0), overall
 
@@ -223,11 +254,21 @@ def test_the_offline_conversion_writes_the_clouds_the_step_builds_in_training(re
     from lerobot_kanweflow.scripts.kanweflow_depth_to_clouds import DepthToCloudsConfig, depth_to_clouds_main
 
     output = tmp_path / "clouds"
-    depth_to_clouds_main(draccus.parse(DepthToCloudsConfig, args=[
-        f"--repo_id={REPO_ID}", f"--root={recorded}", f"--depth.calibration_path={recorded / DEPTH_CALIBRATION_FILE}",
-        "--output_repo_id=local/reach_clouds", f"--output_root={output}", "--depth.num_points=64",
-        "--depth.sampling=fps", "--batch_size=16",
-    ]))
+    depth_to_clouds_main(
+        draccus.parse(
+            DepthToCloudsConfig,
+            args=[
+                f"--repo_id={REPO_ID}",
+                f"--root={recorded}",
+                f"--depth.calibration_path={recorded / DEPTH_CALIBRATION_FILE}",
+                "--output_repo_id=local/reach_clouds",
+                f"--output_root={output}",
+                "--depth.num_points=64",
+                "--depth.sampling=fps",
+                "--batch_size=16",
+            ],
+        )
+    )
     source = LeRobotDataset(REPO_ID, root=recorded)
     converted = LeRobotDataset("local/reach_clouds", root=output)
     assert DEPTH not in converted.meta.features and tuple(converted.meta.features[CLOUD]["shape"]) == (64, 3)
@@ -239,17 +280,29 @@ def test_the_offline_conversion_writes_the_clouds_the_step_builds_in_training(re
         frame, stored = source[index], converted[index]
         assert torch.equal(stored[CLOUD], step.observation({DEPTH: frame[DEPTH][None]})[CLOUD][0])
         assert torch.equal(stored["observation.state"], frame["observation.state"])
-        assert torch.equal(stored["action"], frame["action"]) and stored["episode_index"] == frame["episode_index"]
+        assert (
+            torch.equal(stored["action"], frame["action"])
+            and stored["episode_index"] == frame["episode_index"]
+        )
     # Statistics of the new feature, per coordinate like the recorder's (LeRobot's) statistics of a cloud.
     every_point = torch.cat([converted[index][CLOUD] for index in range(converted.num_frames)])
-    for name, value in (("min", every_point.amin(0)), ("max", every_point.amax(0)), ("mean", every_point.mean(0))):
+    for name, value in (
+        ("min", every_point.amin(0)),
+        ("max", every_point.amax(0)),
+        ("mean", every_point.mean(0)),
+    ):
         np.testing.assert_allclose(converted.meta.stats[CLOUD][name], value.numpy(), rtol=1e-5, atol=1e-6)
     # A training batch: the windows of (cloud) frames a depth policy builds equal the stored windows.
     config = KANWeFlowConfig(depth=DepthConfig(calibration=calibration_dict, num_points=64))
     windows = {}
-    for name, dataset_root, repo_id in (("depth", recorded, REPO_ID), ("clouds", output, "local/reach_clouds")):
+    for name, dataset_root, repo_id in (
+        ("depth", recorded, REPO_ID),
+        ("clouds", output, "local/reach_clouds"),
+    ):
         meta = LeRobotDataset(repo_id, root=dataset_root).meta
-        dataset = LeRobotDataset(repo_id, root=dataset_root, delta_timestamps=resolve_delta_timestamps(config, meta))
+        dataset = LeRobotDataset(
+            repo_id, root=dataset_root, delta_timestamps=resolve_delta_timestamps(config, meta)
+        )
         windows[name] = next(iter(torch.utils.data.DataLoader(dataset, batch_size=12, shuffle=False)))
     built = step.observation({DEPTH: windows["depth"][DEPTH]})[CLOUD]
     assert built.shape == (12, config.n_obs_steps, 64, 3) and torch.equal(built, windows["clouds"][CLOUD])

@@ -55,7 +55,9 @@ def test_fps_equals_a_plain_loop_for_every_frame_of_a_masked_batch(form):
     assert packed_counts.tolist() == counts
     indices = farthest_point_indices(packed.contiguous(), packed_counts, num_samples, form=form)
     cloud = packed.gather(1, indices.unsqueeze(-1).expand(-1, -1, 3))
-    np.testing.assert_array_equal(sample_points(packed, packed_counts, num_samples, "fps").numpy(), cloud.numpy())
+    np.testing.assert_array_equal(
+        sample_points(packed, packed_counts, num_samples, "fps").numpy(), cloud.numpy()
+    )
     for f in range(len(counts)):
         frame_points = points[f][valid[f]].numpy()  # the valid points, in their order
         plain = frame_points[reference_fps(frame_points.astype(np.float64), num_samples)]
@@ -118,7 +120,9 @@ def test_random_and_voxel_sampling_pick_distinct_valid_points(method):
     points, valid = masked_batch(counts, width=400, seed=1)
     packed, packed_counts = pack_valid(points, valid)
     torch.manual_seed(0)
-    cloud = sample_points(packed, packed_counts, num_samples, method, voxel_size_m=0.5, voxel_origin=(-1, -1, -1))
+    cloud = sample_points(
+        packed, packed_counts, num_samples, method, voxel_size_m=0.5, voxel_origin=(-1, -1, -1)
+    )
     for f in range(len(counts)):
         frame_points = points[f][valid[f]].numpy()
         # Each sampled point is a valid point; no valid point twice.
@@ -140,7 +144,9 @@ def test_voxel_sampling_takes_one_point_per_voxel_before_any_second_one():
     for seed in range(3):
         torch.manual_seed(seed)
         packed, counts = pack_valid(points, valid)
-        cloud = sample_points(packed, counts, num_samples, "voxel", voxel_size_m=0.5, voxel_origin=(-1, -1, -1))
+        cloud = sample_points(
+            packed, counts, num_samples, "voxel", voxel_size_m=0.5, voxel_origin=(-1, -1, -1)
+        )
         sampled_voxels = [tuple(np.floor((p + 1) / 0.5).astype(int)) for p in cloud[0].numpy()]
         assert len(set(sampled_voxels)) == num_samples
     # Random sampling of the same cloud does land twice in the crowded voxel.
@@ -161,11 +167,19 @@ def test_voxel_fps_is_fps_over_the_first_point_of_each_voxel_or_over_all_points_
     candidates = points[sorted(first.values())].numpy()
     counts = torch.tensor([400])
     num_samples = len(candidates) - 4
-    cloud = sample_points(points[None], counts, num_samples, "voxel_fps", voxel_size_m=size, voxel_origin=origin)
-    np.testing.assert_array_equal(cloud[0].numpy(), candidates[reference_fps(candidates.astype(np.float64), num_samples)])
+    cloud = sample_points(
+        points[None], counts, num_samples, "voxel_fps", voxel_size_m=size, voxel_origin=origin
+    )
+    np.testing.assert_array_equal(
+        cloud[0].numpy(), candidates[reference_fps(candidates.astype(np.float64), num_samples)]
+    )
     # More samples than occupied voxels: farthest point sampling over all the points.
-    cloud = sample_points(points[None], counts, len(candidates) + 5, "voxel_fps", voxel_size_m=size, voxel_origin=origin)
-    np.testing.assert_array_equal(cloud[0].numpy(), sample_points(points[None], counts, len(candidates) + 5, "fps")[0].numpy())
+    cloud = sample_points(
+        points[None], counts, len(candidates) + 5, "voxel_fps", voxel_size_m=size, voxel_origin=origin
+    )
+    np.testing.assert_array_equal(
+        cloud[0].numpy(), sample_points(points[None], counts, len(candidates) + 5, "fps")[0].numpy()
+    )
 
 
 @pytest.mark.parametrize("method", ["fps", "random", "voxel", "voxel_fps"])

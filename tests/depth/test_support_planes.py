@@ -22,8 +22,16 @@ OBJECT = (0.09, 0.03, (0.1, 0.05))  # a 6 cm cube standing on the platform
 
 
 def scene_camera() -> dict:
-    return camera(height=SIZE, width=SIZE, fx=FOCAL, fy=FOCAL, cx=(SIZE - 1) / 2, cy=(SIZE - 1) / 2,
-                  camera_to_base=LOOKING_DOWN, rgb_key=None)
+    return camera(
+        height=SIZE,
+        width=SIZE,
+        fx=FOCAL,
+        fy=FOCAL,
+        cx=(SIZE - 1) / 2,
+        cy=(SIZE - 1) / 2,
+        camera_to_base=LOOKING_DOWN,
+        rgb_key=None,
+    )
 
 
 def scene_depth_mm(surfaces) -> np.ndarray:
@@ -44,11 +52,15 @@ def object_points(depth_mm: np.ndarray) -> np.ndarray:
     """(K, 3) the base-frame points of the pixels that see the object's top face, by the pinhole formula."""
     cam = scene_camera()
     rows, cols = np.nonzero(depth_mm == round((1.0 - OBJECT[0]) * 1000))
-    return np.stack([pinhole_point(v, u, depth_mm[v, u] / 1000, cam) for v, u in zip(rows, cols)])
+    return np.stack(
+        [pinhole_point(v, u, depth_mm[v, u] / 1000, cam) for v, u in zip(rows, cols, strict=True)]
+    )
 
 
 def cloud(depth_mm: np.ndarray, crop_floor: float, num_points: int, support_planes: str) -> np.ndarray:
-    calib = parse_calibration(calibration({"top": scene_camera()}, crop_min=(-1, -1, crop_floor), crop_max=(1, 1, 0.5)))
+    calib = parse_calibration(
+        calibration({"top": scene_camera()}, crop_min=(-1, -1, crop_floor), crop_max=(1, 1, 0.5))
+    )
     depth = torch.from_numpy(depth_mm.astype(np.uint16))[None, None]
     points, _ = depth_to_pointcloud({DEPTH_KEY: depth}, calib, num_points, support_planes=support_planes)
     return points[0].numpy()
@@ -81,8 +93,16 @@ def test_the_object_on_a_platform_keeps_every_point_when_the_support_planes_go(c
 def test_a_surface_below_the_share_of_a_support_stays():
     # A broad box (a lid, a nail box) on a cropped-away table: the largest face of an object, not a support.
     depth = scene_depth_mm([TABLE, PLATFORM, (0.09, 0.25, (0.1, 0.05))])
-    heights = torch.from_numpy(np.array([pinhole_point(v, u, depth[v, u] / 1000, scene_camera())[2]
-                                         for v in range(SIZE) for u in range(SIZE)], dtype=np.float32))[None]
+    heights = torch.from_numpy(
+        np.array(
+            [
+                pinhole_point(v, u, depth[v, u] / 1000, scene_camera())[2]
+                for v in range(SIZE)
+                for u in range(SIZE)
+            ],
+            dtype=np.float32,
+        )
+    )[None]
     valid = heights > 0.005
     share = float((heights > 0.06).sum() / valid.sum())
     assert 0.3 < share < 0.4
@@ -115,8 +135,9 @@ def test_the_field_is_checked_by_name():
     with pytest.raises(ValueError, match="`support_planes`"):
         DepthToPointCloudStep(calibration=calibration(), support_planes="drop")
     with pytest.raises(ValueError, match="support_planes"):
-        depth_to_pointcloud({DEPTH_KEY: torch.zeros(1, 1, 8, 10)}, parse_calibration(calibration()), 4,
-                            support_planes="yes")
+        depth_to_pointcloud(
+            {DEPTH_KEY: torch.zeros(1, 1, 8, 10)}, parse_calibration(calibration()), 4, support_planes="yes"
+        )
 
 
 def test_a_step_saved_without_the_field_keeps_the_crop_box_and_a_new_one_saves_it():
@@ -151,7 +172,9 @@ def test_sweep_into_the_platform_leaves_the_default_cloud_and_the_object_gains_p
 
     on_platform, near_object = {}, {}
     for mode in ("remove", "keep"):
-        env = MetaworldPointCloudEnvConfig(task="sweep-into-v3", support_planes=mode).make_task_env("sweep-into-v3")
+        env = MetaworldPointCloudEnvConfig(task="sweep-into-v3", support_planes=mode).make_task_env(
+            "sweep-into-v3"
+        )
         try:
             observation, _ = env.reset(seed=0)
             centre = env.raw_observation[OBJECT_POSITION]
@@ -168,8 +191,8 @@ def test_sweep_into_the_platform_leaves_the_default_cloud_and_the_object_gains_p
 def test_recalibrating_a_depth_checkpoint_keeps_how_it_builds_its_clouds(tmp_path, saved_before_the_field):
     import json
 
-    from tiny_policy import TINY_POLICY_KWARGS
     from scenes import depth_features
+    from tiny_policy import TINY_POLICY_KWARGS
 
     from lerobot_kanweflow import KANWeFlowConfig, KANWeFlowPolicy, make_kanweflow_pre_post_processors
     from lerobot_kanweflow.checkpoint_calibration import PREPROCESSOR_FILE, set_calibration

@@ -106,18 +106,33 @@ class Covered:
 # Small budgets, per program: a flag present in a command gets this value, a flag absent is appended.
 OVERRIDES: dict[str, dict[str, str]] = {
     "kanweflow-record": {"--dataset.num_episodes": "1"},
-    "lerobot-train": {"--steps": "2", "--batch_size": "4", "--num_workers": "0", "--save_freq": "2",
-                      "--policy.device": "cpu", "--wandb.enable": "false"},
-    "lerobot-eval": {"--eval.n_episodes": "1", "--eval.batch_size": "1", "--env.episode_length": "20",
-                     "--policy.device": "cpu"},
+    "lerobot-train": {
+        "--steps": "2",
+        "--batch_size": "4",
+        "--num_workers": "0",
+        "--save_freq": "2",
+        "--policy.device": "cpu",
+        "--wandb.enable": "false",
+    },
+    "lerobot-eval": {
+        "--eval.n_episodes": "1",
+        "--eval.batch_size": "1",
+        "--env.episode_length": "20",
+        "--policy.device": "cpu",
+    },
     # 2 s at the docs' 10 fps: a few chunks, sync or RTC.
     "lerobot-rollout": {"--duration": "2"},
     # The speed commands' own small sizes (tiny widths, few calls), and torch.compile with its eager backend
     # (inductor compiles for minutes; tests/deploy/test_compile.py compiles the act path). The paper-size
     # export is run by deploy.md's `kanweflow-export`.
-    "python -m benchmarks.speed": {"--quick": "", "--repeats": "2", "--train-steps": "1",
-                                   "--unet-repeats": "1", "--e2e-steps": "2",
-                                   "--compile-backend": "eager"},
+    "python -m benchmarks.speed": {
+        "--quick": "",
+        "--repeats": "2",
+        "--train-steps": "1",
+        "--unet-repeats": "1",
+        "--e2e-steps": "2",
+        "--compile-backend": "eager",
+    },
     "python -m benchmarks.speed.deploy_latency": {"--ticks": "6"},
     "python -m benchmarks.speed.depth_speed": {"--repeats": "1", "--batches": "1"},
     "python -m benchmarks.speed.server_decode": {"--repeats": "20"},
@@ -125,10 +140,21 @@ OVERRIDES: dict[str, dict[str, str]] = {
     # HEAD: a commit every checkout has (a shallow clone may lack the docs' baseline).
     "python -m benchmarks.speed.train_throughput": {"--quick": "", "--baseline": "HEAD"},
     "python -m benchmarks.speed.data_path": {"--quick": ""},
-    "python -m benchmarks.speed.env_step": {"--baseline": "HEAD", "--steps": "3", "--warmup": "1", "--rounds": "1",
-                                      "--points": "64", "--eval_episodes": "1", "--eval_points": "64",
-                                      "--eval_episode_length": "3"},
-    "python -m benchmarks.diagnostics.object_points": {"--episodes": "1", "--episode_length": "2", "--points": "64"},
+    "python -m benchmarks.speed.env_step": {
+        "--baseline": "HEAD",
+        "--steps": "3",
+        "--warmup": "1",
+        "--rounds": "1",
+        "--points": "64",
+        "--eval_episodes": "1",
+        "--eval_points": "64",
+        "--eval_episode_length": "3",
+    },
+    "python -m benchmarks.diagnostics.object_points": {
+        "--episodes": "1",
+        "--episode_length": "2",
+        "--points": "64",
+    },
     # Beyond smoke, the benchmark's success stage runs for hours: these run its scale selection and the
     # efficiency stage (paper widths) for one arm; the success stage is the smoke test's.
     "python -m benchmarks": {"--skip_success": "", "--efficiency_arms": "kanweflow", "--device": "cpu"},
@@ -142,8 +168,10 @@ DEMO = Run(
     expect=r"success rate: +\d+\.\d% over 1 episodes",
     creates=("outputs/demo/train/checkpoints/last/pretrained_model/model.safetensors",),
 )
-ADROIT = Covered("tests/envs/test_minari_conversion.py::test_converts_recorded_states_into_point_cloud_episodes",
-                 "the same record config (source=minari) on a Minari dataset the test writes; D4RL needs a download")
+ADROIT = Covered(
+    "tests/envs/test_minari_conversion.py::test_converts_recorded_states_into_point_cloud_episodes",
+    "the same record config (source=minari) on a Minari dataset the test writes; D4RL needs a download",
+)
 
 # Every documented command (its key) and how it is checked.
 COMMANDS: dict[str, Run | Covered] = {
@@ -151,221 +179,258 @@ COMMANDS: dict[str, Run | Covered] = {
     'pip install ".[sim]"': Covered(
         ".ci/run",
         "`make setup` (run by `make test`) installs the project with every extra into a fresh venv; "
-        "test_install_commands_name_extras_that_exist checks the extras' names"),
-    'make demo': DEMO,
-    'make test': Covered(".ci/run", "`.ci/run` is `make test`"),
-    'kanweflow-record --env.type=metaworld_pointcloud --env.task=reach-v3 --dataset.repo_id=local/reach_pc '
-    '--dataset.root=data/reach_pc --dataset.num_episodes=10': Run(),
-    'lerobot-train --policy.type=kanweflow --dataset.repo_id=local/reach_pc --dataset.root=data/reach_pc '
-    '--batch_size=128 --steps=20000 --output_dir=outputs/train/reach_kanweflow --policy.push_to_hub=false': Run(),
-    'lerobot-eval --policy.path=outputs/train/reach_kanweflow/checkpoints/last/pretrained_model '
-    '--env.type=metaworld_pointcloud --env.task=reach-v3 --eval.n_episodes=20': Run(),
+        "test_install_commands_name_extras_that_exist checks the extras' names",
+    ),
+    "make demo": DEMO,
+    "make test": Covered(".ci/run", "`.ci/run` is `make test`"),
+    "kanweflow-record --env.type=metaworld_pointcloud --env.task=reach-v3 --dataset.repo_id=local/reach_pc "
+    "--dataset.root=data/reach_pc --dataset.num_episodes=10": Run(),
+    "lerobot-train --policy.type=kanweflow --dataset.repo_id=local/reach_pc --dataset.root=data/reach_pc "
+    "--batch_size=128 --steps=20000 --output_dir=outputs/train/reach_kanweflow --policy.push_to_hub=false": Run(),
+    "lerobot-eval --policy.path=outputs/train/reach_kanweflow/checkpoints/last/pretrained_model "
+    "--env.type=metaworld_pointcloud --env.task=reach-v3 --eval.n_episodes=20": Run(),
     # docs/benchmarks.md
-    'python -m benchmarks --scale=smoke --output_dir=outputs/benchmark_smoke': Covered(
+    "python -m benchmarks --scale=smoke --output_dir=outputs/benchmark_smoke": Covered(
         "benchmarks/tests/test_cli.py::test_smoke_scale_end_to_end",
-        "the same command, into a tmp dir", slow=True),
-    'nohup python -m benchmarks --scale=cpu --output_dir=outputs/benchmark_cpu &': Run(),
-    'nohup python -m benchmarks --scale=medium --skip_efficiency --threads=1 --output_dir=outputs/medium &': Run(),
-    'python -m benchmarks --scale=paper --output_dir=outputs/benchmark_paper --device=cuda': Run(),
-    'nohup python -m benchmarks --scale=objective --output_dir=outputs/benchmark_objective &': Run(),
-    'nohup python -m benchmarks --scale=objective --arms=kanweflow,kanweflow_online_weights '
-    '--skip_efficiency --output_dir=outputs/ema_study &': Run(),
-    'python -m benchmarks.speed --json outputs/speed/cpu.json': Run(),
-    'python -m benchmarks.speed --sections=act --no-compile --onnx-profile': Run(),
-    'python -m benchmarks.speed.training_step': Run(expect=r"no_grad_chunks"),
-    'python -m benchmarks.speed.train_throughput --baseline=f85cbf1': Run(expect=r"quick/current/1 +: .* the baseline's"),
-    'python -m benchmarks.speed.data_path': Run(expect=r"streaming_samples_per_s +: Array2D .* flat"),
-    'python -m benchmarks.speed.env_step --baseline=7f42e96 --steps=150 --eval_episodes=20': Run(
-        expect=r"lerobot-eval: .* s per episode"),
-    'python -m benchmarks.speed.depth_speed --device=cpu': Run(),
-    'python -m benchmarks.speed.server_decode': Run(expect=r"restricted_pickle\.loads +median"),
-    'python -m benchmarks.speed.deploy_latency --ticks=60': Run(),
-    'make benchmark-gpu': Covered(
+        "the same command, into a tmp dir",
+        slow=True,
+    ),
+    "nohup python -m benchmarks --scale=cpu --output_dir=outputs/benchmark_cpu &": Run(),
+    "nohup python -m benchmarks --scale=medium --skip_efficiency --threads=1 --output_dir=outputs/medium &": Run(),
+    "python -m benchmarks --scale=paper --output_dir=outputs/benchmark_paper --device=cuda": Run(),
+    "nohup python -m benchmarks --scale=objective --output_dir=outputs/benchmark_objective &": Run(),
+    "nohup python -m benchmarks --scale=objective --arms=kanweflow,kanweflow_online_weights "
+    "--skip_efficiency --output_dir=outputs/ema_study &": Run(),
+    "python -m benchmarks.speed --json outputs/speed/cpu.json": Run(),
+    "python -m benchmarks.speed --sections=act --no-compile --onnx-profile": Run(),
+    "python -m benchmarks.speed.training_step": Run(expect=r"no_grad_chunks"),
+    "python -m benchmarks.speed.train_throughput --baseline=f85cbf1": Run(
+        expect=r"quick/current/1 +: .* the baseline's"
+    ),
+    "python -m benchmarks.speed.data_path": Run(expect=r"streaming_samples_per_s +: Array2D .* flat"),
+    "python -m benchmarks.speed.env_step --baseline=7f42e96 --steps=150 --eval_episodes=20": Run(
+        expect=r"lerobot-eval: .* s per episode"
+    ),
+    "python -m benchmarks.speed.depth_speed --device=cpu": Run(),
+    "python -m benchmarks.speed.server_decode": Run(expect=r"restricted_pickle\.loads +median"),
+    "python -m benchmarks.speed.deploy_latency --ticks=60": Run(),
+    "make benchmark-gpu": Covered(
         "benchmarks/tests/test_speed.py::test_quick_run_reports_every_figure_and_the_backends_agree",
         "needs a GPU; its two commands run at --quick sizes on the CPU there and in "
-        "benchmarks/tests/test_training_step.py"),
-    'python -m benchmarks.speed --quick --compile-backend=eager --json '
-    'outputs/speed/quick.json': Run(),
-    'python -m benchmarks.diagnostics.object_points --tasks=sweep-into-v3,push-wall-v3 --points=1024,2048': Run(
-        expect=r"\| sweep-into-v3 \| 64 \|"),
-    'nohup python -m benchmarks --scale=curves --tasks=push-wall-v3 --arms=kanweflow --skip_efficiency '
-    '--threads=1 --output_dir=outputs/curves/push-wall-v3 &': Run(),
-    'python -m benchmarks --scale=curves --tasks=push-wall-v3 --arms=kanweflow,flowpolicy --skip_efficiency '
-    '--threads=1 --evaluate_saved --output_dir=outputs/curves/push-wall-v3': Run(),
-    'python -m benchmarks.paper.curves collect --output_dir=outputs/curves/push-wall-v3 --trained_at=6fc3bb7': Covered(
+        "benchmarks/tests/test_training_step.py",
+    ),
+    "python -m benchmarks.speed --quick --compile-backend=eager --json outputs/speed/quick.json": Run(),
+    "python -m benchmarks.diagnostics.object_points --tasks=sweep-into-v3,push-wall-v3 --points=1024,2048": Run(
+        expect=r"\| sweep-into-v3 \| 64 \|"
+    ),
+    "nohup python -m benchmarks --scale=curves --tasks=push-wall-v3 --arms=kanweflow --skip_efficiency "
+    "--threads=1 --output_dir=outputs/curves/push-wall-v3 &": Run(),
+    "python -m benchmarks --scale=curves --tasks=push-wall-v3 --arms=kanweflow,flowpolicy --skip_efficiency "
+    "--threads=1 --evaluate_saved --output_dir=outputs/curves/push-wall-v3": Run(),
+    "python -m benchmarks.paper.curves collect --output_dir=outputs/curves/push-wall-v3 --trained_at=6fc3bb7": Covered(
         "benchmarks/tests/test_curves.py::test_cli_collect_round_trip_and_clear_errors",
-        "it writes the repository's record; the test merges a report into a scratch one"),
-    'python -m benchmarks.paper.curves table': Run(expect=r"\| push-wall-v3 \| kanweflow \| 0 \| 20000 \| 20/20"),
-    'python -m benchmarks.paper.curves plot': Run(overrides={"--out": "outputs/curves.png"}, creates=("outputs/curves.png",)),
+        "it writes the repository's record; the test merges a report into a scratch one",
+    ),
+    "python -m benchmarks.paper.curves table": Run(
+        expect=r"\| push-wall-v3 \| kanweflow \| 0 \| 20000 \| 20/20"
+    ),
+    "python -m benchmarks.paper.curves plot": Run(
+        overrides={"--out": "outputs/curves.png"}, creates=("outputs/curves.png",)
+    ),
     # docs/deploy.md
     'pip install ".[sim,async]"': Covered(
         ".ci/run",
         "`make setup` installs every extra; the extras' names are checked by "
-        "test_install_commands_name_extras_that_exist"),
-    'lerobot-calibrate --robot.type=kanweflow_sim_metaworld --robot.task=reach-v3 '
-    '--robot.depth_calibration_path=outputs/deploy/sim_calibration.json': Run(
-        creates=("outputs/deploy/sim_calibration.json",)),
-    'kanweflow-record --env.type=metaworld_pointcloud --env.task=reach-v3 --env.include_pixels=true '
-    '--dataset.repo_id=local/reach_demo --dataset.root=outputs/deploy/reach_demo --dataset.num_episodes=10': Run(),
-    'lerobot-train --policy.type=kanweflow --dataset.repo_id=local/reach_demo '
+        "test_install_commands_name_extras_that_exist",
+    ),
+    "lerobot-calibrate --robot.type=kanweflow_sim_metaworld --robot.task=reach-v3 "
+    "--robot.depth_calibration_path=outputs/deploy/sim_calibration.json": Run(
+        creates=("outputs/deploy/sim_calibration.json",)
+    ),
+    "kanweflow-record --env.type=metaworld_pointcloud --env.task=reach-v3 --env.include_pixels=true "
+    "--dataset.repo_id=local/reach_demo --dataset.root=outputs/deploy/reach_demo --dataset.num_episodes=10": Run(),
+    "lerobot-train --policy.type=kanweflow --dataset.repo_id=local/reach_demo "
     '--dataset.root=outputs/deploy/reach_demo --policy.input_features=\'{"observation.state": {"type": '
     '"STATE", "shape": [9]}, "observation.image": {"type": "VISUAL", "shape": [3, 128, 128]}}\' '
-    '--output_dir=outputs/deploy/train_image --steps=2000 --policy.push_to_hub=false': Run(),
-    'lerobot-rollout --strategy.type=base '
-    '--policy.path=outputs/deploy/train_image/checkpoints/last/pretrained_model '
+    "--output_dir=outputs/deploy/train_image --steps=2000 --policy.push_to_hub=false": Run(),
+    "lerobot-rollout --strategy.type=base "
+    "--policy.path=outputs/deploy/train_image/checkpoints/last/pretrained_model "
     '--robot.type=kanweflow_sim_metaworld --robot.task=reach-v3 --rename_map=\'{"observation.images.corner2": '
     '"observation.image"}\' --fps=10 --duration=30': Run(),
-    'lerobot-rollout --strategy.type=base '
-    '--policy.path=outputs/deploy/train_image/checkpoints/last/pretrained_model '
+    "lerobot-rollout --strategy.type=base "
+    "--policy.path=outputs/deploy/train_image/checkpoints/last/pretrained_model "
     '--robot.type=kanweflow_sim_metaworld --robot.task=reach-v3 --rename_map=\'{"observation.images.corner2": '
     '"observation.image"}\' --fps=10 --duration=30 --inference.type=rtc --inference.queue_threshold=1': Run(),
-    'kanweflow-policy-server --host=127.0.0.1 --port=8080 --fps=30 --inference_latency=0.033 '
-    '--obs_queue_timeout=1': Run(overrides={"--port": PORT}, server=True),
-    'lerobot-train --policy.type=kanweflow --dataset.repo_id=local/reach_demo '
+    "kanweflow-policy-server --host=127.0.0.1 --port=8080 --fps=30 --inference_latency=0.033 "
+    "--obs_queue_timeout=1": Run(overrides={"--port": PORT}, server=True),
+    "lerobot-train --policy.type=kanweflow --dataset.repo_id=local/reach_demo "
     '--dataset.root=outputs/deploy/reach_demo --policy.input_features=\'{"observation.state": {"type": '
     '"STATE", "shape": [9]}, "observation.pointcloud": {"type": "STATE", "shape": [1024, 3]}}\' '
-    '--output_dir=outputs/deploy/train_cloud --steps=2000 --policy.push_to_hub=false': Run(),
-    'python -m lerobot.async_inference.robot_client --robot.type=kanweflow_sim_metaworld '
-    '--robot.task=reach-v3 --robot.pointcloud=true --robot.use_rgb=false --robot.use_depth=false '
-    '--task=reach --server_address=127.0.0.1:8080 --policy_type=kanweflow '
-    '--pretrained_name_or_path=outputs/deploy/train_cloud/checkpoints/last/pretrained_model '
-    '--policy_device=cpu --actions_per_chunk=3 --chunk_size_threshold=0.5 --fps=30': Run(
-        overrides={"--server_address": f"127.0.0.1:{PORT}"}, until=r"Action chunk #\d+ generated"),
-    'kanweflow-set-calibration --policy.path=outputs/deploy/train_cloud/checkpoints/last/pretrained_model '
-    '--calibration=outputs/deploy/sim_calibration.json --output=outputs/deploy/cloud_from_depth': Run(
-        creates=("outputs/deploy/cloud_from_depth/config.json",)),
-    'lerobot-rollout --strategy.type=base --policy.path=outputs/deploy/cloud_from_depth '
-    '--robot.type=kanweflow_sim_metaworld --robot.task=reach-v3 --fps=10 --duration=30': Run(),
-    'kanweflow-record --env.type=metaworld_pointcloud --env.task=reach-v3 --env.include_depth=true '
-    '--env.include_pixels=true --dataset.repo_id=local/reach_rgbd --dataset.root=outputs/deploy/reach_rgbd '
-    '--dataset.num_episodes=10': Run(),
-    'lerobot-train --policy.type=kanweflow --dataset.repo_id=local/reach_rgbd '
-    '--dataset.root=outputs/deploy/reach_rgbd '
-    '--policy.depth.calibration_path=outputs/deploy/reach_rgbd/meta/depth_calibration.json '
+    "--output_dir=outputs/deploy/train_cloud --steps=2000 --policy.push_to_hub=false": Run(),
+    "python -m lerobot.async_inference.robot_client --robot.type=kanweflow_sim_metaworld "
+    "--robot.task=reach-v3 --robot.pointcloud=true --robot.use_rgb=false --robot.use_depth=false "
+    "--task=reach --server_address=127.0.0.1:8080 --policy_type=kanweflow "
+    "--pretrained_name_or_path=outputs/deploy/train_cloud/checkpoints/last/pretrained_model "
+    "--policy_device=cpu --actions_per_chunk=3 --chunk_size_threshold=0.5 --fps=30": Run(
+        overrides={"--server_address": f"127.0.0.1:{PORT}"}, until=r"Action chunk #\d+ generated"
+    ),
+    "kanweflow-set-calibration --policy.path=outputs/deploy/train_cloud/checkpoints/last/pretrained_model "
+    "--calibration=outputs/deploy/sim_calibration.json --output=outputs/deploy/cloud_from_depth": Run(
+        creates=("outputs/deploy/cloud_from_depth/config.json",)
+    ),
+    "lerobot-rollout --strategy.type=base --policy.path=outputs/deploy/cloud_from_depth "
+    "--robot.type=kanweflow_sim_metaworld --robot.task=reach-v3 --fps=10 --duration=30": Run(),
+    "kanweflow-record --env.type=metaworld_pointcloud --env.task=reach-v3 --env.include_depth=true "
+    "--env.include_pixels=true --dataset.repo_id=local/reach_rgbd --dataset.root=outputs/deploy/reach_rgbd "
+    "--dataset.num_episodes=10": Run(),
+    "lerobot-train --policy.type=kanweflow --dataset.repo_id=local/reach_rgbd "
+    "--dataset.root=outputs/deploy/reach_rgbd "
+    "--policy.depth.calibration_path=outputs/deploy/reach_rgbd/meta/depth_calibration.json "
     '--policy.input_features=\'{"observation.state": {"type": "STATE", "shape": [9]}, '
     '"observation.images.corner2_depth": {"type": "VISUAL", "shape": [1, 128, 128]}}\' '
-    '--output_dir=outputs/deploy/train_depth --steps=2000 --policy.push_to_hub=false': Run(),
-    'lerobot-rollout --strategy.type=base '
-    '--policy.path=outputs/deploy/train_depth/checkpoints/last/pretrained_model '
-    '--robot.type=kanweflow_sim_metaworld --robot.task=reach-v3 --fps=10 --duration=30 --inference.type=rtc '
-    '--inference.queue_threshold=1': Run(),
+    "--output_dir=outputs/deploy/train_depth --steps=2000 --policy.push_to_hub=false": Run(),
+    "lerobot-rollout --strategy.type=base "
+    "--policy.path=outputs/deploy/train_depth/checkpoints/last/pretrained_model "
+    "--robot.type=kanweflow_sim_metaworld --robot.task=reach-v3 --fps=10 --duration=30 --inference.type=rtc "
+    "--inference.queue_threshold=1": Run(),
     'pip install ".[export]"': Covered(
         ".ci/run",
         "`make setup` installs every extra; the extras' names are checked by "
-        "test_install_commands_name_extras_that_exist"),
+        "test_install_commands_name_extras_that_exist",
+    ),
     "kanweflow-export --policy.path=outputs/deploy/train_depth/checkpoints/last/pretrained_model": Run(
-        creates=("outputs/deploy/train_depth/checkpoints/last/pretrained_model/model.onnx",)),
+        creates=("outputs/deploy/train_depth/checkpoints/last/pretrained_model/model.onnx",)
+    ),
     "lerobot-rollout --strategy.type=base --policy.path=outputs/deploy/train_depth/checkpoints/last/pretrained_model "
     "--policy.inference.backend=onnxruntime --robot.type=kanweflow_sim_metaworld --robot.task=reach-v3 --fps=10 "
     "--duration=30 --inference.type=rtc --inference.queue_threshold=1": Run(),
-    'kanweflow-export --policy.path=outputs/demo/train/checkpoints/last/pretrained_model --quantize=int8': Run(
-        creates=("outputs/demo/train/checkpoints/last/pretrained_model/model.int8.onnx",)),
-    'lerobot-eval --policy.path=outputs/demo/train/checkpoints/last/pretrained_model '
-    '--policy.inference.backend=onnxruntime '
-    '--policy.inference.onnx_path=outputs/demo/train/checkpoints/last/pretrained_model/model.int8.onnx '
-    '--policy.device=cpu --env.type=metaworld_pointcloud --env.task=button-press-v3 --env.num_points=512 '
-    '--eval.n_episodes=2 --eval.batch_size=1 --output_dir=outputs/demo/eval_onnx_int8': Run(),
-    'lerobot-rollout --strategy.type=base '
-    '--policy.path=outputs/train/so101_depth/checkpoints/last/pretrained_model --robot.type=so101_follower '
+    "kanweflow-export --policy.path=outputs/demo/train/checkpoints/last/pretrained_model --quantize=int8": Run(
+        creates=("outputs/demo/train/checkpoints/last/pretrained_model/model.int8.onnx",)
+    ),
+    "lerobot-eval --policy.path=outputs/demo/train/checkpoints/last/pretrained_model "
+    "--policy.inference.backend=onnxruntime "
+    "--policy.inference.onnx_path=outputs/demo/train/checkpoints/last/pretrained_model/model.int8.onnx "
+    "--policy.device=cpu --env.type=metaworld_pointcloud --env.task=button-press-v3 --env.num_points=512 "
+    "--eval.n_episodes=2 --eval.batch_size=1 --output_dir=outputs/demo/eval_onnx_int8": Run(),
+    "lerobot-rollout --strategy.type=base "
+    "--policy.path=outputs/train/so101_depth/checkpoints/last/pretrained_model --robot.type=so101_follower "
     '--robot.port=/dev/ttyACM0 --robot.id=my_follower --robot.cameras="{ front: {type: intelrealsense, '
-    'serial_number_or_name: \'0123456789\', width: 640, height: 480, fps: 30, use_depth: true}}" --task="pick '
+    "serial_number_or_name: '0123456789', width: 640, height: 480, fps: 30, use_depth: true}}\" --task=\"pick "
     'up the cube" --fps=30 --duration=60 --inference.type=rtc --inference.queue_threshold=1': Covered(
         "tests/deploy/test_rollout_depth.py::test_depth_checkpoint_rtc",
         "needs an SO-101 and a RealSense; the test runs a depth checkpoint under lerobot-rollout with RTC on "
-        "the sim robot"),
-    'python -m lerobot.async_inference.robot_client --robot.type=koch_follower --robot.port=/dev/ttyACM0 '
+        "the sim robot",
+    ),
+    "python -m lerobot.async_inference.robot_client --robot.type=koch_follower --robot.port=/dev/ttyACM0 "
     '--robot.id=my_koch --robot.cameras="{ front: {type: intelrealsense, serial_number_or_name: '
     '\'0123456789\', width: 640, height: 480, fps: 30, use_depth: true}}" --task="pick up the cube" '
-    '--server_address=127.0.0.1:8080 --policy_type=kanweflow '
-    '--pretrained_name_or_path=outputs/train/koch_depth/checkpoints/last/pretrained_model '
-    '--policy_device=cuda --actions_per_chunk=3 --chunk_size_threshold=0.5 --fps=30': Covered(
+    "--server_address=127.0.0.1:8080 --policy_type=kanweflow "
+    "--pretrained_name_or_path=outputs/train/koch_depth/checkpoints/last/pretrained_model "
+    "--policy_device=cuda --actions_per_chunk=3 --chunk_size_threshold=0.5 --fps=30": Covered(
         "tests/deploy/test_policy_server.py::test_lerobot_robot_client_drives_the_sim_robot",
         "needs a Koch arm, a RealSense and a GPU; the test drives the sim robot with LeRobot's RobotClient "
-        "through our server"),
+        "through our server",
+    ),
     # docs/design.md
-    'lerobot-train '
-    '--config_path=outputs/train/reach_kanweflow/checkpoints/last/pretrained_model/train_config.json '
-    '--resume=true': Run(
+    "lerobot-train "
+    "--config_path=outputs/train/reach_kanweflow/checkpoints/last/pretrained_model/train_config.json "
+    "--resume=true": Run(
         overrides={"--steps": "3"},
-        creates=("outputs/train/reach_kanweflow/checkpoints/000003/pretrained_model/model.safetensors",)),
-    'accelerate launch --multi_gpu --num_processes 2 $(which lerobot-train) --policy.type=kanweflow '
-    '--dataset.repo_id=local/reach_pc --dataset.root=data/reach_pc --batch_size=64 '
-    '--output_dir=outputs/train/reach_kanweflow_ddp --policy.push_to_hub=false': Run(
+        creates=("outputs/train/reach_kanweflow/checkpoints/000003/pretrained_model/model.safetensors",),
+    ),
+    "accelerate launch --multi_gpu --num_processes 2 $(which lerobot-train) --policy.type=kanweflow "
+    "--dataset.repo_id=local/reach_pc --dataset.root=data/reach_pc --batch_size=64 "
+    "--output_dir=outputs/train/reach_kanweflow_ddp --policy.push_to_hub=false": Run(
         overrides={"--steps": "2", "--batch_size": "2", "--num_workers": "0", "--policy.device": "cpu"},
-        creates=("outputs/train/reach_kanweflow_ddp/checkpoints/000002/pretrained_model/model.safetensors",)),
+        creates=("outputs/train/reach_kanweflow_ddp/checkpoints/000002/pretrained_model/model.safetensors",),
+    ),
     # docs/results.md
-    'nohup python -m benchmarks --scale=curves --tasks=push-wall-v3 --arms=flowpolicy --skip_efficiency '
-    '--threads=1 --output_dir=outputs/curves/push-wall-v3 &': Run(),
-    'kanweflow-record --env.type=metaworld_pointcloud --env.task=sweep-into-v3 --dataset.repo_id=local/sweep-into-v3 '
-    '--dataset.root=outputs/tier/sweep-into-v3/datasets/sweep-into-v3 --dataset.num_episodes=10 --dataset.seed=0': Run(),
-    'lerobot-train --dataset.repo_id=local/sweep-into-v3 --dataset.root=outputs/tier/sweep-into-v3/datasets/sweep-into-v3 '
-    '--output_dir=outputs/tier/sweep-into-v3/train/seed0 --steps=4000 --batch_size=32 --save_freq=2000 --log_freq=100 '
-    '--env_eval_freq=0 --num_workers=1 --dataset.streaming=true --seed=0 --policy.device=cpu --policy.push_to_hub=false '
-    '--wandb.enable=false --policy.type=kanweflow --policy.down_dims=[128,256,512] --policy.blocks_per_stage=1 '
-    '--policy.pointcloud_hidden_dims=[32,64,128]': Run(overrides={"--dataset.streaming": "false"}),
-    'lerobot-eval --policy.path=outputs/tier/sweep-into-v3/train/seed0/checkpoints/002000/pretrained_model '
-    '--env.type=metaworld_pointcloud --env.task=sweep-into-v3 --eval.n_episodes=20 --eval.batch_size=1 '
-    '--policy.device=cpu --seed=1000 --env.episode_length=200 --output_dir=outputs/tier/sweep-into-v3/eval/step002000': Run(
-        overrides={"--policy.path": "outputs/tier/sweep-into-v3/train/seed0/checkpoints/last/pretrained_model"}),
-    'python -m benchmarks.speed.train_throughput --baseline=f85cbf1 --widths=demo': Run(
-        expect=r"quick/current_array2d/default +: .* the baseline's"),
+    "nohup python -m benchmarks --scale=curves --tasks=push-wall-v3 --arms=flowpolicy --skip_efficiency "
+    "--threads=1 --output_dir=outputs/curves/push-wall-v3 &": Run(),
+    "kanweflow-record --env.type=metaworld_pointcloud --env.task=sweep-into-v3 --dataset.repo_id=local/sweep-into-v3 "
+    "--dataset.root=outputs/tier/sweep-into-v3/datasets/sweep-into-v3 --dataset.num_episodes=10 --dataset.seed=0": Run(),
+    "lerobot-train --dataset.repo_id=local/sweep-into-v3 --dataset.root=outputs/tier/sweep-into-v3/datasets/sweep-into-v3 "
+    "--output_dir=outputs/tier/sweep-into-v3/train/seed0 --steps=4000 --batch_size=32 --save_freq=2000 --log_freq=100 "
+    "--env_eval_freq=0 --num_workers=1 --dataset.streaming=true --seed=0 --policy.device=cpu --policy.push_to_hub=false "
+    "--wandb.enable=false --policy.type=kanweflow --policy.down_dims=[128,256,512] --policy.blocks_per_stage=1 "
+    "--policy.pointcloud_hidden_dims=[32,64,128]": Run(overrides={"--dataset.streaming": "false"}),
+    "lerobot-eval --policy.path=outputs/tier/sweep-into-v3/train/seed0/checkpoints/002000/pretrained_model "
+    "--env.type=metaworld_pointcloud --env.task=sweep-into-v3 --eval.n_episodes=20 --eval.batch_size=1 "
+    "--policy.device=cpu --seed=1000 --env.episode_length=200 --output_dir=outputs/tier/sweep-into-v3/eval/step002000": Run(
+        overrides={
+            "--policy.path": "outputs/tier/sweep-into-v3/train/seed0/checkpoints/last/pretrained_model"
+        }
+    ),
+    "python -m benchmarks.speed.train_throughput --baseline=f85cbf1 --widths=demo": Run(
+        expect=r"quick/current_array2d/default +: .* the baseline's"
+    ),
     # docs/training.md
-    'lerobot-train --policy.type=kanweflow --dataset.repo_id=local/button-press-v3_pointcloud '
-    '--dataset.root=outputs/demo/dataset --dataset.streaming=true --num_workers=1 --batch_size=32 --steps=20 '
-    '--log_freq=10 --save_checkpoint=false --env_eval_freq=0 --policy.push_to_hub=false --wandb.enable=false '
-    '--output_dir=outputs/streaming_check': Run(overrides={"--num_workers": "1", "--log_freq": "1"}, expect=r"step:2 "),
-    'kanweflow-record --env.type=metaworld_pointcloud --env.task=reach-v3,button-press-v3 '
-    '--dataset.repo_id=local/two_tasks --dataset.root=data/two_tasks --dataset.num_episodes=10': Run(),
-    'lerobot-train --policy.type=kanweflow --policy.task_conditioning=true --dataset.repo_id=local/two_tasks '
-    '--dataset.root=data/two_tasks --batch_size=128 --steps=20000 --output_dir=outputs/train/two_tasks '
-    '--policy.push_to_hub=false': Run(),
-    'lerobot-eval --policy.path=outputs/train/two_tasks/checkpoints/last/pretrained_model '
-    '--env.type=metaworld_pointcloud --env.task=reach-v3,button-press-v3 --eval.n_episodes=20': Run(
-        expect=r"Press a button|button-press-v3"),
-    'kanweflow-record --env.type=metaworld_pointcloud --env.task=reach-v3 --dataset.repo_id=local/reach_pc '
-    '--dataset.root=outputs/datasets/reach_pc --dataset.num_episodes=10': Run(),
-    'kanweflow-view-cloud --repo_id=local/reach_pc --root=outputs/datasets/reach_pc --episode=0 --frame=0 '
-    '--output=outputs/reach_cloud.png': Run(creates=("outputs/reach_cloud.png",)),
-    'kanweflow-flatten-clouds --root=outputs/datasets/reach_pc_old '
-    '--output_root=outputs/datasets/reach_pc_flat': Covered(
+    "lerobot-train --policy.type=kanweflow --dataset.repo_id=local/button-press-v3_pointcloud "
+    "--dataset.root=outputs/demo/dataset --dataset.streaming=true --num_workers=1 --batch_size=32 --steps=20 "
+    "--log_freq=10 --save_checkpoint=false --env_eval_freq=0 --policy.push_to_hub=false --wandb.enable=false "
+    "--output_dir=outputs/streaming_check": Run(
+        overrides={"--num_workers": "1", "--log_freq": "1"}, expect=r"step:2 "
+    ),
+    "kanweflow-record --env.type=metaworld_pointcloud --env.task=reach-v3,button-press-v3 "
+    "--dataset.repo_id=local/two_tasks --dataset.root=data/two_tasks --dataset.num_episodes=10": Run(),
+    "lerobot-train --policy.type=kanweflow --policy.task_conditioning=true --dataset.repo_id=local/two_tasks "
+    "--dataset.root=data/two_tasks --batch_size=128 --steps=20000 --output_dir=outputs/train/two_tasks "
+    "--policy.push_to_hub=false": Run(),
+    "lerobot-eval --policy.path=outputs/train/two_tasks/checkpoints/last/pretrained_model "
+    "--env.type=metaworld_pointcloud --env.task=reach-v3,button-press-v3 --eval.n_episodes=20": Run(
+        expect=r"Press a button|button-press-v3"
+    ),
+    "kanweflow-record --env.type=metaworld_pointcloud --env.task=reach-v3 --dataset.repo_id=local/reach_pc "
+    "--dataset.root=outputs/datasets/reach_pc --dataset.num_episodes=10": Run(),
+    "kanweflow-view-cloud --repo_id=local/reach_pc --root=outputs/datasets/reach_pc --episode=0 --frame=0 "
+    "--output=outputs/reach_cloud.png": Run(creates=("outputs/reach_cloud.png",)),
+    "kanweflow-flatten-clouds --root=outputs/datasets/reach_pc_old "
+    "--output_root=outputs/datasets/reach_pc_flat": Covered(
         "tests/plugin/test_cloud_layout.py::test_the_converted_dataset_yields_the_same_clouds_frame_for_frame",
-        "needs a dataset with (N, D) clouds, which the recorder no longer writes; the test converts one written so"),
-    'kanweflow-record --env.type=metaworld_pointcloud --env.task=reach-v3 --dataset.repo_id=local/reach_pc '
-    '--dataset.root=outputs/datasets/reach_pc --dataset.num_episodes=12 --resume=true': Run(
-        overrides={"--dataset.num_episodes": "2"}),
-    'minari download D4RL/door/expert-v2': Covered(
+        "needs a dataset with (N, D) clouds, which the recorder no longer writes; the test converts one written so",
+    ),
+    "kanweflow-record --env.type=metaworld_pointcloud --env.task=reach-v3 --dataset.repo_id=local/reach_pc "
+    "--dataset.root=outputs/datasets/reach_pc --dataset.num_episodes=12 --resume=true": Run(
+        overrides={"--dataset.num_episodes": "2"}
+    ),
+    "minari download D4RL/door/expert-v2": Covered(
         "tests/envs/test_minari_conversion.py::test_converts_recorded_states_into_point_cloud_episodes",
-        "the download needs the network; the test writes a Minari dataset of its own and converts it"),
-    'kanweflow-record --env.type=adroit_pointcloud --env.task=door --source=minari '
-    '--minari.dataset_path=~/.minari/datasets/D4RL/door/expert-v2 --dataset.repo_id=local/door_pc '
-    '--dataset.root=outputs/datasets/door_pc --dataset.num_episodes=10': ADROIT,
-    'kanweflow-record --env.type=metaworld_pointcloud --env.task=reach-v3 --env.include_depth=true '
-    '--env.include_pointcloud=false --dataset.repo_id=local/reach_rgbd --dataset.root=data/reach_rgbd '
-    '--dataset.num_episodes=10': Run(),
-    'cp data/reach_rgbd/meta/depth_calibration.json calibration.json': Run(),
-    'lerobot-train --policy.type=kanweflow --dataset.repo_id=local/reach_rgbd --dataset.root=data/reach_rgbd '
-    '--policy.depth.calibration_path=calibration.json --batch_size=64 --steps=20000 '
-    '--output_dir=outputs/train/kanweflow_depth --policy.push_to_hub=false': Run(),
-    'kanweflow-preview-depth --repo_id=local/reach_rgbd --root=data/reach_rgbd '
-    '--depth.calibration_path=calibration.json --episode=0 --frame=0 --output=cloud.png': Run(creates=("cloud.png",)),
-    'lerobot-eval --policy.path=outputs/train/kanweflow_depth/checkpoints/last/pretrained_model '
-    '--env.type=metaworld_pointcloud --env.task=reach-v3 --env.include_depth=true '
-    '--env.include_pointcloud=false --eval.n_episodes=20': Run(),
+        "the download needs the network; the test writes a Minari dataset of its own and converts it",
+    ),
+    "kanweflow-record --env.type=adroit_pointcloud --env.task=door --source=minari "
+    "--minari.dataset_path=~/.minari/datasets/D4RL/door/expert-v2 --dataset.repo_id=local/door_pc "
+    "--dataset.root=outputs/datasets/door_pc --dataset.num_episodes=10": ADROIT,
+    "kanweflow-record --env.type=metaworld_pointcloud --env.task=reach-v3 --env.include_depth=true "
+    "--env.include_pointcloud=false --dataset.repo_id=local/reach_rgbd --dataset.root=data/reach_rgbd "
+    "--dataset.num_episodes=10": Run(),
+    "cp data/reach_rgbd/meta/depth_calibration.json calibration.json": Run(),
+    "lerobot-train --policy.type=kanweflow --dataset.repo_id=local/reach_rgbd --dataset.root=data/reach_rgbd "
+    "--policy.depth.calibration_path=calibration.json --batch_size=64 --steps=20000 "
+    "--output_dir=outputs/train/kanweflow_depth --policy.push_to_hub=false": Run(),
+    "kanweflow-preview-depth --repo_id=local/reach_rgbd --root=data/reach_rgbd "
+    "--depth.calibration_path=calibration.json --episode=0 --frame=0 --output=cloud.png": Run(
+        creates=("cloud.png",)
+    ),
+    "lerobot-eval --policy.path=outputs/train/kanweflow_depth/checkpoints/last/pretrained_model "
+    "--env.type=metaworld_pointcloud --env.task=reach-v3 --env.include_depth=true "
+    "--env.include_pointcloud=false --eval.n_episodes=20": Run(),
     'lerobot-rollout --robot.type=so101_follower --robot.port=/dev/ttyACM0 --robot.cameras=\'{"front": '
     '{"type": "intelrealsense", "serial_number_or_name": "0123456789", "width": 640, "height": 480, "fps": '
     '30, "use_depth": true}}\' --policy.path=outputs/train/kanweflow_depth/checkpoints/last/pretrained_model': Covered(
         "tests/deploy/test_rollout_depth.py::test_depth_checkpoint_sync",
         "needs an SO-101 and a RealSense; the test runs a depth checkpoint under lerobot-rollout on the sim "
-        "robot"),
-    'kanweflow-set-calibration --policy.path=outputs/train/kanweflow_depth/checkpoints/last/pretrained_model '
-    '--calibration=calibration.json --output=outputs/train/kanweflow_depth_recalibrated': Run(
-        creates=("outputs/train/kanweflow_depth_recalibrated/config.json",)),
-    'kanweflow-depth-to-clouds --repo_id=local/reach_rgbd --root=data/reach_rgbd '
-    '--depth.calibration_path=calibration.json --output_repo_id=local/reach_clouds --output_root=data/reach_clouds '
-    '--depth.num_points=1024 --depth.sampling=fps': Run(),
-    'lerobot-train --policy.type=kanweflow --dataset.repo_id=local/reach_clouds '
-    '--dataset.root=data/reach_clouds --batch_size=64 --steps=20000 '
-    '--output_dir=outputs/train/kanweflow_clouds --policy.push_to_hub=false': Run(),
+        "robot",
+    ),
+    "kanweflow-set-calibration --policy.path=outputs/train/kanweflow_depth/checkpoints/last/pretrained_model "
+    "--calibration=calibration.json --output=outputs/train/kanweflow_depth_recalibrated": Run(
+        creates=("outputs/train/kanweflow_depth_recalibrated/config.json",)
+    ),
+    "kanweflow-depth-to-clouds --repo_id=local/reach_rgbd --root=data/reach_rgbd "
+    "--depth.calibration_path=calibration.json --output_repo_id=local/reach_clouds --output_root=data/reach_clouds "
+    "--depth.num_points=1024 --depth.sampling=fps": Run(),
+    "lerobot-train --policy.type=kanweflow --dataset.repo_id=local/reach_clouds "
+    "--dataset.root=data/reach_clouds --batch_size=64 --steps=20000 "
+    "--output_dir=outputs/train/kanweflow_clouds --policy.push_to_hub=false": Run(),
 }
 
 
@@ -468,7 +533,9 @@ def accepts_connections(port: int) -> bool:
 def test_every_documented_command_is_known():
     documented = documented_commands()
     unknown = [f"{page}: {command!r}" for page, command in documented if command not in COMMANDS]
-    assert not unknown, "Documented commands missing from COMMANDS (see the module docstring):\n" + "\n".join(unknown)
+    assert not unknown, "Documented commands missing from COMMANDS (see the module docstring):\n" + "\n".join(
+        unknown
+    )
     gone = sorted(set(COMMANDS) - {command for _, command in documented})
     assert not gone, f"COMMANDS entries no page shows any more (remove them): {gone}"
 
@@ -488,9 +555,12 @@ def test_the_results_page_stays_small():
 def is_slow_marked(decorators: list[ast.expr]) -> bool:
     """Whether decorators (or a module's `pytestmark` value) include `pytest.mark.slow`."""
     return any(
-        isinstance(node, ast.Attribute) and node.attr == "slow"
-        and isinstance(node.value, ast.Attribute) and node.value.attr == "mark"
-        for decorator in decorators for node in ast.walk(decorator)
+        isinstance(node, ast.Attribute)
+        and node.attr == "slow"
+        and isinstance(node.value, ast.Attribute)
+        and node.value.attr == "mark"
+        for decorator in decorators
+        for node in ast.walk(decorator)
     )
 
 
@@ -505,8 +575,12 @@ def covering_test(node_id: str) -> ast.FunctionDef | None:
 def node_is_slow(node_id: str) -> bool:
     path = node_id.partition("::")[0]
     module = ast.parse((REPO / path).read_text())
-    marks = [n.value for n in module.body if isinstance(n, ast.Assign)
-             and any(isinstance(t, ast.Name) and t.id == "pytestmark" for t in n.targets)]
+    marks = [
+        n.value
+        for n in module.body
+        if isinstance(n, ast.Assign)
+        and any(isinstance(t, ast.Name) and t.id == "pytestmark" for t in n.targets)
+    ]
     return is_slow_marked(marks) or is_slow_marked(covering_test(node_id).decorator_list)
 
 
@@ -548,7 +622,9 @@ def test_slow_marks_are_read_from_decorators_and_pytestmark(tmp_path, monkeypatc
 
 def test_overrides_name_programs_that_the_docs_run():
     programs = {program(command) for command, check in COMMANDS.items() if isinstance(check, Run)}
-    assert set(OVERRIDES) <= programs, f"OVERRIDES for programs no Run command uses: {set(OVERRIDES) - programs}"
+    assert set(OVERRIDES) <= programs, (
+        f"OVERRIDES for programs no Run command uses: {set(OVERRIDES) - programs}"
+    )
 
 
 def test_servers_are_followed_by_a_command_that_uses_them():
@@ -557,8 +633,10 @@ def test_servers_are_followed_by_a_command_that_uses_them():
     for index, (page, command) in enumerate(documented):
         check = COMMANDS.get(command)
         if isinstance(check, Run) and check.server:
-            assert check.overrides.get("--port") == PORT, f"{command!r}: a server needs overrides={{'--port': PORT}}"
-            later = [COMMANDS.get(c) for p, c in documented[index + 1:] if p == page]
+            assert check.overrides.get("--port") == PORT, (
+                f"{command!r}: a server needs overrides={{'--port': PORT}}"
+            )
+            later = [COMMANDS.get(c) for p, c in documented[index + 1 :] if p == page]
             assert any(isinstance(c, Run) and PORT in "".join(c.overrides.values()) for c in later), command
 
 
@@ -568,7 +646,9 @@ def test_install_commands_name_extras_that_exist():
         if not command.startswith("pip install"):
             continue
         for group in re.findall(r"(?:\.|lerobot_policy_kanweflow)\[([\w,-]+)\]", command):
-            assert set(group.split(",")) <= extras, f"{command!r}: unknown extra; pyproject has {sorted(extras)}"
+            assert set(group.split(",")) <= extras, (
+                f"{command!r}: unknown extra; pyproject has {sorted(extras)}"
+            )
 
 
 def test_make_demo_runs_the_demo_script():
@@ -677,14 +757,22 @@ class Scratch:
         self.count += 1
         log = self.logs / f"{self.count:03d}.log"
         with open(log, "w") as handle:
-            proc = subprocess.Popen(["bash", "-c", line], cwd=self.workdir, env=self.env, stdout=handle,
-                                    stderr=subprocess.STDOUT, start_new_session=True)
+            proc = subprocess.Popen(
+                ["bash", "-c", line],
+                cwd=self.workdir,
+                env=self.env,
+                stdout=handle,
+                stderr=subprocess.STDOUT,
+                start_new_session=True,
+            )
         return proc, log
 
     def run(self, page: str, command: str, check: Run) -> None:
         line = check.instead or command
-        overrides = {flag: value.replace(PORT, str(self.port))
-                     for flag, value in {**OVERRIDES.get(program(line), {}), **check.overrides}.items()}
+        overrides = {
+            flag: value.replace(PORT, str(self.port))
+            for flag, value in {**OVERRIDES.get(program(line), {}), **check.overrides}.items()
+        }
         line = with_overrides(line, overrides)
         started = time.monotonic()
         proc, log = self.start(line)
@@ -701,9 +789,15 @@ class Scratch:
             self.servers.append((line, proc, log))
         elif check.until:
             deadline = started + check.timeout_s
-            while not any(re.search(check.until, out.read_text()) for out in [log, *(s[2] for s in self.servers)]):
-                assert proc.poll() is None, failure(f"exited ({proc.returncode}) before matching {check.until!r}")
-                assert time.monotonic() < deadline, failure(f"its output did not match {check.until!r} in time")
+            while not any(
+                re.search(check.until, out.read_text()) for out in [log, *(s[2] for s in self.servers)]
+            ):
+                assert proc.poll() is None, failure(
+                    f"exited ({proc.returncode}) before matching {check.until!r}"
+                )
+                assert time.monotonic() < deadline, failure(
+                    f"its output did not match {check.until!r} in time"
+                )
                 time.sleep(0.5)
             assert self.interrupt(proc), failure("it did not stop within 60 s of an interrupt (Ctrl-C)")
         else:
@@ -715,7 +809,9 @@ class Scratch:
             assert proc.returncode == 0, failure(f"exit status {proc.returncode}")
         self.timings.append((line, time.monotonic() - started))
         if check.expect:
-            assert re.search(check.expect, log.read_text()), failure(f"the output does not match {check.expect!r}")
+            assert re.search(check.expect, log.read_text()), failure(
+                f"the output does not match {check.expect!r}"
+            )
         missing = [path for path in check.creates if not (self.workdir / path).exists()]
         assert not missing, failure(f"it did not write {missing}")
 
@@ -775,6 +871,9 @@ def test_slow_covering_tests_pass(node_id):
     """The slow-marked tests that cover documented commands (`Covered(..., slow=True)`), which `make test` skips."""
     proc = subprocess.run(
         [sys.executable, "-m", "pytest", "-q", "-m", "slow", "-p", "no:cacheprovider", node_id],
-        cwd=REPO, capture_output=True, text=True, timeout=3500,
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        timeout=3500,
     )
     assert proc.returncode == 0, f"{node_id} failed:\n{proc.stdout[-8000:]}\n{proc.stderr[-2000:]}"

@@ -2,6 +2,7 @@
 
 import numpy as np
 import pytest
+
 from lerobot.envs.factory import make_env, make_env_config
 from lerobot.envs.utils import NEW_ROLLOUT_OPTION, env_to_policy_features, preprocess_observation
 
@@ -9,7 +10,7 @@ import lerobot_kanweflow  # noqa: F401  (registers the env types)
 from lerobot_kanweflow.envs.adroit_pointcloud import AdroitPointCloudEnv, resolve_adroit_task
 from lerobot_kanweflow.envs.configs import AdroitPointCloudEnvConfig
 
-SMALL = dict(num_points=64, image_size=48)
+SMALL = {"num_points": 64, "image_size": 48}
 
 # DP3's hand slices of qpos (3D-Diffusion-Policy rrl_multicam.py `get_obs`).
 DP3_HAND_SLICES = {

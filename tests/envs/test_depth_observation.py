@@ -4,6 +4,7 @@ camera's frame reaches it in `lerobot-rollout` (key, dtype, layout, values)."""
 import numpy as np
 import pytest
 import torch
+
 from lerobot.envs.factory import make_env, make_env_config
 from lerobot.envs.utils import NEW_ROLLOUT_OPTION, env_to_policy_features, preprocess_observation
 from lerobot.policies.utils import prepare_observation_for_inference
@@ -16,7 +17,7 @@ from lerobot_kanweflow.envs.configs import AdroitPointCloudEnvConfig, MetaworldP
 
 DEPTH, RGB = "observation.images.corner2_depth", "observation.images.corner2"
 SIZE = 40
-SMALL = dict(task="reach-v3", num_points=32, image_size=SIZE, include_depth=True)
+SMALL = {"task": "reach-v3", "num_points": 32, "image_size": SIZE, "include_depth": True}
 
 
 def robot_frame(obs, env_index: int) -> dict[str, torch.Tensor]:
@@ -74,7 +75,7 @@ def test_lerobot_eval_hands_the_policy_the_deployment_depth_tensor():
         assert torch.equal(first[RGB][env_index : env_index + 1], deployed[RGB])
     # Metric millimetres of Meta-World's workspace, not a normalised image.
     depth_mm = first[DEPTH].int()  # torch has few uint16 kernels (no min/max): a step must cast first
-    assert 500 < depth_mm.min() and depth_mm.max() < 4000
+    assert depth_mm.min() > 500 and depth_mm.max() < 4000
 
 
 def test_depth_map_is_the_render_in_mm_aligned_with_the_image():

@@ -90,7 +90,9 @@ def test_policy_acts_and_envs_name_the_extra_without_simulator_packages(tmp_path
     # Run outside the checkout, as a user's script would: `python -c` puts the working directory on
     # sys.path, and the checkout's `*.egg-info` (left by `pip install -e .`) would be found as a second
     # copy of the distribution, so LeRobot would import the plugin twice.
-    out = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=300, cwd=tmp_path)
+    out = subprocess.run(
+        [sys.executable, "-c", script], capture_output=True, text=True, timeout=300, cwd=tmp_path
+    )
     assert out.returncode == 0, out.stderr[-4000:]
     messages = json.loads(out.stdout.strip().splitlines()[-1])
     assert sorted(messages) == sorted(

@@ -3,6 +3,7 @@
 import numpy as np
 import pytest
 import torch
+
 from lerobot.envs.factory import make_env, make_env_config
 from lerobot.envs.metaworld import DIFFICULTY_TO_TASKS
 from lerobot.envs.utils import NEW_ROLLOUT_OPTION, env_to_policy_features, preprocess_observation
@@ -19,7 +20,7 @@ from lerobot_kanweflow.envs.metaworld_pointcloud import (
     resolve_metaworld_tasks,
 )
 
-SMALL = dict(num_points=128, image_size=64)
+SMALL = {"num_points": 128, "image_size": 64}
 
 
 class _ExpertPolicy(torch.nn.Module):
@@ -153,7 +154,11 @@ def test_object_position_in_the_state_is_the_objects_body_position():
     [(False, 9, 9), (True, 9, 12), (True, 12, 12), (False, 12, None), (True, 7, None), (False, 10, None)],
 )
 def test_state_size_follows_the_object_position_switch(include_object_position, agent_pos_dim, expected):
-    kwargs = dict(task="sweep-into-v3", include_object_position=include_object_position, agent_pos_dim=agent_pos_dim)
+    kwargs = {
+        "task": "sweep-into-v3",
+        "include_object_position": include_object_position,
+        "agent_pos_dim": agent_pos_dim,
+    }
     if expected is None:
         with pytest.raises(ValueError, match="env.agent_pos_dim"):
             MetaworldPointCloudEnvConfig(**kwargs)

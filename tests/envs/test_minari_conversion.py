@@ -99,7 +99,9 @@ def test_converts_recorded_states_into_point_cloud_episodes(tiny_door_dataset, t
     env.reset(seed=0)
     env.adroit_env.set_env_state({k: v[3] for k, v in episode.infos["state"].items()})
     np.testing.assert_allclose(
-        dataset[3]["observation.pointcloud"].numpy().reshape(64, 3), env.observation()["pointcloud"], atol=1e-6
+        dataset[3]["observation.pointcloud"].numpy().reshape(64, 3),
+        env.observation()["pointcloud"],
+        atol=1e-6,
     )
     env.close()
 
@@ -133,7 +135,7 @@ def test_task_must_match_the_minari_env(tiny_door_dataset, tmp_path):
 
 def test_converts_into_depth_episodes_with_the_calibration(tiny_door_dataset, tmp_path):
     path, minari_dataset, _ = tiny_door_dataset
-    env_kwargs = dict(task="door", image_size=32, include_depth=True, include_pointcloud=False)
+    env_kwargs = {"task": "door", "image_size": 32, "include_depth": True, "include_pointcloud": False}
     cfg = RecordConfig(
         env=AdroitPointCloudEnvConfig(**env_kwargs),
         dataset=DatasetRecordConfig(repo_id="local/door_depth", root=str(tmp_path / "ds"), num_episodes=1),

@@ -17,7 +17,7 @@ from lerobot_kanweflow.envs.mujoco_camera_calibration import (
     opencv_camera_to_base,
 )
 
-SMALL = dict(num_points=64, image_size=40, include_depth=True)
+SMALL = {"num_points": 64, "image_size": 40, "include_depth": True}
 BIG_BOX = ((-50, -50, -50), (50, 50, 50))
 
 

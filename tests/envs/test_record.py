@@ -4,16 +4,17 @@ import json
 
 import numpy as np
 import pytest
+from synthetic_dataset import write_synthetic_dataset
+
 from lerobot.datasets import LeRobotDataset
 
-from synthetic_dataset import write_synthetic_dataset
 from lerobot_kanweflow.cloud_layout import flatten_cloud_dataset
 from lerobot_kanweflow.envs.configs import MetaworldPointCloudEnvConfig
 from lerobot_kanweflow.envs.metaworld_pointcloud import metaworld_expert
 from lerobot_kanweflow.record import RECORDING_LOG, DatasetRecordConfig, RecordConfig, record
 
 # The reach expert succeeds in ~35-55 steps; 80 leaves room and bounds a failing attempt.
-ENV = dict(task="reach-v3", num_points=64, image_size=48, episode_length=80)
+ENV = {"task": "reach-v3", "num_points": 64, "image_size": 48, "episode_length": 80}
 
 
 def _config(root, num_episodes, resume=False, **env_overrides) -> RecordConfig:
@@ -108,14 +109,23 @@ def test_resume_rejects_a_different_cloud_shape(tmp_path):
 
 def test_resume_refuses_clouds_stored_n_by_3_and_appends_once_converted(tmp_path):
     """A dataset with the recorder's features but (N, 3) cloud arrays, as recorded before the flat layout."""
-    old = write_synthetic_dataset(tmp_path / "old", "local/test_reach", num_episodes=1, episode_length=5, num_points=64, fps=80)
-    with pytest.raises(ValueError, match=r"observation.pointcloud as \(64, 3\) arrays.*kanweflow-flatten-clouds"):
+    old = write_synthetic_dataset(
+        tmp_path / "old", "local/test_reach", num_episodes=1, episode_length=5, num_points=64, fps=80
+    )
+    with pytest.raises(
+        ValueError, match=r"observation.pointcloud as \(64, 3\) arrays.*kanweflow-flatten-clouds"
+    ):
         record(_config(old, num_episodes=1, resume=True))
     converted = flatten_cloud_dataset(old, tmp_path / "converted")
     record(_config(converted, num_episodes=1, resume=True))
-    before, after = LeRobotDataset("local/test_reach", root=old), LeRobotDataset("local/test_reach", root=converted)
+    before, after = (
+        LeRobotDataset("local/test_reach", root=old),
+        LeRobotDataset("local/test_reach", root=converted),
+    )
     assert after.num_episodes == 2
-    np.testing.assert_array_equal(after[4]["observation.pointcloud"].numpy(), before[4]["observation.pointcloud"].numpy().reshape(-1))
+    np.testing.assert_array_equal(
+        after[4]["observation.pointcloud"].numpy(), before[4]["observation.pointcloud"].numpy().reshape(-1)
+    )
     assert after[5]["observation.pointcloud"].shape == (64 * 3,)  # the appended episode's first frame
 
 

@@ -6,6 +6,7 @@ import json
 import draccus
 import numpy as np
 import pytest
+
 from lerobot.configs import DepthEncoderConfig
 from lerobot.configs.video import DEPTH_QMAX
 from lerobot.datasets import LeRobotDataset
@@ -19,7 +20,13 @@ from lerobot_kanweflow.record import DEPTH_CALIBRATION_FILE, DatasetRecordConfig
 DEPTH, RGB = "observation.images.corner2_depth", "observation.images.corner2"
 SIZE = 32
 # Depth maps instead of clouds, with the RGB camera; the reach expert succeeds in ~35-55 steps.
-ENV = dict(task="reach-v3", image_size=SIZE, episode_length=80, include_depth=True, include_pixels=True)
+ENV = {
+    "task": "reach-v3",
+    "image_size": SIZE,
+    "episode_length": 80,
+    "include_depth": True,
+    "include_pixels": True,
+}
 
 
 def _config(root, num_episodes, resume=False, video=True, env=None, **dataset) -> RecordConfig:
@@ -127,7 +134,11 @@ def test_quantiser_that_clips_the_workspace_is_refused_before_recording(tmp_path
 
 def test_depth_encoder_flags_keep_the_linear_default():
     # draccus builds a nested config from its class defaults when one of its fields is given.
-    flags = ["--env.type=metaworld_pointcloud", "--env.include_depth=true", "--dataset.depth_encoder.depth_max=3"]
+    flags = [
+        "--env.type=metaworld_pointcloud",
+        "--env.include_depth=true",
+        "--dataset.depth_encoder.depth_max=3",
+    ]
     cfg = draccus.parse(RecordConfig, args=flags)
     encoder = cfg.dataset.depth_encoder
     assert (encoder.depth_min, encoder.depth_max, encoder.use_log) == (0.0, 3.0, False)

@@ -6,8 +6,8 @@ from PIL import Image
 
 from lerobot_kanweflow.envs.configs import MetaworldPointCloudEnvConfig
 from lerobot_kanweflow.envs.view_cloud import save_cloud_png
-from lerobot_kanweflow.scripts.kanweflow_view_cloud import ViewCloudConfig, view_main
 from lerobot_kanweflow.record import DatasetRecordConfig, RecordConfig, record
+from lerobot_kanweflow.scripts.kanweflow_view_cloud import ViewCloudConfig, view_main
 
 
 def test_save_cloud_png_with_and_without_image(tmp_path):

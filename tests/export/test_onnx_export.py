@@ -9,8 +9,8 @@ import sys
 
 import pytest
 import torch
-from tiny_policy import TINY_POLICY_KWARGS
 from lerobot_cli import run
+from tiny_policy import TINY_POLICY_KWARGS
 
 from lerobot.configs.policies import PreTrainedConfig
 from lerobot.configs.types import FeatureType, PolicyFeature
@@ -89,7 +89,10 @@ def test_select_action_with_the_onnx_backend_matches_torch(checkpoint):
         frame = {key: value[:, step] for key, value in steps.items()}
         start = noise(1, seed=10 + step)
         torch.testing.assert_close(
-            exported.select_action(frame, noise=start), eager.select_action(frame, noise=start), atol=TOLERANCE, rtol=0
+            exported.select_action(frame, noise=start),
+            eager.select_action(frame, noise=start),
+            atol=TOLERANCE,
+            rtol=0,
         )
 
 
@@ -98,8 +101,10 @@ def test_a_cloud_of_another_size_is_accepted_as_in_eager(checkpoint):
     obs = observations(2)
     obs["observation.pointcloud"] = obs["observation.pointcloud"][:, :, :11]
     torch.testing.assert_close(
-        exported.predict_action_chunk(obs, noise=noise(2)), eager.predict_action_chunk(obs, noise=noise(2)),
-        atol=TOLERANCE, rtol=0,
+        exported.predict_action_chunk(obs, noise=noise(2)),
+        eager.predict_action_chunk(obs, noise=noise(2)),
+        atol=TOLERANCE,
+        rtol=0,
     )
 
 
@@ -140,7 +145,9 @@ def test_int8_export_keeps_the_checks_and_stays_close(checkpoint, tmp_path):
 
 def test_int8_export_refuses_a_graph_past_the_tolerance_and_writes_nothing(checkpoint, tmp_path):
     output = tmp_path / "model.int8.onnx"
-    with pytest.raises(Int8DeviationError, match=r"differ from the float graph's by up to 0\.\d+ .*int8_tolerance=1e-06"):
+    with pytest.raises(
+        Int8DeviationError, match=r"differ from the float graph's by up to 0\.\d+ .*int8_tolerance=1e-06"
+    ):
         quantize_onnx(checkpoint / "model.onnx", output, tolerance=1e-6)
     assert list(tmp_path.iterdir()) == []
 
@@ -220,7 +227,9 @@ def test_rtc_chunks_run_on_onnx_runtime_like_eager_ones(checkpoint, batch):
     obs, start, leftover = observations(batch, seed=4), noise(batch, seed=5), rtc_leftover(batch)
     evaluations = {"eager": 0, "exported": 0}
     for name, policy in (("eager", eager), ("exported", exported)):
-        policy.acting_model.velocity_net.register_forward_hook(lambda *_, name=name: evaluations.__setitem__(name, evaluations[name] + 1))
+        policy.acting_model.velocity_net.register_forward_hook(
+            lambda *_, name=name: evaluations.__setitem__(name, evaluations[name] + 1)
+        )
     expected = eager.predict_action_chunk(obs, noise=start, inference_delay=1, prev_chunk_left_over=leftover)
     got = exported.predict_action_chunk(obs, noise=start, inference_delay=1, prev_chunk_left_over=leftover)
     # One evaluation per chunk in eager; none of PyTorch's with the ONNX backend: ONNX Runtime computed it.
@@ -230,7 +239,12 @@ def test_rtc_chunks_run_on_onnx_runtime_like_eager_ones(checkpoint, batch):
     # The start time reaches the graph: another one gives other actions.
     exported.config.inference.rtc_start_time = eager.config.inference.rtc_start_time = 0.2
     other = exported.predict_action_chunk(obs, noise=start, prev_chunk_left_over=leftover)
-    torch.testing.assert_close(other, eager.predict_action_chunk(obs, noise=start, prev_chunk_left_over=leftover), atol=TOLERANCE, rtol=0)
+    torch.testing.assert_close(
+        other,
+        eager.predict_action_chunk(obs, noise=start, prev_chunk_left_over=leftover),
+        atol=TOLERANCE,
+        rtol=0,
+    )
     assert (other - got)[:, 1:].abs().max() > 1e-3
 
 
@@ -243,7 +257,9 @@ def test_an_export_of_the_old_layout_is_refused_with_the_advice_to_re_export(che
     old = tmp_path / "old.onnx"
     onnx.save(model, old)
     policy = load(checkpoint, "onnxruntime", onnx_path=str(old))
-    with pytest.raises(ValueError, match=r"older kanweflow-export .*Real-Time Chunking.*re-run `kanweflow-export"):
+    with pytest.raises(
+        ValueError, match=r"older kanweflow-export .*Real-Time Chunking.*re-run `kanweflow-export"
+    ):
         policy.predict_action_chunk(observations(1), noise=noise(1))
 
 
@@ -267,7 +283,9 @@ def test_a_task_conditioned_policy_exports_with_its_task_index(tmp_path):
     for task in range(3):
         obs[OBS_TASK_INDEX] = torch.full((3, 1), task)
         got = exported.predict_action_chunk(obs, noise=noise(3))
-        torch.testing.assert_close(got, eager.predict_action_chunk(obs, noise=noise(3)), atol=TOLERANCE, rtol=0)
+        torch.testing.assert_close(
+            got, eager.predict_action_chunk(obs, noise=noise(3)), atol=TOLERANCE, rtol=0
+        )
         chunks.append(got)
     assert (chunks[1] - chunks[0]).abs().max() > 1e-3 and (chunks[2] - chunks[1]).abs().max() > 1e-3
     assert exported.chunk_backend.runtime.metadata["tasks"] == '["a", "b", "c"]'

@@ -6,7 +6,6 @@ import pytest
 import torch
 from torch import nn
 
-
 from lerobot_kanweflow.model.ema import update_ema_
 
 

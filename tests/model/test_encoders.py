@@ -1,6 +1,5 @@
 """Point, image and observation encoders."""
 
-
 import pytest
 import torch
 
@@ -62,7 +61,9 @@ def test_observation_encoder_folds_steps_like_a_loop():
 
 def test_state_mlp_is_dp3s():
     encoder = ObservationEncoder(state_dim=9, pointcloud_shape=None)
-    layers = [(m.in_features, m.out_features) for m in encoder.state_encoder if isinstance(m, torch.nn.Linear)]
+    layers = [
+        (m.in_features, m.out_features) for m in encoder.state_encoder if isinstance(m, torch.nn.Linear)
+    ]
     assert layers == [(9, 64), (64, 64)]
     assert encoder({"observation.state": torch.randn(4, 2, 9)}).shape == (4, 128)
 
@@ -72,6 +73,8 @@ def test_observation_encoder_errors_name_the_key():
     with pytest.raises(KeyError, match="observation.pointcloud"):
         encoder({"observation.state": torch.randn(1, 2, 9)})
     with pytest.raises(ValueError, match="observation.state"):
-        encoder({"observation.state": torch.randn(1, 2, 8), "observation.pointcloud": torch.randn(1, 2, 128, 3)})
+        encoder(
+            {"observation.state": torch.randn(1, 2, 8), "observation.pointcloud": torch.randn(1, 2, 128, 3)}
+        )
     with pytest.raises(ValueError, match="state_dim"):
         ObservationEncoder(state_dim=None, pointcloud_shape=None)

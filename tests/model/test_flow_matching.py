@@ -40,8 +40,20 @@ def held_actions(actions, is_pad):
     return held
 
 
-def plain_loop_loss(online, target, actions, is_pad, window, noise, num_segments, delta, eps, velocity_weight,
-                    segment_weights, acr_weight):
+def plain_loop_loss(
+    online,
+    target,
+    actions,
+    is_pad,
+    window,
+    noise,
+    num_segments,
+    delta,
+    eps,
+    velocity_weight,
+    segment_weights,
+    acr_weight,
+):
     """Eq. 21-26 with the "paper" time rule and "mean" reduction, element by element, from the (a_t, t) and
     (a_r, r) the objective passed to `online` and `target` (Recorders). Checks r = t + delta, t in mu_i, and
     that a_t and a_r lie on one straight path from the noise to the held actions (with `noise` None: the
@@ -86,17 +98,36 @@ def plain_loop_loss(online, target, actions, is_pad, window, noise, num_segments
 
 # (dtype, ConsistencyFlowMatching kwargs, seed, padding, noise given, ACR window)
 PLAIN_LOOP_CASES = [
-    (torch.float64, dict(segment_weights=[0.2, 0.8], velocity_weight=0.3), 1, True, True, (1, 3)),
+    (torch.float64, {"segment_weights": [0.2, 0.8], "velocity_weight": 0.3}, 1, True, True, (1, 3)),
     (torch.float32, {}, 0, False, True, (1, 4)),
-    (torch.float64, dict(num_segments=3, segment_weights=[0.2, 0.3, 0.5], delta_t=0.02, eps=0.05,
-                         velocity_weight=0.3, acr_weight=0.5), 1, True, False, (0, 3)),
-    (torch.float32, dict(num_segments=2, velocity_weight=1.0), 2, True, True, None),
+    (
+        torch.float64,
+        {
+            "num_segments": 3,
+            "segment_weights": [0.2, 0.3, 0.5],
+            "delta_t": 0.02,
+            "eps": 0.05,
+            "velocity_weight": 0.3,
+            "acr_weight": 0.5,
+        },
+        1,
+        True,
+        False,
+        (0, 3),
+    ),
+    (torch.float32, {"num_segments": 2, "velocity_weight": 1.0}, 2, True, True, None),
 ]
 
 
 @pytest.mark.parametrize(
-    "dtype, kwargs, seed, pad, give_noise, window", PLAIN_LOOP_CASES,
-    ids=["float64-weighted-padded", "float32-defaults", "float64-K3-noise-drawn", "float32-padded-whole-chunk"],
+    "dtype, kwargs, seed, pad, give_noise, window",
+    PLAIN_LOOP_CASES,
+    ids=[
+        "float64-weighted-padded",
+        "float32-defaults",
+        "float64-K3-noise-drawn",
+        "float32-padded-whole-chunk",
+    ],
 )
 def test_loss_logs_and_gradients_match_a_plain_loop(dtype, kwargs, seed, pad, give_noise, window):
     generator = torch.Generator().manual_seed(seed)
@@ -116,14 +147,26 @@ def test_loss_logs_and_gradients_match_a_plain_loop(dtype, kwargs, seed, pad, gi
     grads = torch.autograd.grad(loss, (weight, bias))
 
     expected, endpoint, velocity, acr = plain_loop_loss(
-        online, target, actions, is_pad, window, noise, objective.num_segments, objective.delta_t, objective.eps,
-        objective.velocity_weight, objective.segment_weights, objective.acr_weight,
+        online,
+        target,
+        actions,
+        is_pad,
+        window,
+        noise,
+        objective.num_segments,
+        objective.delta_t,
+        objective.eps,
+        objective.velocity_weight,
+        objective.segment_weights,
+        objective.acr_weight,
     )
     rel = 1e-10 if dtype == torch.float64 else 1e-5
     assert logs["endpoint_loss"] == pytest.approx(endpoint.item(), rel=rel)
     assert logs["velocity_loss"] == pytest.approx(velocity.item(), rel=rel)
     assert logs["acr_loss"] == pytest.approx(acr.item(), rel=rel)
-    assert logs["cfm_loss"] == pytest.approx((endpoint + objective.velocity_weight * velocity).item(), rel=rel)
+    assert logs["cfm_loss"] == pytest.approx(
+        (endpoint + objective.velocity_weight * velocity).item(), rel=rel
+    )
     assert loss.item() == pytest.approx(expected.item(), rel=rel)
     for got, want in zip(grads, torch.autograd.grad(expected, (weight, bias)), strict=True):
         torch.testing.assert_close(got, want, rtol=rel, atol=rel * want.abs().max().item())
@@ -143,7 +186,9 @@ def test_padded_actions_change_nothing():
     results = []
     for batch_actions in (actions, perturbed):
         torch.manual_seed(3)
-        results.append(ConsistencyFlowMatching().loss(net, net, batch_actions, is_pad, (1, 4), noise=noise)[1])
+        results.append(
+            ConsistencyFlowMatching().loss(net, net, batch_actions, is_pad, (1, 4), noise=noise)[1]
+        )
     assert results[0] == results[1]
 
 
@@ -168,7 +213,9 @@ def test_gradient_flows_only_through_the_online_network():
     online_weight = torch.ones(1, requires_grad=True)
     target_weight = torch.ones(1, requires_grad=True)
     actions = torch.randn(4, 4, 2)
-    loss, _ = ConsistencyFlowMatching().loss(lambda a, t: online_weight * a, lambda a, t: target_weight * a, actions)
+    loss, _ = ConsistencyFlowMatching().loss(
+        lambda a, t: online_weight * a, lambda a, t: target_weight * a, actions
+    )
     loss.backward()
     assert online_weight.grad is not None and target_weight.grad is None
 
@@ -259,7 +306,9 @@ def flowpolicy_compute_loss(model, target, a0, t, num_segments=2, boundary=1, de
     def masked_losses_v(vt, vr, threshold, segment_ends, t):
         less_than_threshold = t_expand < threshold
         far_from_segment_ends = (segment_ends - t) > 1.01 * delta
-        far_from_segment_ends = far_from_segment_ends.view(-1, 1, 1).repeat(1, target.shape[1], target.shape[2])
+        far_from_segment_ends = far_from_segment_ends.view(-1, 1, 1).repeat(
+            1, target.shape[1], target.shape[2]
+        )
         losses_v = torch.square(vt - vr)
         losses_v = less_than_threshold * far_from_segment_ends * losses_v
         return reduce_op(losses_v.reshape(losses_v.shape[0], -1), dim=-1)
@@ -279,7 +328,11 @@ def _parametric_field(dim, horizon, dtype, seed=0):
     generator = torch.Generator().manual_seed(seed)
     weight = torch.randn(dim, dim, generator=generator, dtype=dtype).requires_grad_(True)
     bias = torch.randn(horizon, 1, generator=generator, dtype=dtype).requires_grad_(True)
-    return (lambda a, t: torch.tanh(a @ weight) + bias * torch.sin(3 * t)[:, None, None] + t[:, None, None]), weight, bias
+    return (
+        (lambda a, t: torch.tanh(a @ weight) + bias * torch.sin(3 * t)[:, None, None] + t[:, None, None]),
+        weight,
+        bias,
+    )
 
 
 def test_flowpolicy_rule_reproduces_flowpolicys_loss_and_gradients():
@@ -292,7 +345,9 @@ def test_flowpolicy_rule_reproduces_flowpolicys_loss_and_gradients():
     theirs_field, theirs_weight, theirs_bias = _parametric_field(3, 4, torch.float64)
     objective = ConsistencyFlowMatching(velocity_weight=velocity, acr_weight=0.0, time_sampling="flowpolicy")
     loss, logs = objective.loss(ours_field, None, actions, noise=noise, times=times)
-    expected, endpoint, velocity_term = flowpolicy_compute_loss(theirs_field, actions, noise, times, alpha=velocity)
+    expected, endpoint, velocity_term = flowpolicy_compute_loss(
+        theirs_field, actions, noise, times, alpha=velocity
+    )
     assert logs["endpoint_loss"] == pytest.approx(endpoint.item(), rel=1e-12)
     assert logs["velocity_loss"] == pytest.approx(velocity_term.item(), rel=1e-12)
     assert loss.item() == pytest.approx(expected.item(), rel=1e-12)
@@ -325,7 +380,9 @@ def test_flowpolicy_boundary_targets_are_the_path_points():
     online = lambda a, t: 2 * a + 1  # noqa: E731
     target = Recorder(lambda a, t: 50 * torch.cos(a) + 10 * t[:, None, None])
     objective = ConsistencyFlowMatching(time_sampling="flowpolicy")
-    _, logs = objective.loss(online, target, actions, noise=noise, times=torch.tensor([0.995, 0.497], dtype=torch.float64))
+    _, logs = objective.loss(
+        online, target, actions, noise=noise, times=torch.tensor([0.995, 0.497], dtype=torch.float64)
+    )
     # FlowPolicy clamps r to 1: the target network is never asked about times past the data.
     assert target.calls[0][1].tolist() == pytest.approx([1.0, 0.507], abs=1e-15)
 
@@ -349,7 +406,9 @@ def test_flowpolicy_velocity_mask_is_where_r_reaches_the_segment_end():
     target = lambda a, t: a + 1  # noqa: E731  (v_t - v_r is never 0)
     objective = ConsistencyFlowMatching(time_sampling="flowpolicy")
     for t in CROSSING_TIMES:
-        _, logs = objective.loss(online, target, actions, noise=noise, times=torch.tensor([t], dtype=torch.float64))
+        _, logs = objective.loss(
+            online, target, actions, noise=noise, times=torch.tensor([t], dtype=torch.float64)
+        )
         end = 0.5 if t <= 0.5 else 1.0
         masked = end - t <= 1.01 * 0.01
         assert (logs["velocity_loss"] == 0.0) == masked, t
@@ -382,11 +441,16 @@ def test_the_online_target_is_differentiated_and_the_ema_target_is_not():
     endpoint_diff = (a_t + (end - t3) * a_t * t3) - (a_r + (end - r3) * a_r * r3)
     velocity_diff = a_t * t3 - a_r * r3
     n, alpha = actions.numel(), 1e-5
-    d_online = (2 * endpoint_diff * (end - t3) * a_t * t3).sum() / n + alpha * (2 * velocity_diff * a_t * t3).sum() / n
-    d_target = -(2 * endpoint_diff * (end - r3) * a_r * r3).sum() / n - alpha * (2 * velocity_diff * a_r * r3).sum() / n
+    d_online = (2 * endpoint_diff * (end - t3) * a_t * t3).sum() / n + alpha * (
+        2 * velocity_diff * a_t * t3
+    ).sum() / n
+    d_target = (
+        -(2 * endpoint_diff * (end - r3) * a_r * r3).sum() / n
+        - alpha * (2 * velocity_diff * a_r * r3).sum() / n
+    )
     for sampling in ("paper", "flowpolicy"):
         weight = torch.ones(1, dtype=torch.float64, requires_grad=True)
-        field = lambda a, t: weight * a * t[:, None, None]  # noqa: E731
+        field = lambda a, t, weight=weight: weight * a * t[:, None, None]  # noqa: E731
         objective = ConsistencyFlowMatching(acr_weight=0.0, time_sampling=sampling)
         online_loss, _ = objective.loss(field, None, actions, noise=noise, times=times)
         (online_grad,) = torch.autograd.grad(online_loss, weight)
@@ -400,7 +464,7 @@ def test_the_online_target_is_differentiated_and_the_ema_target_is_not():
 def test_paper_reduction_is_the_literal_squared_norms():
     """Eq. 21-23 sum over the chunk, Eq. 25 averages the per-step norm over the window (no padding)."""
     torch.manual_seed(4)
-    batch, horizon, dim, delta = 6, 4, 3, 0.01
+    batch, horizon, dim = 6, 4, 3
     actions = torch.randn(batch, horizon, dim, dtype=torch.float64)
     noise = torch.randn_like(actions)
     weight = torch.randn(dim, dim, dtype=torch.float64)
@@ -414,7 +478,9 @@ def test_paper_reduction_is_the_literal_squared_norms():
     endpoint = velocity = acr = 0.0
     for b in range(batch):
         end = 0.5 if t[b] < 0.5 else 1.0
-        endpoint += ((a_t[b] + (end - t[b]) * v_t[b]) - (a_r[b] + (end - r[b]) * v_r[b])).square().sum() / batch
+        endpoint += (
+            (a_t[b] + (end - t[b]) * v_t[b]) - (a_r[b] + (end - r[b]) * v_r[b])
+        ).square().sum() / batch
         velocity += (v_t[b] - v_r[b]).square().sum() / batch
         decoded = a_t[b] + (1 - t[b]) * v_t[b]
         acr += sum((decoded[u] - actions[b, u]).square().sum() for u in (1, 2, 3)) / 3 / batch

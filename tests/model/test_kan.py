@@ -13,7 +13,11 @@ def cox_de_boor(i, order, x, knots):
     if order == 0:
         return 1.0 if knots[i] <= x < knots[i + 1] else 0.0
     left = (x - knots[i]) / (knots[i + order] - knots[i]) * cox_de_boor(i, order - 1, x, knots)
-    right = (knots[i + order + 1] - x) / (knots[i + order + 1] - knots[i + 1]) * cox_de_boor(i + 1, order - 1, x, knots)
+    right = (
+        (knots[i + order + 1] - x)
+        / (knots[i + order + 1] - knots[i + 1])
+        * cox_de_boor(i + 1, order - 1, x, knots)
+    )
     return left + right
 
 
@@ -36,14 +40,19 @@ def test_basis_matches_scalar_recursion(order):
     x = torch.linspace(-3.0, 3.0, 76, dtype=torch.float64) + 1e-3
     bases = basis(x, 5, order)
     assert bases.shape == (76, 5 + order)
-    expected = torch.tensor([[cox_de_boor(i, order, xi, knots) for i in range(5 + order)] for xi in x.tolist()], dtype=torch.float64)
+    expected = torch.tensor(
+        [[cox_de_boor(i, order, xi, knots) for i in range(5 + order)] for xi in x.tolist()],
+        dtype=torch.float64,
+    )
     torch.testing.assert_close(bases, expected)
 
 
 def test_float32_basis_is_accurate_far_outside_and_inside_the_grid():
     knots = [-1.0 + 0.4 * j for j in range(-3, 9)]
     x = torch.cat([torch.linspace(-2.5, 2.5, 301), torch.tensor([-1e4, -30.0, 30.0, 1e4])])
-    expected = torch.tensor([[cox_de_boor(i, 3, xi, knots) for i in range(8)] for xi in x.double().tolist()], dtype=torch.float64)
+    expected = torch.tensor(
+        [[cox_de_boor(i, 3, xi, knots) for i in range(8)] for xi in x.double().tolist()], dtype=torch.float64
+    )
     torch.testing.assert_close(basis(x, 5, 3).double(), expected, rtol=0, atol=1e-6)
 
 
@@ -64,9 +73,13 @@ def test_kan_linear_matches_edge_function_loop():
         for q in range(2):
             for p in range(3):
                 xp = x[n, p].item()
-                spline = sum(layer.spline_weight[0, q, p, j].item() * cox_de_boor(j, 2, xp, knots) for j in range(6))
+                spline = sum(
+                    layer.spline_weight[0, q, p, j].item() * cox_de_boor(j, 2, xp, knots) for j in range(6)
+                )
                 silu = xp / (1 + math.exp(-xp))
-                expected[n, q] += layer.base_weight[0, q, p].item() * silu + layer.spline_scaler[0, q, p].item() * spline
+                expected[n, q] += (
+                    layer.base_weight[0, q, p].item() * silu + layer.spline_scaler[0, q, p].item() * spline
+                )
     torch.testing.assert_close(layer(x), expected)
     assert sum(p.numel() for p in layer.parameters()) == 3 * 2 * (4 + 2 + 2)
 

@@ -78,7 +78,9 @@ def test_disabled_branches_are_removed():
     x = torch.randn(2, 4, 6)
     time_only = RWKVMixer(6, use_channel_mixing=False)
     assert time_only.channel_mixing is None and time_only.channel_norm is None
-    assert parameter_count(time_only) == parameter_count(time_only.time_mixing) + parameter_count(time_only.time_norm)
+    assert parameter_count(time_only) == parameter_count(time_only.time_mixing) + parameter_count(
+        time_only.time_norm
+    )
     torch.testing.assert_close(time_only(x), x + time_only.time_mixing(time_only.time_norm(x)))
 
     channel_only = RWKVMixer(6, use_time_mixing=False)

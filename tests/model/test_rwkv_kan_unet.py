@@ -4,9 +4,9 @@ import pytest
 import torch
 
 from lerobot_kanweflow.model.conditional_unet1d import ConditionalUnet1D
-from lerobot_kanweflow.model.unet_inputs import check_horizon
 from lerobot_kanweflow.model.observation_encoder import ObservationEncoder
 from lerobot_kanweflow.model.rwkv_kan_unet import RWKVKANUNet
+from lerobot_kanweflow.model.unet_inputs import check_horizon
 
 # Meta-World input: 1024-point xyz cloud, 9-d state, 4-d action, n_obs_steps = 2.
 ACTION_DIM, STATE_DIM, N_OBS = 4, 9, 2
@@ -87,13 +87,13 @@ def test_bad_inputs_name_the_argument(default_net):
 
 
 ABLATIONS = {
-    "no_time_mixing": dict(use_time_mixing=False),
-    "no_channel_mixing": dict(use_channel_mixing=False),
-    "no_group_kan": dict(calibration="none"),
-    "conv_mixer": dict(mixer="conv"),
-    "attention_mixer": dict(mixer="attention"),
-    "plain_kan": dict(calibration="kan"),
-    "mlp_calibration": dict(calibration="mlp"),
+    "no_time_mixing": {"use_time_mixing": False},
+    "no_channel_mixing": {"use_channel_mixing": False},
+    "no_group_kan": {"calibration": "none"},
+    "conv_mixer": {"mixer": "conv"},
+    "attention_mixer": {"mixer": "attention"},
+    "plain_kan": {"calibration": "kan"},
+    "mlp_calibration": {"calibration": "mlp"},
 }
 
 

@@ -51,7 +51,7 @@ def test_values_and_gradients_match_sequential_loop(key_scale):
     (out_parallel, grads_parallel), (out_loop, grads_loop) = results
     assert torch.isfinite(out_parallel).all()
     torch.testing.assert_close(out_parallel, out_loop, rtol=1e-10, atol=1e-10)
-    for name, g_parallel, g_loop in zip("kvwu", grads_parallel, grads_loop):
+    for name, g_parallel, g_loop in zip("kvwu", grads_parallel, grads_loop, strict=True):
         torch.testing.assert_close(g_parallel, g_loop, rtol=1e-8, atol=1e-10, msg=f"gradient of {name}")
 
 
@@ -113,5 +113,7 @@ def test_constants_cached_under_inference_mode_serve_training():
     out = bidirectional_wkv(k, v, w, u)
     out.sum().backward()
     torch.testing.assert_close(out.detach(), inference)
-    torch.testing.assert_close(out.detach(), bidirectional_wkv_loop(*(t.detach().double() for t in (k, v, w, u))).float())
+    torch.testing.assert_close(
+        out.detach(), bidirectional_wkv_loop(*(t.detach().double() for t in (k, v, w, u))).float()
+    )
     assert all(t.grad is not None and torch.isfinite(t.grad).all() for t in (k, w, u))

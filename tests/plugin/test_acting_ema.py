@@ -40,8 +40,13 @@ def test_the_decay_schedule_is_the_anchors_warm_up():
     assert warmup_decay(7, **late) == pytest.approx(max(0.3, 1 - 1.5**-0.5))
     # The config's defaults are the schedule's.
     defaults = ActingEMAConfig()
-    assert (defaults.update_after_step, defaults.inv_gamma, defaults.power, defaults.min_decay,
-            defaults.max_decay) == (0, 1.0, 0.75, 0.0, 0.9999)
+    assert (
+        defaults.update_after_step,
+        defaults.inv_gamma,
+        defaults.power,
+        defaults.min_decay,
+        defaults.max_decay,
+    ) == (0, 1.0, 0.75, 0.0, 0.9999)
 
 
 def test_the_ema_follows_a_plain_loop_over_the_parameters():
@@ -96,7 +101,9 @@ def test_a_lerobot_checkpoint_keeps_the_ema_as_the_model_and_the_online_weights_
 
     policy = make_policy()
     optimizer = train_steps(policy, 4)
-    cfg = TrainPipelineConfig(dataset=DatasetConfig(repo_id="local/unused"), policy=policy.config, output_dir=tmp_path / "run")
+    cfg = TrainPipelineConfig(
+        dataset=DatasetConfig(repo_id="local/unused"), policy=policy.config, output_dir=tmp_path / "run"
+    )
     checkpoint = tmp_path / "run" / "checkpoints" / "000004"
     save_checkpoint(checkpoint, 4, cfg, policy, optimizer)
 
@@ -129,14 +136,16 @@ def test_a_policy_folder_without_training_state_acts_with_its_saved_weights(tmp_
         assert all(torch.equal(v, acting[k]) for k, v in copy.state_dict().items())
     assert int(loaded.ema_updates) == 0
     obs, noise = observations(), fixed_noise()
-    assert torch.equal(policy.eval().predict_action_chunk(obs, noise=noise), loaded.predict_action_chunk(obs, noise=noise))
+    assert torch.equal(
+        policy.eval().predict_action_chunk(obs, noise=noise), loaded.predict_action_chunk(obs, noise=noise)
+    )
 
 
 @pytest.mark.parametrize(
-    "field, value", [("update_after_step", -1), ("inv_gamma", 0.0), ("power", -1.0), ("max_decay", 1.0), ("min_decay", 0.5)]
+    "field, value",
+    [("update_after_step", -1), ("inv_gamma", 0.0), ("power", -1.0), ("max_decay", 1.0), ("min_decay", 0.5)],
 )
 def test_bad_ema_settings_name_the_field(field, value):
     kwargs = {field: value, **({"max_decay": 0.4} if field == "min_decay" else {})}
     with pytest.raises(ValueError, match=f"acting_ema.{field}"):
         ActingEMAConfig(**kwargs)
-

@@ -5,19 +5,17 @@ import hashlib
 import json
 
 import draccus
-import numpy as np
 import pyarrow.parquet as pq
 import pytest
 import torch
+from synthetic_dataset import write_synthetic_dataset
 from tiny_policy import TINY_POLICY_KWARGS
 
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
 from lerobot.policies.factory import make_policy, make_pre_post_processors
 
 from benchmarks.speed import data_path
-from synthetic_dataset import write_synthetic_dataset
-from lerobot_kanweflow import KANWeFlowConfig
-from lerobot_kanweflow import cloud_layout
+from lerobot_kanweflow import KANWeFlowConfig, cloud_layout
 from lerobot_kanweflow.cloud_layout import flatten_cloud_dataset, recorded_cloud_shape
 from lerobot_kanweflow.scripts.kanweflow_flatten_clouds import FlattenCloudsConfig, flatten_main
 
@@ -26,14 +24,18 @@ POINTS = 16
 
 
 def _tree_digest(root):
-    return {str(p.relative_to(root)): hashlib.sha256(p.read_bytes()).hexdigest() for p in sorted(root.rglob("*")) if p.is_file()}
+    return {
+        str(p.relative_to(root)): hashlib.sha256(p.read_bytes()).hexdigest()
+        for p in sorted(root.rglob("*"))
+        if p.is_file()
+    }
 
 
 @pytest.fixture(scope="module")
 def layouts(tmp_path_factory):
     """The same content written (N, 3) and flat, and the (N, 3) one converted."""
     tmp = tmp_path_factory.mktemp("layouts")
-    content = dict(num_episodes=3, episode_length=6, num_points=POINTS, seed=3)
+    content = {"num_episodes": 3, "episode_length": 6, "num_points": POINTS, "seed": 3}
     old = write_synthetic_dataset(tmp / "old", **content)
     flat = write_synthetic_dataset(tmp / "flat", flat_clouds=True, **content)
     digest = _tree_digest(old)
@@ -58,14 +60,21 @@ def test_the_converted_dataset_yields_the_same_clouds_frame_for_frame(layouts):
 def test_the_converted_dataset_is_the_one_the_recorder_writes_flat(layouts):
     """Every table, the info and the statistics (per episode and pooled) equal a dataset written flat."""
     _, flat, converted = layouts
-    assert json.loads((converted / "meta/info.json").read_text()) == json.loads((flat / "meta/info.json").read_text())
-    assert json.loads((converted / "meta/stats.json").read_text()) == json.loads((flat / "meta/stats.json").read_text())
+    assert json.loads((converted / "meta/info.json").read_text()) == json.loads(
+        (flat / "meta/info.json").read_text()
+    )
+    assert json.loads((converted / "meta/stats.json").read_text()) == json.loads(
+        (flat / "meta/stats.json").read_text()
+    )
     files = sorted(p.relative_to(flat) for p in flat.rglob("*.parquet"))
     assert files == sorted(p.relative_to(converted) for p in converted.rglob("*.parquet"))
     assert len(files) >= 3  # data, episodes, tasks
     for path in files:
         assert pq.read_table(converted / path).equals(pq.read_table(flat / path)), path
-        assert pq.ParquetFile(converted / path).metadata.num_row_groups == pq.ParquetFile(flat / path).metadata.num_row_groups
+        assert (
+            pq.ParquetFile(converted / path).metadata.num_row_groups
+            == pq.ParquetFile(flat / path).metadata.num_row_groups
+        )
 
 
 def test_a_conversion_failing_midway_leaves_the_source_and_no_output(layouts, tmp_path, monkeypatch):
@@ -88,7 +97,9 @@ def test_the_converter_refuses_an_existing_output_an_output_inside_the_source_a_
     old, flat, _ = layouts
     (tmp_path / "taken").mkdir()
     with pytest.raises(FileExistsError, match="taken exists"):
-        flatten_main(draccus.parse(FlattenCloudsConfig, args=[f"--root={old}", f"--output_root={tmp_path / 'taken'}"]))
+        flatten_main(
+            draccus.parse(FlattenCloudsConfig, args=[f"--root={old}", f"--output_root={tmp_path / 'taken'}"])
+        )
     with pytest.raises(ValueError, match="lies inside --root"):
         flatten_cloud_dataset(old, old / "converted")
     with pytest.raises(ValueError, match="stored flat already"):
@@ -99,9 +110,13 @@ def test_the_converter_refuses_an_existing_output_an_output_inside_the_source_a_
 
 
 def test_a_cloud_feature_whose_layout_contradicts_its_shape_is_refused_by_name():
-    with pytest.raises(ValueError, match=r"`observation.pointcloud` has shape \(48,\) but info.cloud_shape=\[16, 2\]"):
+    with pytest.raises(
+        ValueError, match=r"`observation.pointcloud` has shape \(48,\) but info.cloud_shape=\[16, 2\]"
+    ):
         recorded_cloud_shape({"dtype": "float32", "shape": [48], "info": {"cloud_shape": [16, 2]}})
-    with pytest.raises(ValueError, match=r"`observation.pointcloud` has shape \(48,\) and no info.cloud_shape"):
+    with pytest.raises(
+        ValueError, match=r"`observation.pointcloud` has shape \(48,\) and no info.cloud_shape"
+    ):
         recorded_cloud_shape({"dtype": "float32", "shape": [48]})
 
 
@@ -123,7 +138,11 @@ def test_a_policy_trains_on_a_flat_dataset_as_on_the_same_data_stored_n_by_3(lay
     old, flat, _ = layouts
     old_config, old_batch, old_loss = _training_batch_and_loss(old, "local/old")
     flat_config, flat_batch, flat_loss = _training_batch_and_loss(flat, "local/flat")
-    assert tuple(flat_config.input_features[CLOUD].shape) == tuple(old_config.input_features[CLOUD].shape) == (POINTS, 3)
+    assert (
+        tuple(flat_config.input_features[CLOUD].shape)
+        == tuple(old_config.input_features[CLOUD].shape)
+        == (POINTS, 3)
+    )
     assert flat_batch[CLOUD].shape == (6, 2, POINTS, 3)  # batch, n_obs_steps, points, xyz
     for key in (CLOUD, "observation.state", "action"):
         torch.testing.assert_close(flat_batch[key], old_batch[key], rtol=0, atol=1e-6, msg=key)
@@ -145,5 +164,9 @@ def test_input_features_given_with_the_stored_flat_shape_become_n_by_d():
     config.set_dataset_feature_metadata({CLOUD: {"dtype": "float32", "shape": (POINTS, 3), "names": None}})
     assert config.input_features[CLOUD].shape == (POINTS, 3)
     config.input_features = {CLOUD: PolicyFeature(FeatureType.STATE, (POINTS * 3,))}
-    with pytest.raises(ValueError, match=r"`observation.pointcloud` has shape \(48,\) but info.cloud_shape=\[16, 6\]"):
-        config.set_dataset_feature_metadata({CLOUD: {"dtype": "float32", "shape": (48,), "info": {"cloud_shape": [16, 6]}}})
+    with pytest.raises(
+        ValueError, match=r"`observation.pointcloud` has shape \(48,\) but info.cloud_shape=\[16, 6\]"
+    ):
+        config.set_dataset_feature_metadata(
+            {CLOUD: {"dtype": "float32", "shape": (48,), "info": {"cloud_shape": [16, 6]}}}
+        )

@@ -27,8 +27,8 @@ from torch.testing._internal.distributed.fake_pg import FakeStore
 from lerobot.utils.constants import PRETRAINED_MODEL_DIR, TRAINING_STATE_DIR
 
 from lerobot_kanweflow import KANWeFlowPolicy
-from lerobot_kanweflow.policy import weight_averages
 from lerobot_kanweflow.configuration_kanweflow import ActingEMAConfig
+from lerobot_kanweflow.policy import weight_averages
 from lerobot_kanweflow.policy.checkpoint import ONLINE_STATE_FILE, TARGET_STATE_FILE
 
 REPO_ROOT = Path(__file__).resolve().parents[2]
@@ -75,7 +75,10 @@ print(json.dumps([after_import, publish_cards(out)]))
 def test_the_hub_card_of_lerobot_mains_publish_carries_the_install_section(tmp_path):
     proc = subprocess.run(
         [sys.executable, "-c", MAIN_CARD_SCRIPT, str(tmp_path)],
-        cwd=REPO_ROOT, capture_output=True, text=True, timeout=300,
+        cwd=REPO_ROOT,
+        capture_output=True,
+        text=True,
+        timeout=300,
     )
     assert proc.returncode == 0, proc.stderr[-3000:]
     cards, cards_again = json.loads(proc.stdout.strip().splitlines()[-1])
@@ -84,7 +87,9 @@ def test_the_hub_card_of_lerobot_mains_publish_carries_the_install_section(tmp_p
     assert "# Model Card for kanweflow" in kanweflow and "license: apache-2.0" in kanweflow
     assert kanweflow.count("pip install lerobot_policy_kanweflow") == 1
     assert kanweflow.count("## KAN-We-Flow") == 1
-    assert "# Model Card for act" in act and "KAN-We-Flow" not in act and "lerobot_policy_kanweflow" not in act
+    assert (
+        "# Model Card for act" in act and "KAN-We-Flow" not in act and "lerobot_policy_kanweflow" not in act
+    )
 
 
 @pytest.fixture
@@ -175,8 +180,15 @@ def train_with_lerobot_ema(policy, steps: int):
     then `EMAModel.step(policy.parameters())`. -> the EMA."""
     from diffusers.training_utils import EMAModel
 
-    ema = EMAModel(policy.parameters(), decay=0.9999, min_decay=0.0, update_after_step=0, use_ema_warmup=True,
-                   inv_gamma=1.0, power=0.75)
+    ema = EMAModel(
+        policy.parameters(),
+        decay=0.9999,
+        min_decay=0.0,
+        update_after_step=0,
+        use_ema_warmup=True,
+        inv_gamma=1.0,
+        power=0.75,
+    )
     train(policy, steps, lambda: ema.step(policy.parameters()))
     return ema
 
@@ -193,7 +205,7 @@ def test_lerobots_ema_reads_the_averages_after_the_update_on_the_no_grad_thread(
         if threaded:
             assert len(done) == 6  # two averages a step: the last read waited for the last update
         names = [name for name, _ in policy.named_parameters()]
-        shadows[threaded] = dict(zip(names, ema.shadow_params))
+        shadows[threaded] = dict(zip(names, ema.shadow_params, strict=True))
         for name, param in policy.named_parameters():
             if not param.requires_grad:
                 torch.testing.assert_close(shadows[threaded][name], param.detach(), rtol=0, atol=0, msg=name)
@@ -223,7 +235,7 @@ def test_pretrained_model_ema_holds_the_plugins_ema_when_on_else_lerobots(plugin
     if plugin_ema:
         assert all(torch.equal(saved_ema[k], v) for k, v in saved.items())
     else:
-        shadow = dict(zip((name for name, _ in policy.named_parameters()), ema.shadow_params))
+        shadow = dict(zip((name for name, _ in policy.named_parameters()), ema.shadow_params, strict=True))
         assert all(torch.equal(saved_ema[k], shadow[k]) for k in saved if k in shadow)
         assert any(not torch.equal(saved_ema[k], saved[k]) for k in saved)
     assert all(torch.equal(v, live[k]) for k, v in policy.state_dict().items())

@@ -67,8 +67,14 @@ def test_the_target_runs_on_another_thread_without_grad_under_the_callers_autoca
     seen = []
 
     def record(module, inputs, output):
-        seen.append((threading.current_thread() is threading.main_thread(), torch.is_grad_enabled(),
-                     torch.is_autocast_enabled("cpu"), output.dtype))
+        seen.append(
+            (
+                threading.current_thread() is threading.main_thread(),
+                torch.is_grad_enabled(),
+                torch.is_autocast_enabled("cpu"),
+                output.dtype,
+            )
+        )
 
     policy.target_model.velocity_net.register_forward_hook(record)
     batch = training_batch()
@@ -100,6 +106,7 @@ def test_the_two_passes_split_the_intra_op_threads_and_the_callers_count_comes_b
     policy = make_policy()
     counts = {}
     for name, model in (("online", policy.model), ("target", policy.target_model)):
+
         def record(*args, name=name):
             counts[name] = torch.get_num_threads()
 
@@ -177,12 +184,20 @@ def test_update_returns_with_both_averages_moved(monkeypatch, tmp_path):
     assert calls.count("done") == 2
     readers = {
         "attribute": lambda: dict(policy.ema_model.named_parameters()),
-        "state_dict": lambda: {n.removeprefix("ema_model."): v for n, v in policy.state_dict().items()
-                               if n.startswith("ema_model.")},
-        "parameters": lambda: {n.removeprefix("ema_model."): p for n, p in policy.named_parameters()
-                               if n.startswith("ema_model.")},
-        "saved": lambda: (policy.save_pretrained(tmp_path), {
-            n.removeprefix("model."): v for n, v in load_file(tmp_path / "model.safetensors").items()})[1],
+        "state_dict": lambda: {
+            n.removeprefix("ema_model."): v
+            for n, v in policy.state_dict().items()
+            if n.startswith("ema_model.")
+        },
+        "parameters": lambda: {
+            n.removeprefix("ema_model."): p
+            for n, p in policy.named_parameters()
+            if n.startswith("ema_model.")
+        },
+        "saved": lambda: (
+            policy.save_pretrained(tmp_path),
+            {n.removeprefix("model."): v for n, v in load_file(tmp_path / "model.safetensors").items()},
+        )[1],
     }
     for name, read in readers.items():
         values = read()

@@ -5,9 +5,8 @@ import math
 import re
 
 import pytest
-import torch
 import tiny_policy
-
+import torch
 
 from lerobot_kanweflow import KANWeFlowConfig, KANWeFlowPolicy
 
@@ -42,7 +41,8 @@ def record_velocity_calls(policy):
 
 
 @pytest.mark.parametrize(
-    "field, value", [("time_sampling", "uniform"), ("consistency_target", "frozen"), ("loss_reduction", "sum")]
+    "field, value",
+    [("time_sampling", "uniform"), ("consistency_target", "frozen"), ("loss_reduction", "sum")],
 )
 def test_bad_objective_options_name_the_field(field, value):
     with pytest.raises(ValueError, match=field):
@@ -51,7 +51,11 @@ def test_bad_objective_options_name_the_field(field, value):
 
 def test_objective_defaults_are_the_papers_rule_with_an_ema_target_and_per_element_means():
     config = KANWeFlowConfig()
-    assert (config.time_sampling, config.consistency_target, config.loss_reduction) == ("paper", "ema", "mean")
+    assert (config.time_sampling, config.consistency_target, config.loss_reduction) == (
+        "paper",
+        "ema",
+        "mean",
+    )
 
 
 @pytest.mark.parametrize("time_sampling", ["paper", "flowpolicy"])
@@ -116,8 +120,11 @@ def test_paper_reduction_scales_each_term_by_the_elements_its_norm_sums():
         torch.manual_seed(2)
         logs[reduction] = {k: 10 ** policy.forward(training_batch())[1][f"log10_{k}"] for k in TERMS}
     horizon = policy.config.horizon
-    for term, elements in (("endpoint_loss", horizon * ACTION_DIM), ("velocity_loss", horizon * ACTION_DIM),
-                           ("acr_loss", ACTION_DIM)):
+    for term, elements in (
+        ("endpoint_loss", horizon * ACTION_DIM),
+        ("velocity_loss", horizon * ACTION_DIM),
+        ("acr_loss", ACTION_DIM),
+    ):
         assert logs["paper"][term] == pytest.approx(elements * logs["mean"][term], rel=1e-5)
 
 
@@ -128,8 +135,12 @@ def lerobot_training_step(policy, batch):
     from lerobot.scripts.lerobot_train import update_policy
     from lerobot.utils.logging_utils import AverageMeter, MetricsTracker
 
-    meters = {"loss": AverageMeter("loss", ":.3f"), "grad_norm": AverageMeter("grdn", ":.3f"),
-              "lr": AverageMeter("lr", ":0.1e"), "update_s": AverageMeter("updt_s", ":.3f")}
+    meters = {
+        "loss": AverageMeter("loss", ":.3f"),
+        "grad_norm": AverageMeter("grdn", ":.3f"),
+        "lr": AverageMeter("lr", ":0.1e"),
+        "update_s": AverageMeter("updt_s", ":.3f"),
+    }
     tracker = MetricsTracker(batch_size=4, num_frames=100, num_episodes=2, metrics=meters)
     optimizer = torch.optim.SGD(policy.parameters(), lr=0.0)
     tracker, _ = update_policy(tracker, policy, batch, optimizer, 10.0, Accelerator(cpu=True))
@@ -146,8 +157,13 @@ def test_lerobot_prints_the_small_consistency_terms_readably():
     """Terms of the size they reach during training (docs/objective.md) keep three significant digits
     in the line `lerobot-train` prints; their raw values would print as 0.000 / 0.001."""
     policy = make_policy()
-    sizes = {"loss": 0.0174, "cfm_loss": 4.04e-4, "endpoint_loss": 4.03e-4, "velocity_loss": 1.27e-3,
-             "acr_loss": 0.0170}
+    sizes = {
+        "loss": 0.0174,
+        "cfm_loss": 4.04e-4,
+        "endpoint_loss": 4.03e-4,
+        "velocity_loss": 1.27e-3,
+        "acr_loss": 0.0170,
+    }
     objective_loss = policy.objective.pair_loss
     policy.objective.pair_loss = lambda *args, **kwargs: (objective_loss(*args, **kwargs)[0], dict(sizes))
     line = lerobot_training_step(policy, training_batch())

@@ -26,7 +26,9 @@ def test_fused_steps_match_the_per_tensor_loop():
     loop = [torch.nn.Parameter(p.clone()) for p in params]
     config = FusedAdamWConfig(lr=1e-2, betas=(0.95, 0.999), eps=1e-8, weight_decay=1e-2)
     fused_opt = config.build(fused)
-    loop_opt = torch.optim.AdamW(loop, lr=1e-2, betas=(0.95, 0.999), eps=1e-8, weight_decay=1e-2, foreach=False)
+    loop_opt = torch.optim.AdamW(
+        loop, lr=1e-2, betas=(0.95, 0.999), eps=1e-8, weight_decay=1e-2, foreach=False
+    )
     for _ in range(5):
         grads = [torch.randn_like(p) for p in params]
         for group, opt in ((fused, fused_opt), (loop, loop_opt)):

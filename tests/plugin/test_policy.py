@@ -5,12 +5,13 @@ import copy
 import pytest
 import torch
 import torch.nn.functional as F
-from tiny_policy import ACTION_DIM, POINTS, STATE, make_config, make_policy
 from safetensors.torch import load_file
+from tiny_policy import ACTION_DIM, POINTS, STATE, make_config, make_policy
 
 from lerobot.configs.types import FeatureType, PolicyFeature
 
 from lerobot_kanweflow import KANWeFlowConfig, KANWeFlowPolicy
+
 
 def observation(batch=2, time=None, seed=0):
     g = torch.Generator().manual_seed(seed)
@@ -54,8 +55,12 @@ def test_a_saved_policy_holds_only_the_online_weights_and_acts_identically_after
     # Keys and size: the online network alone (the file's JSON header is a few KB).
     assert saved.keys() == online.keys()
     online_bytes = sum(v.numel() * v.element_size() for v in online.values())
-    assert online_bytes < (tmp_path / "policy" / "model.safetensors").stat().st_size < online_bytes + 64 * 1024
-    assert not (tmp_path / "training_state").exists()  # no checkpoint layout: the target is not written anywhere
+    assert (
+        online_bytes < (tmp_path / "policy" / "model.safetensors").stat().st_size < online_bytes + 64 * 1024
+    )
+    assert not (
+        tmp_path / "training_state"
+    ).exists()  # no checkpoint layout: the target is not written anywhere
 
     loaded = KANWeFlowPolicy.from_pretrained(tmp_path / "policy")
     loaded_state = loaded.state_dict()
@@ -64,7 +69,9 @@ def test_a_saved_policy_holds_only_the_online_weights_and_acts_identically_after
     assert all(torch.equal(loaded_state["target_" + k], v) for k, v in online.items())
     obs = observation(2, loaded.config.n_obs_steps)
     noise = torch.randn(2, loaded.config.horizon, ACTION_DIM)
-    assert torch.equal(policy.predict_action_chunk(obs, noise=noise), loaded.predict_action_chunk(obs, noise=noise))
+    assert torch.equal(
+        policy.predict_action_chunk(obs, noise=noise), loaded.predict_action_chunk(obs, noise=noise)
+    )
 
 
 def test_the_ema_target_round_trips_exactly_through_a_lerobot_checkpoint_and_its_resume_load(tmp_path):
@@ -104,7 +111,9 @@ def test_the_ema_target_round_trips_exactly_through_a_lerobot_checkpoint_and_its
     assert not differing, differing[:3]
     fresh_optimizer = torch.optim.AdamW(resumed.get_optim_params(), lr=1e-3)
     step, fresh_optimizer, _ = load_training_state(checkpoint, fresh_optimizer, None)
-    assert step == 2 and fresh_optimizer.state_dict()["state"].keys() == optimizer.state_dict()["state"].keys()
+    assert (
+        step == 2 and fresh_optimizer.state_dict()["state"].keys() == optimizer.state_dict()["state"].keys()
+    )
 
 
 def test_select_action_runs_the_network_once_per_n_action_steps_and_reset_clears_queues():
@@ -156,7 +165,13 @@ def test_forward_and_select_action_do_not_mutate_their_inputs():
     loss, logs = policy.forward(batch)
     loss.backward()
     assert batch.keys() == before.keys() and all(torch.equal(batch[k], before[k]) for k in batch)
-    assert set(logs) >= {"loss", "log10_cfm_loss", "log10_acr_loss", "log10_velocity_loss", "log10_endpoint_loss"}
+    assert set(logs) >= {
+        "loss",
+        "log10_cfm_loss",
+        "log10_acr_loss",
+        "log10_velocity_loss",
+        "log10_endpoint_loss",
+    }
     assert all(isinstance(v, float) for v in logs.values())
     policy.eval()
     obs = observation()
@@ -203,7 +218,10 @@ def test_clouds_with_some_non_finite_points_act_as_if_those_points_were_dropped(
     [
         (lambda o: o.pop("observation.state"), "observation.state"),
         (lambda o: o.__setitem__("observation.state", torch.zeros(2, 7)), "observation.state"),
-        (lambda o: o.__setitem__("observation.pointcloud", torch.zeros(2, POINTS, 4)), "observation.pointcloud"),
+        (
+            lambda o: o.__setitem__("observation.pointcloud", torch.zeros(2, POINTS, 4)),
+            "observation.pointcloud",
+        ),
         (lambda o: o["observation.state"].__setitem__((0, 0), float("nan")), "observation.state"),
         (lambda o: o["observation.pointcloud"].fill_(float("nan")), "observation.pointcloud"),
     ],
@@ -245,7 +263,9 @@ def test_config_validation_names_the_bad_feature(features, match):
         KANWeFlowPolicy(cfg)
 
 
-@pytest.mark.parametrize("field, value", [("horizon", 6), ("horizon", 2), ("mixer", "mamba"), ("delta_t", 0.7)])
+@pytest.mark.parametrize(
+    "field, value", [("horizon", 6), ("horizon", 2), ("mixer", "mamba"), ("delta_t", 0.7)]
+)
 def test_config_rejects_invalid_values(field, value):
     with pytest.raises(ValueError, match=field):
         KANWeFlowConfig(**{field: value, "device": "cpu"})
@@ -379,7 +399,10 @@ def test_each_observation_and_both_steps_change_the_actions(key, step):
     noise = torch.randn(1, policy.config.horizon, ACTION_DIM) * 0.1
     changed = {k: v.clone() for k, v in obs.items()}
     changed[key][:, step] = observation(1, policy.config.n_obs_steps, seed=3)[key][:, step]
-    before, after = policy.predict_action_chunk(obs, noise=noise), policy.predict_action_chunk(changed, noise=noise)
+    before, after = (
+        policy.predict_action_chunk(obs, noise=noise),
+        policy.predict_action_chunk(changed, noise=noise),
+    )
     assert not torch.allclose(before, after, atol=1e-4)
 
 
@@ -402,13 +425,18 @@ def test_images_change_the_actions():
     }
     changed = {**obs, "observation.images.front": torch.rand(1, 2, 3, 84, 84, generator=g)}
     noise = torch.randn(1, policy.config.horizon, ACTION_DIM, generator=g) * 0.1
-    before, after = policy.predict_action_chunk(obs, noise=noise), policy.predict_action_chunk(changed, noise=noise)
+    before, after = (
+        policy.predict_action_chunk(obs, noise=noise),
+        policy.predict_action_chunk(changed, noise=noise),
+    )
     assert not torch.allclose(before, after, atol=1e-4)
 
 
 # --- Frames of any size (LeRobot's metaworld env renders 480x480; the paper trains on 84x84).
 @pytest.mark.parametrize("height, width", [(480, 480), (64, 48)])
-def test_a_policy_trained_on_84x84_frames_acts_on_any_frame_size_as_on_frames_resized_beforehand(height, width):
+def test_a_policy_trained_on_84x84_frames_acts_on_any_frame_size_as_on_frames_resized_beforehand(
+    height, width
+):
     policy = _image_policy((3, 84, 84))
     encoder = policy.model.observation_encoder.image_encoders["0"]
     g = torch.Generator().manual_seed(1)
@@ -441,7 +469,9 @@ def test_frames_of_any_size_pass_the_preprocessor_and_a_wrong_channel_count_is_r
     pre, _ = make_kanweflow_pre_post_processors(policy.config, stats)
     state = torch.rand(STATE)
     out = pre({"observation.state": state, "observation.images.front": torch.full((3, 480, 480), 0.75)})
-    torch.testing.assert_close(out["observation.images.front"], torch.ones(1, 3, 480, 480))  # (0.75 - 0.5) / 0.25
+    torch.testing.assert_close(
+        out["observation.images.front"], torch.ones(1, 3, 480, 480)
+    )  # (0.75 - 0.5) / 0.25
     for channels in (1, 4):
         with pytest.raises(ValueError, match=r"observation\.images\.front.*3 channels"):
             pre({"observation.state": state, "observation.images.front": torch.rand(channels, 480, 480)})
@@ -472,7 +502,12 @@ def test_select_action_stacks_the_observation_windows_of_the_papers_schedule():
     "overrides",
     [
         {"down_dims": (256, 512, 830)},  # the first width divides by kan_groups=4, the last does not
-        {"down_dims": (32, 64, 100), "mixer": "attention", "attention_heads": 8, "channel_calibration": "none"},
+        {
+            "down_dims": (32, 64, 100),
+            "mixer": "attention",
+            "attention_heads": 8,
+            "channel_calibration": "none",
+        },
     ],
 )
 def test_every_stage_width_is_checked_against_groups_and_heads(overrides):

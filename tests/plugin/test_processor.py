@@ -50,7 +50,9 @@ def test_folded_stats_equal_stats_over_frames_and_points(stored):
 def test_stats_that_do_not_fold_into_the_clouds_coordinates_are_refused_by_name():
     cloud, _, _ = _raw_data(points=5)
     for stats in (_per_slot_stats(cloud.reshape(len(cloud), -1)[:, :14]), _per_slot_stats(cloud[..., :2])):
-        with pytest.raises(ValueError, match=r"`observation.pointcloud` statistics have shape \((14,|5, 2)\)"):
+        with pytest.raises(
+            ValueError, match=r"`observation.pointcloud` statistics have shape \((14,|5, 2)\)"
+        ):
             pointcloud_stats_per_coordinate(stats, point_dim=3)
 
 
@@ -88,7 +90,9 @@ def test_preprocessor_normalises_cloud_per_coordinate_and_state_min_max():
     expected_state = 2 * (state[3] - state.min(0)) / (state.max(0) - state.min(0)) - 1
     np.testing.assert_allclose(out["observation.state"][0].numpy(), expected_state, rtol=1e-4, atol=1e-5)
     # Every normalised coordinate of every training cloud lies in [-1, 1].
-    all_out = pre({"observation.pointcloud": torch.tensor(cloud, dtype=torch.float32)})["observation.pointcloud"]
+    all_out = pre({"observation.pointcloud": torch.tensor(cloud, dtype=torch.float32)})[
+        "observation.pointcloud"
+    ]
     assert all_out.min() >= -1 - 1e-5 and all_out.max() <= 1 + 1e-5
     assert not torch.equal(frame["observation.pointcloud"], out["observation.pointcloud"][0])  # input kept
 
@@ -108,12 +112,16 @@ def test_processors_save_and_load_with_identical_outputs(tmp_path):
     pre.save_pretrained(tmp_path)
     post.save_pretrained(tmp_path)
     pre2 = PolicyProcessorPipeline.from_pretrained(
-        tmp_path, config_filename="policy_preprocessor.json",
-        to_transition=batch_to_transition, to_output=transition_to_batch,
+        tmp_path,
+        config_filename="policy_preprocessor.json",
+        to_transition=batch_to_transition,
+        to_output=transition_to_batch,
     )
     post2 = PolicyProcessorPipeline.from_pretrained(
-        tmp_path, config_filename="policy_postprocessor.json",
-        to_transition=policy_action_to_transition, to_output=transition_to_policy_action,
+        tmp_path,
+        config_filename="policy_postprocessor.json",
+        to_transition=policy_action_to_transition,
+        to_output=transition_to_policy_action,
     )
     frame = {
         "observation.pointcloud": torch.tensor(cloud[7], dtype=torch.float32),
@@ -144,10 +152,15 @@ def test_a_cloud_stored_flat_is_preprocessed_as_the_same_cloud_n_by_3():
     got = flat_pre({"observation.pointcloud": batch.reshape(3, 2, 96)})["observation.pointcloud"]
     torch.testing.assert_close(got, expected)
     # A single flat frame, and (N, 3) clouds (an env's) through the flat dataset's pipeline.
-    frame = {"observation.pointcloud": torch.tensor(cloud[3], dtype=torch.float32), "observation.state": torch.zeros(5)}
+    frame = {
+        "observation.pointcloud": torch.tensor(cloud[3], dtype=torch.float32),
+        "observation.state": torch.zeros(5),
+    }
     single = flat_pre({**frame, "observation.pointcloud": frame["observation.pointcloud"].reshape(-1)})
     torch.testing.assert_close(single["observation.pointcloud"], pre(dict(frame))["observation.pointcloud"])
-    torch.testing.assert_close(flat_pre({"observation.pointcloud": batch})["observation.pointcloud"], expected)
+    torch.testing.assert_close(
+        flat_pre({"observation.pointcloud": batch})["observation.pointcloud"], expected
+    )
 
 
 def test_a_saved_preprocessor_reads_flat_clouds_with_the_steps_checkpoints_already_have(tmp_path):
@@ -159,8 +172,10 @@ def test_a_saved_preprocessor_reads_flat_clouds_with_the_steps_checkpoints_alrea
     shape_check = next(step for step in steps if step["registry_name"] == "kanweflow_observation_shape_check")
     assert set(shape_check["config"]) == {"shapes", "image_keys"}
     loaded = PolicyProcessorPipeline.from_pretrained(
-        tmp_path, config_filename="policy_preprocessor.json",
-        to_transition=batch_to_transition, to_output=transition_to_batch,
+        tmp_path,
+        config_filename="policy_preprocessor.json",
+        to_transition=batch_to_transition,
+        to_output=transition_to_batch,
     )
     batch = torch.tensor(cloud[:4], dtype=torch.float32).reshape(2, 2, 32, 3)
     expected = pre({"observation.pointcloud": batch})["observation.pointcloud"]

@@ -60,7 +60,10 @@ def test_a_single_task_policy_ignores_the_task_string():
     policy = KANWeFlowPolicy(make_config()).eval()
     preprocessor, _ = make_kanweflow_pre_post_processors(policy.config, stats())
     torch.testing.assert_close(
-        chunk_for(policy, preprocessor, [TASKS[0]]), chunk_for(policy, preprocessor, ["anything else"]), rtol=0, atol=0
+        chunk_for(policy, preprocessor, [TASKS[0]]),
+        chunk_for(policy, preprocessor, ["anything else"]),
+        rtol=0,
+        atol=0,
     )
 
 
@@ -74,7 +77,9 @@ def test_one_task_string_applies_to_every_element_of_the_batch():
 def test_an_unknown_or_missing_task_is_refused_naming_the_known_ones():
     policy = conditioned_policy()
     preprocessor, _ = make_kanweflow_pre_post_processors(policy.config, stats())
-    with pytest.raises(ValueError, match=r"'Close the drawer\.' is not one this policy was trained on; it knows \["):
+    with pytest.raises(
+        ValueError, match=r"'Close the drawer\.' is not one this policy was trained on; it knows \["
+    ):
         preprocessor({**raw_frames(1), "task": ["Close the drawer."]})
     with pytest.raises(ValueError, match="needs its `task` string"):
         preprocessor(raw_frames(1))
@@ -129,10 +134,10 @@ def test_the_vocabulary_is_saved_with_the_checkpoint_and_acts_the_same_after_loa
 @pytest.mark.parametrize(
     "overrides, match",
     [
-        (dict(tasks=["a"]), "set --policy.task_conditioning=true"),
-        (dict(task_conditioning=True, tasks=["a", "a"]), r"names \['a'\] more than once"),
-        (dict(task_conditioning=True, tasks=[]), "at least one task"),
-        (dict(task_conditioning=True, task_embedding_dim=0), "task_embedding_dim"),
+        ({"tasks": ["a"]}, "set --policy.task_conditioning=true"),
+        ({"task_conditioning": True, "tasks": ["a", "a"]}, r"names \['a'\] more than once"),
+        ({"task_conditioning": True, "tasks": []}, "at least one task"),
+        ({"task_conditioning": True, "task_embedding_dim": 0}, "task_embedding_dim"),
     ],
 )
 def test_config_rejects_bad_task_settings(overrides, match):
@@ -157,7 +162,9 @@ def test_lerobot_make_policy_and_a_training_step_on_a_two_task_dataset(tmp_path)
         "observation.pointcloud": {"dtype": "float32", "shape": (32, 3), "names": None},
         "action": {"dtype": "float32", "shape": (4,), "names": None},
     }
-    dataset = LeRobotDataset.create("local/two_tasks", fps=10, root=tmp_path / "data", features=features, use_videos=False)
+    dataset = LeRobotDataset.create(
+        "local/two_tasks", fps=10, root=tmp_path / "data", features=features, use_videos=False
+    )
     rng = np.random.default_rng(0)
     for task in TASKS[:2]:
         for _ in range(12):
@@ -177,9 +184,17 @@ def test_lerobot_make_policy_and_a_training_step_on_a_two_task_dataset(tmp_path)
     assert policy.config.tasks == TASKS[:2]
     preprocessor, _ = make_pre_post_processors(policy.config, dataset_stats=dataset.meta.stats)
     dataset = LeRobotDataset(
-        "local/two_tasks", root=tmp_path / "data", delta_timestamps=resolve_delta_timestamps(policy.config, dataset.meta)
+        "local/two_tasks",
+        root=tmp_path / "data",
+        delta_timestamps=resolve_delta_timestamps(policy.config, dataset.meta),
     )
-    batch = next(iter(torch.utils.data.DataLoader(dataset, batch_size=8, shuffle=True, generator=torch.Generator().manual_seed(0))))
+    batch = next(
+        iter(
+            torch.utils.data.DataLoader(
+                dataset, batch_size=8, shuffle=True, generator=torch.Generator().manual_seed(0)
+            )
+        )
+    )
     assert set(batch["task"]) <= set(TASKS[:2])
     batch = preprocessor(batch)
     assert batch[OBS_TASK_INDEX].shape == (8, 1)

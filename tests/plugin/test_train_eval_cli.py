@@ -27,8 +27,13 @@ def test_lerobot_train_writes_a_loadable_checkpoint(trained_checkpoint, tiny_dat
     from lerobot_kanweflow import KANWeFlowPolicy
 
     files = {p.name for p in trained_checkpoint.iterdir()}
-    assert {"config.json", "model.safetensors", "train_config.json",
-            "policy_preprocessor.json", "policy_postprocessor.json"} <= files
+    assert {
+        "config.json",
+        "model.safetensors",
+        "train_config.json",
+        "policy_preprocessor.json",
+        "policy_postprocessor.json",
+    } <= files
     assert json.loads((trained_checkpoint / "config.json").read_text())["type"] == "kanweflow"
 
     policy = KANWeFlowPolicy.from_pretrained(trained_checkpoint)
@@ -39,7 +44,9 @@ def test_lerobot_train_writes_a_loadable_checkpoint(trained_checkpoint, tiny_dat
     assert action.shape == (1, 4) and torch.isfinite(action).all()
     # Post-processed actions are in the dataset's action range (normalised actions are clipped to [-1, 1]).
     stats = tiny_dataset.meta.stats["action"]
-    assert (action >= torch.as_tensor(stats["min"]) - 1e-4).all() and (action <= torch.as_tensor(stats["max"]) + 1e-4).all()
+    assert (action >= torch.as_tensor(stats["min"]) - 1e-4).all() and (
+        action <= torch.as_tensor(stats["max"]) + 1e-4
+    ).all()
 
 
 # A fixed action for the oracle checkpoint below, inside Meta-World's action box [-1, 1]^4.
@@ -67,7 +74,9 @@ def reference_rollout(env_cfg, seed: int) -> tuple[float, bool]:
         vector_env.reset(seed=[seed])
         total, success = 0.0, False
         for _ in range(EPISODE_LENGTH):
-            _, reward, terminated, truncated, info = vector_env.step(np.array([CONSTANT_ACTION], dtype=np.float32))
+            _, reward, terminated, truncated, info = vector_env.step(
+                np.array([CONSTANT_ACTION], dtype=np.float32)
+            )
             total += float(reward[0])
             success |= bool(np.asarray(info["is_success"])[0])
             if terminated[0] or truncated[0]:
@@ -85,18 +94,20 @@ def test_lerobot_eval_reports_the_rewards_of_the_actions_the_checkpoint_takes(tr
 
     checkpoint = constant_action_checkpoint(trained_checkpoint, tmp_path / "oracle")
     out = tmp_path / "eval"
-    run([
-        BIN / "lerobot-eval",
-        f"--policy.path={checkpoint}",
-        "--env.type=metaworld_pointcloud",
-        "--env.task=reach-v3",
-        f"--env.episode_length={EPISODE_LENGTH}",
-        f"--eval.n_episodes={EPISODES}",
-        "--eval.batch_size=1",
-        "--policy.device=cpu",
-        "--seed=1000",
-        f"--output_dir={out}",
-    ])
+    run(
+        [
+            BIN / "lerobot-eval",
+            f"--policy.path={checkpoint}",
+            "--env.type=metaworld_pointcloud",
+            "--env.task=reach-v3",
+            f"--env.episode_length={EPISODE_LENGTH}",
+            f"--eval.n_episodes={EPISODES}",
+            "--eval.batch_size=1",
+            "--policy.device=cpu",
+            "--seed=1000",
+            f"--output_dir={out}",
+        ]
+    )
     info = json.loads((out / "eval_info.json").read_text())
     assert info["overall"]["n_episodes"] == EPISODES, info["overall"]
     [task] = info["per_task"]
