@@ -18,7 +18,9 @@ import json
 from pathlib import Path
 
 from .metrics import sr_metrics, successes
+from .paper_reference import table1_value
 from .report import interval_cell, plot_success
+from .scales import tier_tasks
 
 RECORD = Path(__file__).resolve().parents[2] / "docs" / "data" / "curves.json"
 FIGURE = Path(__file__).resolve().parents[2] / "docs" / "images" / "curves.png"
@@ -165,6 +167,36 @@ def equal_hours(record: dict, task: str, first: str, second: str) -> list[str]:
     return rows
 
 
+def tier(record: dict, tasks: tuple[str, ...], arm: str, step: int, paper_column: str) -> list[str]:
+    """Markdown: each of `tasks`' successes at checkpoint `step` of `arm` (seeds pooled), then the tier's
+    pooled over the tasks and seeds that have the checkpoint, beside Table I's tier means.
+
+    A pooled rate over fewer than all of `tasks` is not the tier's mean: the row says how many it holds.
+    """
+    lines = [f"| task | seeds | success at step {step:,} (Wilson 95%) |", "|---|---|---|"]
+    total_k = total_n = 0
+    present = []
+    for task in tasks:
+        runs = record["success"].get(task, {}).get("arms", {}).get(arm, {})
+        found = {seed: c for seed, run in runs.items() for c in run["checkpoints"] if c["step"] == step}
+        if not found:
+            lines.append(f"| {task} | - | not run yet |")
+            continue
+        k = sum(successes(c["pc_success"], c["n_episodes"]) for c in found.values())
+        n = sum(c["n_episodes"] for c in found.values())
+        total_k, total_n = total_k + k, total_n + n
+        present.append(task)
+        lines.append(f"| {task} | {', '.join(sorted(found, key=int))} | {interval_cell(k, n)} |")
+    pooled = interval_cell(total_k, total_n) if total_n else "-"
+    lines.append(f"| **pooled, {len(present)} of {len(tasks)} tasks** | | **{pooled}** |")
+    paper = ", ".join(
+        f"{method} {value[0]:.1f}"
+        for method in ("KAN-We-Flow", "FlowPolicy", "DP3")
+        if (value := table1_value(method, paper_column)) is not None
+    )
+    return lines + ["", f"Table I, {paper_column} (paper, SR over checkpoints, 3 seeds): {paper}."]
+
+
 def plot(record: dict, path: Path) -> Path:
     """Success (Wilson 95% bars) against steps and against idle hours, one line per arm and seed."""
     success = {
@@ -208,6 +240,11 @@ def main(argv: list[str] | None = None) -> None:
     gather.add_argument("--output_dir", type=Path, required=True)
     gather.add_argument("--trained_at", help="the commit the runs trained at (default: the report's)")
     commands.add_parser("table", help="print the Markdown tables")
+    summary = commands.add_parser("tier", help="print one checkpoint's success over a Meta-World tier")
+    # The hard and very hard tiers are kept for independent checks of the results: not reported here.
+    summary.add_argument("--tier", default="medium", choices=("medium",), help="LeRobot's group")
+    summary.add_argument("--arm", default="kanweflow")
+    summary.add_argument("--step", type=int, required=True, help="the checkpoint's training step")
     draw = commands.add_parser("plot", help="draw success against steps and idle hours")
     draw.add_argument("--out", type=Path, default=FIGURE)
     args = parser.parse_args(argv)
@@ -224,6 +261,9 @@ def main(argv: list[str] | None = None) -> None:
         print(f"{args.record}: merged {', '.join(merged) or 'nothing (no evaluated checkpoints)'}")
     elif args.command == "table":
         print("\n".join(table(record)))
+    elif args.command == "tier":
+        tasks = tier_tasks(args.tier)
+        print("\n".join(tier(record, tasks, args.arm, args.step, f"metaworld/{args.tier}")))
     else:
         print(plot(record, args.out))
 

@@ -120,14 +120,14 @@ class Scale:
         return replace(self, **changes)
 
 
-def _tier_tasks(tier: str) -> tuple[str, ...]:
+def tier_tasks(tier: str) -> tuple[str, ...]:
     from lerobot.envs.metaworld import DIFFICULTY_TO_TASKS
 
     return tuple(DIFFICULTY_TO_TASKS[tier])
 
 
 def _paper_tasks() -> tuple[str, ...]:
-    return tuple(task for tier in TIERS for task in _tier_tasks(tier))
+    return tuple(task for tier in TIERS for task in tier_tasks(tier))
 
 
 def get_scale(name: str) -> Scale:
@@ -230,7 +230,7 @@ def get_scale(name: str) -> Scale:
         return replace(
             get_scale("curves"),
             name="medium",
-            tasks=_tier_tasks("medium"),
+            tasks=tier_tasks("medium"),
             arms=("kanweflow", "flowpolicy"),
             seeds=(0, 1),
             steps=12_000,

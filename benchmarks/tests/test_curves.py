@@ -178,3 +178,35 @@ def test_the_docs_show_the_records_table():
     # must change with the record.
     docs = (curves.RECORD.parents[1] / "benchmarks.md").read_text()
     assert "\n".join(curves.table(curves.load(curves.RECORD))) in docs
+
+
+def test_tier_pools_the_tasks_and_seeds_at_one_checkpoint_and_names_what_is_missing():
+    run = lambda *checkpoints: {"checkpoints": list(checkpoints)}  # noqa: E731
+    record = {
+        "idle_step_s": {"kanweflow": 0.338},
+        "success": {
+            "task-a": {
+                "column": "medium",
+                "arms": {
+                    "kanweflow": {
+                        "0": run(checkpoint(2000, 50.0), checkpoint(4000, 0.0)),
+                        "1": run(checkpoint(2000, 100.0)),
+                    }
+                },
+            },
+            "task-b": {"column": "medium", "arms": {"kanweflow": {"0": run(checkpoint(2000, 25.0))}}},
+            "task-d": {"column": "medium", "arms": {"kanweflow": {"0": run(checkpoint(2000, 0.0))}}},
+        },
+    }
+    lines = curves.tier(record, ("task-a", "task-b", "task-c"), "kanweflow", 2000, "metaworld/medium")
+    rows = {line.split(" | ")[0].strip("| *"): line for line in lines if line.startswith("|")}
+    assert "| 0, 1 | 30/40: 75.0" in rows["task-a"]  # 10 + 20 of 20 each; step 4000 left out
+    assert "5/20: 25.0" in rows["task-b"]
+    assert "not run yet" in rows["task-c"]
+    assert "task-d" not in rows  # not in the tier
+    # 35 of 60 episodes; Wilson 95% by hand: centre (p + z^2/2n) / (1 + z^2/n), half-width as in Wilson (1927).
+    assert "**35/60: 58.3 [45.7, 69.9]**" in rows["pooled, 2 of 3 tasks"]
+    assert (
+        lines[-1]
+        == "Table I, metaworld/medium (paper, SR over checkpoints, 3 seeds): KAN-We-Flow 72.0, FlowPolicy 59.0, DP3 45.5."
+    )
