@@ -42,6 +42,11 @@ def hardware() -> dict:
     return info
 
 
+def machine_at_start() -> dict:
+    """`hardware()` and the load average as a command starts (`write_figures` adds the one at its end)."""
+    return {**hardware(), "load_average_start": os.getloadavg()}
+
+
 def write_figures(figures: dict, path: Path | None) -> None:
     """Stamp the load average at the end on `figures["machine"]` and, given a path, write them there as JSON."""
     figures["machine"]["load_average_end"] = os.getloadavg()

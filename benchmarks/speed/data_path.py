@@ -22,8 +22,6 @@ through a `DataLoader` configured as `lerobot-train` configures it (map-style: L
 from __future__ import annotations
 
 import argparse
-import os
-import platform
 import statistics
 import tempfile
 import time
@@ -176,17 +174,13 @@ def main(argv: list[str] | None = None) -> dict:
     from lerobot_kanweflow import KANWeFlowConfig
     from tests.synthetic_dataset import write_synthetic_dataset
 
-    from ..figures import source_revision, write_figures
+    from ..figures import machine_at_start, source_revision, write_figures
 
     args = parse_args(argv)
     episodes, length, points, rounds = (4, 20, 64, 1) if args.quick else (20, 100, args.points, args.rounds)
     config = KANWeFlowConfig(device="cpu")  # only its delta indices (2 observations, 4 actions) matter here
     figures = {
-        "machine": {
-            "processor": platform.processor() or platform.machine(),
-            "cpus": os.cpu_count(),
-            "load_average_start": os.getloadavg(),
-        },
+        "machine": machine_at_start(),
         "commit": source_revision(),
         "torch_threads": torch.get_num_threads(),
         "dataset": {"episodes": episodes, "frames": episodes * length, "points": points},
@@ -195,7 +189,7 @@ def main(argv: list[str] | None = None) -> dict:
     commit = figures["commit"]
     print(
         f"commit {(commit['commit'] or 'unknown')[:7]}{' (uncommitted changes)' if commit['dirty'] else ''}, "
-        f"{figures['machine']['processor']}, {figures['machine']['cpus']} CPUs, load "
+        f"{figures['machine']['cpu']}, {figures['machine']['cpu_count']} CPUs, load "
         f"{figures['machine']['load_average_start'][0]:.2f}; {episodes} x {length} frames, {points}-point clouds, "
         "batch 32, 1 process",
         flush=True,

@@ -36,7 +36,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from ..figures import hardware, source_revision, write_figures
+from ..figures import machine_at_start, source_revision, write_figures
 from .checkout import REPOSITORY, unpack_commit
 
 LEROBOT_EVAL = Path(sys.executable).parent / "lerobot-eval"
@@ -232,7 +232,7 @@ def main(argv: list[str] | None = None) -> dict:
         ["git", "-C", str(REPOSITORY), "rev-parse", args.baseline], capture_output=True, text=True, check=True
     ).stdout.strip()
     figures = {
-        "machine": {**hardware(), "load_average_start": os.getloadavg()},
+        "machine": machine_at_start(),
         "commit": source_revision(),
         "baseline": baseline,
         "load_processes": args.load,

@@ -26,7 +26,6 @@ from __future__ import annotations
 
 import argparse
 import os
-import platform
 import statistics
 import subprocess
 import tempfile
@@ -35,7 +34,7 @@ from pathlib import Path
 from tests.synthetic_dataset import write_synthetic_dataset
 
 from ..arms import override_flags
-from ..figures import source_revision, write_figures
+from ..figures import machine_at_start, source_revision, write_figures
 from ..flags import comma_list
 from ..widths import DEMO_WIDTHS, QUICK_WIDTHS
 from .checkout import REPOSITORY, unpack_commit
@@ -126,11 +125,7 @@ def main(argv: list[str] | None = None) -> dict:
         ["git", "-C", str(REPOSITORY), "rev-parse", args.baseline], capture_output=True, text=True, check=True
     ).stdout.strip()
     figures = {
-        "machine": {
-            "processor": platform.processor() or platform.machine(),
-            "cpus": os.cpu_count(),
-            "load_average_start": os.getloadavg(),
-        },
+        "machine": machine_at_start(),
         "commit": source_revision(),
         "baseline": baseline,
         "runs": {},
@@ -138,7 +133,7 @@ def main(argv: list[str] | None = None) -> dict:
     commit = figures["commit"]
     print(
         f"commit {(commit['commit'] or 'unknown')[:7]}{' (uncommitted changes)' if commit['dirty'] else ''} "
-        f"against {baseline[:7]}, {figures['machine']['processor']}, {figures['machine']['cpus']} CPUs, "
+        f"against {baseline[:7]}, {figures['machine']['cpu']}, {figures['machine']['cpu_count']} CPUs, "
         f"load {figures['machine']['load_average_start'][0]:.2f}; batch 32, {points} points, {steps} steps"
     )
     with tempfile.TemporaryDirectory() as tmp:

@@ -34,8 +34,6 @@ Lever settings, each with the levers of the ones before it ("before" is the step
 from __future__ import annotations
 
 import argparse
-import os
-import platform
 import statistics
 import time
 from contextlib import contextmanager
@@ -43,7 +41,7 @@ from pathlib import Path
 
 import torch
 
-from ..figures import source_revision, write_figures
+from ..figures import machine_at_start, source_revision, write_figures
 from ..widths import DEMO_WIDTHS, QUICK_WIDTHS
 from .overview import random_batch, update_step
 
@@ -197,12 +195,7 @@ def main(argv: list[str] | None = None) -> dict:
         configs = [(name, widths, points) for name, widths in WIDTHS.items() for points in (512, 1024)]
     figures = {
         "device": args.device if args.device == "cpu" else torch.cuda.get_device_name(),
-        "machine": {
-            "processor": platform.processor() or platform.machine(),
-            "cpus": os.cpu_count(),
-            "torch_threads": torch.get_num_threads(),
-            "load_average_start": os.getloadavg(),
-        },
+        "machine": machine_at_start(),
         "commit": source_revision(),
         "batch_size": args.batch_size,
         "runs": {},
@@ -210,7 +203,7 @@ def main(argv: list[str] | None = None) -> dict:
     commit = figures["commit"]
     print(
         f"commit {(commit['commit'] or 'unknown')[:7]}{' (uncommitted changes)' if commit['dirty'] else ''}, "
-        f"{figures['machine']['processor']}, {figures['machine']['cpus']} CPUs, {figures['device']}, "
+        f"{figures['machine']['cpu']}, {figures['machine']['cpu_count']} CPUs, {figures['device']}, "
         f"load {figures['machine']['load_average_start'][0]:.2f}; batch {args.batch_size}"
     )
     for name, widths, points in configs:
