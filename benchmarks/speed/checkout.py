@@ -8,6 +8,13 @@ from pathlib import Path
 REPOSITORY = Path(__file__).resolve().parents[2]
 
 
+def full_commit(revision: str) -> str:
+    """The full hash `revision` (a branch, tag or short hash) names in this checkout."""
+    return subprocess.run(
+        ["git", "-C", str(REPOSITORY), "rev-parse", revision], capture_output=True, text=True, check=True
+    ).stdout.strip()
+
+
 def unpack_commit(commit: str, into: Path) -> Path:
     """The files of `commit` under `into` (a folder to put first on PYTHONPATH)."""
     archive = subprocess.run(

@@ -37,7 +37,7 @@ import time
 from pathlib import Path
 
 from ..figures import machine_at_start, source_revision, write_figures
-from .checkout import REPOSITORY, unpack_commit
+from .checkout import REPOSITORY, full_commit, unpack_commit
 
 LEROBOT_EVAL = Path(sys.executable).parent / "lerobot-eval"
 # One matrix-product loop: about one busy core beside the measurement.
@@ -228,9 +228,7 @@ def main(argv: list[str] | None = None) -> dict:
     # Here, not at the top: a worker runs under a baseline's plugin, which may lack the presets.
     from ..widths import QUICK_WIDTHS
 
-    baseline = subprocess.run(
-        ["git", "-C", str(REPOSITORY), "rev-parse", args.baseline], capture_output=True, text=True, check=True
-    ).stdout.strip()
+    baseline = full_commit(args.baseline)
     figures = {
         "machine": machine_at_start(),
         "commit": source_revision(),

@@ -27,7 +27,6 @@ from __future__ import annotations
 import argparse
 import os
 import statistics
-import subprocess
 import tempfile
 from pathlib import Path
 
@@ -37,7 +36,7 @@ from ..arms import override_flags
 from ..figures import machine_at_start, source_revision, write_figures
 from ..flags import comma_list
 from ..widths import DEMO_WIDTHS, QUICK_WIDTHS
-from .checkout import REPOSITORY, unpack_commit
+from .checkout import REPOSITORY, full_commit, unpack_commit
 from .train_run import train_run
 
 # examples/demo.py's widths and the config defaults (the paper's); --quick trains the quick preset.
@@ -121,9 +120,7 @@ def main(argv: list[str] | None = None) -> dict:
         for version in ("current_array2d", "current")
     ]
     runs += [(name, "current_bf16", 1 if name in one_thread else None) for name in configs]
-    baseline = subprocess.run(
-        ["git", "-C", str(REPOSITORY), "rev-parse", args.baseline], capture_output=True, text=True, check=True
-    ).stdout.strip()
+    baseline = full_commit(args.baseline)
     figures = {
         "machine": machine_at_start(),
         "commit": source_revision(),
