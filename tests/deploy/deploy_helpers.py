@@ -234,7 +234,7 @@ def env_cloud_checkpoint() -> Path:
 def rollout(checkpoint, tmp_path, *flags) -> tuple[str, dict[str, int]]:
     """`lerobot-rollout --strategy.type=base` of `checkpoint` on the sim robot for 2 s at 10 fps, through
     `rollout_probe.py`. Checks that it finished and sent actions; returns the log and the probe's counts
-    (chunks, network evaluations, depth frames turned into clouds)."""
+    (chunks, network evaluations, depth frames turned into clouds, actions sent)."""
     cmd = [
         sys.executable,
         ROLLOUT_PROBE,
@@ -256,4 +256,4 @@ def rollout(checkpoint, tmp_path, *flags) -> tuple[str, dict[str, int]]:
     counts = re.findall(r"KANWEFLOW_PROBE chunks=(\d+) network=(\d+) clouds=(\d+)", log)
     assert counts, log[-6000:]
     chunks, network, clouds = map(int, counts[-1])
-    return log, {"chunks": chunks, "network": network, "clouds": clouds}
+    return log, {"chunks": chunks, "network": network, "clouds": clouds, "actions": sent[-1]}

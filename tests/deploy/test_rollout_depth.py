@@ -22,8 +22,9 @@ def check_acts_from_depth(counts: dict[str, int]) -> None:
 def test_depth_checkpoint_sync(tmp_path):
     _, counts = rollout(depth_checkpoint(), tmp_path, "--return_to_initial_position=false")
     check_acts_from_depth(counts)
-    # Sync inference preprocesses every control tick's frame (20 ticks in 2 s at 10 fps).
-    assert counts["clouds"] >= 10, counts
+    # Sync inference preprocesses every control tick's frame, also on the ticks a queued chunk serves
+    # (how many ticks fit in the 2 s depends on the machine's load: count them, not the seconds).
+    assert counts["clouds"] >= counts["actions"] > counts["chunks"], counts
 
 
 def test_depth_checkpoint_rtc(tmp_path):
