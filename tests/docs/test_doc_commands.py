@@ -347,19 +347,21 @@ COMMANDS: dict[str, Run | Covered] = {
     # docs/results.md
     "nohup python -m benchmarks --scale=curves --tasks=push-wall-v3 --arms=flowpolicy --skip_efficiency "
     "--threads=1 --output_dir=outputs/curves/push-wall-v3 &": Run(),
-    "kanweflow-record --env.type=metaworld_pointcloud --env.task=sweep-into-v3 --dataset.repo_id=local/sweep-into-v3 "
-    "--dataset.root=outputs/tier/sweep-into-v3/datasets/sweep-into-v3 --dataset.num_episodes=10 --dataset.seed=0": Run(),
-    "lerobot-train --dataset.repo_id=local/sweep-into-v3 --dataset.root=outputs/tier/sweep-into-v3/datasets/sweep-into-v3 "
-    "--output_dir=outputs/tier/sweep-into-v3/train/seed0 --steps=4000 --batch_size=32 --save_freq=2000 --log_freq=100 "
-    "--env_eval_freq=0 --num_workers=1 --dataset.streaming=true --seed=0 --policy.device=cpu --policy.push_to_hub=false "
-    "--wandb.enable=false --policy.type=kanweflow --policy.down_dims=[128,256,512] --policy.blocks_per_stage=1 "
-    "--policy.pointcloud_hidden_dims=[32,64,128]": Run(overrides={"--dataset.streaming": "false"}),
-    "lerobot-eval --policy.path=outputs/tier/sweep-into-v3/train/seed0/checkpoints/002000/pretrained_model "
-    "--env.type=metaworld_pointcloud --env.task=sweep-into-v3 --eval.n_episodes=20 --eval.batch_size=1 "
-    "--policy.device=cpu --seed=1000 --env.episode_length=200 --output_dir=outputs/tier/sweep-into-v3/eval/step002000": Run(
-        overrides={
-            "--policy.path": "outputs/tier/sweep-into-v3/train/seed0/checkpoints/last/pretrained_model"
-        }
+    "nohup python -m benchmarks --scale=medium --skip_efficiency --threads=1 --arms=kanweflow --seeds=0 "
+    "--train_until=2000 --output_dir=outputs/medium &": Run(),
+    "python -m benchmarks.paper.curves --record=docs/data/medium.json collect --output_dir=outputs/medium "
+    "--trained_at=929a146": Covered(
+        "benchmarks/tests/test_curves.py::test_cli_collect_round_trip_and_clear_errors",
+        "it writes the repository's record; the test merges a report into a scratch one",
+    ),
+    "python -m benchmarks.paper.curves --record=docs/data/medium.json tier --step=2000": Run(
+        overrides={"--record": str(REPO / "docs" / "data" / "medium.json")},
+        expect=r"\*\*pooled, \d+ of 11 tasks\*\*",
+    ),
+    "python -m benchmarks.diagnostics.object_points --tasks=sweep-into-v3 --points=1024 "
+    "--checkpoint=outputs/medium/train/sweep-into-v3/kanweflow/seed0/checkpoints/002000/pretrained_model": Covered(
+        "benchmarks/tests/test_object_points.py::test_the_cli_counts_under_the_crop_it_is_given_with_a_checkpoint",
+        "it needs a trained medium-tier checkpoint; the test runs the same command on a saved tiny policy",
     ),
     "python -m benchmarks.speed.train_throughput --baseline=f85cbf1 --widths=demo": Run(
         expect=r"quick/current_array2d/default +: .* the baseline's"
