@@ -364,7 +364,7 @@ COMMANDS: dict[str, Run | Covered] = {
         "it needs a trained medium-tier checkpoint; the test runs the same command on a saved tiny policy",
     ),
     "python -m benchmarks.speed.train_throughput --baseline=f85cbf1 --widths=demo": Run(
-        expect=r"quick/current_array2d/default +: .* the baseline's"
+        expect=r"quick/current_array2d/default *: .* the baseline's"
     ),
     # docs/training.md
     "lerobot-train --policy.type=kanweflow --dataset.repo_id=local/button-press-v3_pointcloud "
