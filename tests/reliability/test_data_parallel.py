@@ -16,6 +16,20 @@ from lerobot_cli import BIN, group, load_metadata, load_step, probe_cmd, run, tr
 from safetensors.torch import load_file
 
 STEPS = 3
+# `accelerate launch` of two data-parallel processes on this machine (gloo on a CPU).
+TWO_PROCESSES = [
+    BIN / "accelerate",
+    "launch",
+    "--multi_gpu",
+    "--num_processes",
+    "2",
+    "--num_machines",
+    "1",
+    "--mixed_precision",
+    "no",
+    "--dynamo_backend",
+    "no",
+]
 
 
 @pytest.fixture(scope="module")
@@ -24,17 +38,7 @@ def ddp_run(tiny_dataset, tmp_path_factory):
     dump, out = root / "dump", root / "run"
     run(
         [
-            BIN / "accelerate",
-            "launch",
-            "--multi_gpu",
-            "--num_processes",
-            "2",
-            "--num_machines",
-            "1",
-            "--mixed_precision",
-            "no",
-            "--dynamo_backend",
-            "no",
+            *TWO_PROCESSES,
             *probe_cmd(dump, *train_flags(tiny_dataset, out, STEPS, batch_size=8, save_freq=STEPS))[1:],
         ]
     )
@@ -104,17 +108,7 @@ def test_the_documented_command_with_the_real_lerobot_train_script(tiny_dataset,
     out = tmp_path / "run"
     proc = run(
         [
-            BIN / "accelerate",
-            "launch",
-            "--multi_gpu",
-            "--num_processes",
-            "2",
-            "--num_machines",
-            "1",
-            "--mixed_precision",
-            "no",
-            "--dynamo_backend",
-            "no",
+            *TWO_PROCESSES,
             BIN / "lerobot-train",
             *train_flags(tiny_dataset, out, 2, batch_size=8, save_freq=2),
         ]
